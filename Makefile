@@ -1,0 +1,30 @@
+# Dwell. `make reproduce` runs the whole paper; `make test` runs the tests.
+# Both bootstrap .venv on first use (torch 2.13.0 CPU first, so no CUDA build is pulled).
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+.PHONY: reproduce test lint bench clean-store
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+reproduce: $(STAMP)   ## the full paper reproduction (experiment=paper, target=report)
+	$(PY) -m pipeline $(ARGS)
+
+test: $(STAMP)        ## unit + integration tests (smoke preset, temp dirs)
+	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+lint: $(STAMP)
+	$(PY) -m ruff check pipeline models tests bench
+
+bench: $(STAMP)       ## benchmark scripts; each prints its figures
+	@for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+clean-store:          ## drop the stage store (all cached artifacts)
+	rm -rf data/*/

@@ -1,0 +1,36 @@
+# Dwell: the single source of every parameter.
+#   python -m pipeline                      -> target=report, experiment=paper (the whole paper)
+#   python -m pipeline target=<stage>       -> that stage and whatever it consumes
+#   python -m pipeline experiment=smoke     -> the seconds-long preset (tests, CI)
+# An experiment preset named E is the set of files conf/<stage>/E.yaml.
+defaults:
+  - paper: dissertation          # every number the dissertation reports (node `paper`)
+  - world: default               # landmark / feedback-region layout shared by ch3 stages
+  - experiment: paper
+  - optional relay_explorer: ${experiment}
+  - optional nonholonomic: ${experiment}
+  - optional landmarks: ${experiment}
+  - optional localizer: ${experiment}
+  - optional drift_data: ${experiment}
+  - optional drift_pretrain: ${experiment}
+  - optional adaptive: ${experiment}
+  - report: ${experiment}
+  - _self_
+
+target: report        # a stage name or a list of them
+force: false          # true, or a list of stage names to recompute
+seed: 0               # every stage's seed interpolates this
+tracking: mlflow      # mlflow | none
+paths:
+  data: data          # the stage store
+  outputs: outputs    # Hydra run dirs, mlflow.db, reports/
+
+hydra:
+  run:
+    dir: ${paths.outputs}/runs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
+  sweep:
+    dir: ${paths.outputs}/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
+    subdir: ${hydra.job.num}
+  callbacks:
+    tracking:
+      _target_: pipeline.callbacks.TrackingSetup

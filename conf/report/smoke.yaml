@@ -1,0 +1,3 @@
+defaults:
+  - paper
+  - _self_

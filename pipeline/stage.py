@@ -1,0 +1,112 @@
+"""The stage contract: how an experiment step declares itself to the pipeline.
+
+A stage is a pure-ish function ``run(cfg, ctx) -> metrics`` that writes its artifacts
+into ``ctx.out``. It is declared once with :func:`register`, naming its config schema
+(a dataclass), the stages whose artifacts it consumes, and a code version string that
+is part of its cache key (bump it whenever the stage's output would change).
+
+A stage may also contribute a :class:`Section` to the report through ``report``.
+Everything here is free of Hydra and of the store; the shell (``pipeline.runner``)
+wires the pieces together.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+AUDIT_COLUMNS = ("check", "equation", "value", "requirement", "holds", "note")
+PAPER_VS_OURS_COLUMNS = ("quantity", "paper", "ours")
+
+
+@dataclass(frozen=True)
+class StageContext:
+    """What a running stage may touch.
+
+    ``out`` is an empty temporary directory that becomes the stage's artifact directory
+    when ``run`` returns; ``inputs`` maps each consumed stage's name to its artifact
+    directory; ``progress`` wraps an iterable (or ``total=``) in a progress bar.
+    """
+
+    out: Path
+    inputs: Mapping[str, Path]
+    log: logging.Logger
+    progress: Callable[..., Any]
+
+
+@dataclass
+class Section:
+    """A stage's contribution to ``outputs/reports/<experiment>/``.
+
+    ``tables`` and ``figures`` are ordered mappings from the results-contract file name
+    (without extension, e.g. ``"table_2_1"`` or ``"fig_2_3"``) to a DataFrame or a
+    matplotlib Figure. ``audit`` rows use :data:`AUDIT_COLUMNS`; ``paper_vs_ours`` rows
+    use :data:`PAPER_VS_OURS_COLUMNS` (the report adds abs_diff and rel_diff).
+    ``markdown`` is the narrative placed before the tables; ``captions`` maps a table or
+    figure name to a one-line caption. ``deviations`` names the docs/deviations/*.md
+    files that apply.
+    """
+
+    chapter: int
+    title: str
+    markdown: str = ""
+    tables: dict[str, pd.DataFrame] = field(default_factory=dict)
+    figures: dict[str, Any] = field(default_factory=dict)
+    captions: dict[str, str] = field(default_factory=dict)
+    audit: pd.DataFrame | None = None
+    paper_vs_ours: pd.DataFrame | None = None
+    summary: dict[str, Any] = field(default_factory=dict)
+    deviations: tuple[str, ...] = ()
+
+
+RunFn = Callable[[Any, StageContext], Mapping[str, float]]
+# report(cfg, artifact_dir, paper_values) -> Section; cfg is the stage's schema object
+ReportFn = Callable[[Any, Path, Mapping[str, Any]], Section]
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A declared stage. ``schema`` is the dataclass its config node must satisfy."""
+
+    name: str
+    schema: type
+    run: RunFn
+    # the consumed stages; a callable gets the validated config (the report uses this)
+    inputs: tuple[str, ...] | Callable[[Any], Iterable[str]] = ()
+    version: str = "1"
+    report: ReportFn | None = None
+    # bump when the report function's output changes (re-runs the report, not the stage)
+    report_version: str = "1"
+    # the report stage: its key also covers the report_version of each input
+    consumes_reports: bool = False
+    # copy the artifact to outputs/<publish_to>/<experiment>/ after every run (hit or not)
+    publish_to: str | None = None
+    description: str = ""
+
+
+_REGISTRY: dict[str, Stage] = {}
+
+
+def register(stage: Stage) -> Stage:
+    """Add ``stage`` to the registry (module import time). Names are unique."""
+    if stage.name in _REGISTRY and _REGISTRY[stage.name] is not stage:
+        raise ValueError(f"stage {stage.name!r} registered twice")
+    _REGISTRY[stage.name] = stage
+    return stage
+
+
+def registry() -> Mapping[str, Stage]:
+    """All registered stages, importing every module of ``pipeline.stages`` first."""
+    import importlib
+    import pkgutil
+
+    import pipeline.stages as pkg
+
+    for mod in pkgutil.iter_modules(pkg.__path__):
+        importlib.import_module(f"{pkg.__name__}.{mod.name}")
+    return dict(_REGISTRY)
