@@ -17,17 +17,28 @@ from pipeline.errors import ConfigError, DwellError
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> None:
     hc = HydraConfig.get()
+    out = Path(hc.runtime.output_dir)
     try:
-        runner.run(cfg, hc.runtime.choices["experiment"])
+        results = runner.run(cfg, hc.runtime.choices["experiment"])
     except ConfigError as err:
-        # rejected before any work: also remove the run dir Hydra made for this job
-        if hc.mode.name == "RUN":
-            shutil.rmtree(Path(hc.runtime.output_dir), ignore_errors=True)
+        if hc.mode.name == "RUN":  # rejected before any work: leave nothing behind
+            _remove_run_dir(out)
         print(f"config error: {err}", file=sys.stderr)
         sys.exit(2)
     except DwellError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(1)
+    runner.write_run_record(results, out / runner.RUN_RECORD)
+
+
+def _remove_run_dir(path: Path) -> None:
+    """Delete Hydra's run dir for this job and any parents it left empty (up to cwd)."""
+    shutil.rmtree(path, ignore_errors=True)
+    cwd = Path.cwd().resolve()
+    for parent in path.resolve().parents:
+        if parent == cwd or cwd not in parent.parents or any(parent.iterdir()):
+            break
+        parent.rmdir()
 
 
 if __name__ == "__main__":

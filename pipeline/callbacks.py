@@ -21,3 +21,22 @@ class TrackingSetup(Callback):
         if config.tracking != "none":
             experiment = config.hydra.runtime.choices.experiment
             ensure_store(tracking_uri(config.paths.outputs), experiment_name(experiment))
+
+
+class SweepSummary(Callback):
+    """At the end of a multirun, write ``sweep_summary.csv`` (one row per job: overrides and
+    stage metrics) and ``sweep_summary.png`` (``sweep.metrics`` against ``sweep.x``)."""
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        from pathlib import Path
+
+        from pipeline import sweep
+
+        sweep_dir = Path(config.hydra.sweep.dir)
+        df = sweep.collect(sweep_dir)
+        if df.empty:
+            return
+        df.to_csv(sweep_dir / sweep.SUMMARY, index=False)
+        metrics = list(config.sweep.metrics or sweep.default_metrics(df))
+        png = sweep.plot(df, metrics, config.sweep.x, sweep_dir / "sweep_summary")
+        print(f"sweep summary: {sweep_dir / sweep.SUMMARY}" + (f", plot: {png}" if png else ""))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import platform
 import shutil
@@ -103,6 +104,17 @@ def publish(src: Path, dest: Path) -> None:
         raise
 
 
+RUN_RECORD = "stages.json"
+
+
+def write_run_record(results: Mapping[str, Result], path: Path) -> None:
+    """Per-stage key, cached flag, wall time and metrics of one run (read by the sweep
+    summary and by CI's cache checks)."""
+    record = {name: {"key": r.key, "cached": r.cached, "wall_s": r.wall_s,
+                     "metrics": dict(r.manifest.get("metrics", {}))} for name, r in results.items()}
+    path.write_text(json.dumps(record, indent=2, sort_keys=True))
+
+
 def timing_table(results: Sequence[Result]) -> str:
     """The per-stage table printed at the end of every run."""
     rows = [("stage", "status", "wall_s", "key")]
@@ -130,10 +142,11 @@ def run(cfg: DictConfig, experiment: str) -> dict[str, Result]:
                   "versions": _versions(), "experiment": experiment}
         stage_log = log.getChild(name)
 
-        def compute(tmp: Path, stage: Stage = stage, name: str = name) -> Mapping[str, Any]:
-            stage_log.info("computing %s (key %s)", name, key)
+        def compute(tmp: Path, stage: Stage = stage, name: str = name, key: str = key,
+                    log: logging.Logger = stage_log) -> Mapping[str, Any]:
+            log.info("computing %s (key %s)", name, key)
             ctx = StageContext(out=tmp, inputs={d: results[d].path for d in p.inputs[name]},
-                               log=stage_log, progress=_progress(name))
+                               log=log, progress=_progress(name))
             return stage.run(p.configs[name], ctx)
 
         res = store.get_or_compute(name, key, record, compute, force=_forced(cfg, name))

@@ -17,8 +17,15 @@ import pandas as pd
 
 from pipeline import plotting
 from pipeline.config import validate
-from pipeline.stage import (AUDIT_COLUMNS, PAPER_VS_OURS_COLUMNS, Section, Stage, StageContext,
-                            register, registry)
+from pipeline.stage import (
+    AUDIT_COLUMNS,
+    PAPER_VS_OURS_COLUMNS,
+    Section,
+    Stage,
+    StageContext,
+    register,
+    registry,
+)
 from pipeline.store import MANIFEST
 
 
