@@ -22,7 +22,7 @@ force: false          # true, or a list of stage names to recompute
 seed: 0               # every stage's seed interpolates this
 tracking: mlflow      # mlflow | none
 sweep:                # what the multirun summary plots (pipeline.callbacks.SweepSummary)
-  metrics: []         # e.g. [relay_explorer.dwell_bound_relay_s]; empty: the first metric
+  metrics: []         # e.g. [relay_explorer/dwell_bound_relay_s]; empty: the first metric
   x: null             # swept key on the x axis; null: the first swept key
 paths:
   data: data          # the stage store

@@ -22,7 +22,7 @@ def main(cfg: DictConfig) -> None:
         results = runner.run(cfg, hc.runtime.choices["experiment"])
     except ConfigError as err:
         if hc.mode.name == "RUN":  # rejected before any work: leave nothing behind
-            _remove_run_dir(out)
+            _remove_run_dir(out, Path(cfg.paths.outputs))
         print(f"config error: {err}", file=sys.stderr)
         sys.exit(2)
     except DwellError as err:
@@ -31,12 +31,13 @@ def main(cfg: DictConfig) -> None:
     runner.write_run_record(results, out / runner.RUN_RECORD)
 
 
-def _remove_run_dir(path: Path) -> None:
-    """Delete Hydra's run dir for this job and any parents it left empty (up to cwd)."""
+def _remove_run_dir(path: Path, outputs: Path) -> None:
+    """Delete Hydra's run dir for this job, then its parents up to ``outputs`` (inclusive)
+    that are left empty."""
     shutil.rmtree(path, ignore_errors=True)
-    cwd = Path.cwd().resolve()
+    outputs = outputs.resolve()
     for parent in path.resolve().parents:
-        if parent == cwd or cwd not in parent.parents or any(parent.iterdir()):
+        if (parent != outputs and outputs not in parent.parents) or any(parent.iterdir()):
             break
         parent.rmdir()
 

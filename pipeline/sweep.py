@@ -1,4 +1,8 @@
-"""Multirun summaries: one row per job (its overrides and its stages' metrics) and a plot."""
+"""Multirun summaries: one row per job (its overrides and its stages' metrics) and a plot.
+
+Columns: ``job``, one per override key (``relay_explorer.k_r_hat``), and one per stage
+metric named ``<stage>/<metric>`` (plus ``<stage>/cached``).
+"""
 
 from __future__ import annotations
 
@@ -34,21 +38,15 @@ def collect(sweep_dir: Path) -> pd.DataFrame:
             key, _, value = str(item).lstrip("+~").partition("=")
             row[key] = _parse(value)
         for stage, rec in json.loads(record_file.read_text()).items():
-            row[f"{stage}.cached"] = rec["cached"]
-            row.update({f"{stage}.{m}": v for m, v in rec["metrics"].items()})
+            row[f"{stage}/cached"] = rec["cached"]
+            row.update({f"{stage}/{m}": v for m, v in rec["metrics"].items()})
         rows.append(row)
     return pd.DataFrame(rows)
 
 
 def swept_keys(df: pd.DataFrame) -> list[str]:
-    """Override columns whose value differs between jobs."""
-    metric_like = {c for c in df.columns if "." in c and c.split(".")[0] in _stages(df)}
-    return [c for c in df.columns if c != "job" and c not in metric_like
-            and df[c].astype(str).nunique() > 1]
-
-
-def _stages(df: pd.DataFrame) -> set[str]:
-    return {c.removesuffix(".cached") for c in df.columns if c.endswith(".cached")}
+    """Override columns whose value differs between jobs (metric columns are ``stage/name``)."""
+    return [c for c in df.columns if c != "job" and "/" not in c and df[c].astype(str).nunique() > 1]
 
 
 def plot(df: pd.DataFrame, metrics: Sequence[str], x: str | None, path: Path) -> Path | None:
@@ -81,7 +79,6 @@ def plot(df: pd.DataFrame, metrics: Sequence[str], x: str | None, path: Path) ->
 def default_metrics(df: pd.DataFrame) -> list[str]:
     """The first numeric stage metric (excluding cache flags), if any."""
     for c in df.columns:
-        is_metric = c.split(".")[0] in _stages(df) and not c.endswith(".cached")
-        if is_metric and pd.api.types.is_numeric_dtype(df[c]):
+        if "/" in c and not c.endswith("/cached") and pd.api.types.is_numeric_dtype(df[c]):
             return [c]
     return []
