@@ -1,0 +1,49 @@
+import json
+import math
+
+import pandas as pd
+import pytest
+
+from pipeline import plotting
+from pipeline.stage import Section
+from pipeline.stages.report import relative_diff, write_report
+
+
+def _section(chapter, table="t", figure="f", holds=True):
+    fig, ax = plotting.figure()
+    ax.plot([0, 1], [0, 1])
+    return Section(
+        chapter=chapter, title=f"chapter {chapter}", markdown="narrative",
+        tables={table: pd.DataFrame({"a": [1.0, 2.0]})}, figures={figure: fig},
+        audit=pd.DataFrame([{"check": f"c{chapter}", "equation": "(2-31)", "value": 1.0,
+                             "requirement": "> 0", "holds": holds, "note": ""}]),
+        paper_vs_ours=pd.DataFrame([{"quantity": f"q{chapter}", "paper": 2.0, "ours": 1.5}]),
+        summary={"x": chapter}, deviations=(f"ch{chapter}.md",))
+
+
+def test_report_tree_and_comparisons(tmp_path):
+    summary = write_report([("s4", _section(4, "t4", "f4", holds=False)), ("s2", _section(2))], tmp_path)
+    for rel in ("report.md", "summary.json", "theory_audit.csv", "paper_vs_ours.csv", "tables/t.csv",
+                "tables/t.md", "tables/t4.csv", "figures/f.png", "figures/f.pdf", "figures/f4.png"):
+        assert (tmp_path / rel).is_file(), rel
+    md = (tmp_path / "report.md").read_text()
+    assert md.index("Chapter 2") < md.index("Chapter 4")  # sections ordered by chapter
+    assert "docs/deviations/ch2.md" in md
+    pvo = pd.read_csv(tmp_path / "paper_vs_ours.csv")
+    assert pvo["abs_diff"].tolist() == [0.5, 0.5] and pvo["rel_diff"].tolist() == [0.25, 0.25]
+    assert summary["theory_audit"] == {"checks": 2, "failing": ["c4"]}
+    assert json.loads((tmp_path / "summary.json").read_text())["s2"] == {"x": 2}
+
+
+def test_duplicate_names_and_missing_columns_are_rejected(tmp_path):
+    with pytest.raises(ValueError, match="used twice"):
+        write_report([("a", _section(2)), ("b", _section(3))], tmp_path / "dup")
+    bad = _section(2)
+    bad.audit = bad.audit.drop(columns=["requirement"])
+    with pytest.raises(ValueError, match="lacks columns"):
+        write_report([("a", bad)], tmp_path / "cols")
+
+
+def test_relative_diff_guards_zero_and_missing():
+    assert relative_diff(2.0, 1.0) == 0.5
+    assert math.isnan(relative_diff(0.0, 1.0)) and math.isnan(relative_diff(float("nan"), 1.0))
