@@ -1,0 +1,182 @@
+"""AtLoc-style camera localizer for the Section 3.4 experiment (and its PoseNet-style baseline).
+
+The dissertation estimates the robot's pose from an onboard camera with AtLoc (Wang et al.,
+AAAI 2020, ref. [60]): a ResNet encoder, global average pooling to a feature vector, a
+non-local self-attention block with a residual connection, dropout, and linear pose heads.
+Ours is the same pipeline written in plain torch and sized for CPU training at the
+landmark dataset's resolution (96 x 96 by default):
+
+* encoder: a stride-2 3x3 stem and a 2x2 max-pool (ResNet's early downsampling: a 96 x 96
+  frame is 24 x 24 before the first residual block, which keeps CPU training fast), then one
+  stride-2 stage of basic residual blocks per further width (3 x 3 after four widths);
+  global average pooling; a linear layer + ReLU to ``feat_dim`` (AtLoc's ``fc``);
+* attention: AtLoc's block over the *channels of the pooled vector*: three linear maps embed
+  ``v`` into ``d/8`` scalars each; the ``d/8 x d/8`` softmax affinity between them re-weights
+  the ``g`` embedding, which is mapped back to ``d`` and added to ``v`` (residual). This is
+  what AtLoc does; attending over spatial positions would need the unpooled map and a
+  different head, and would no longer be the architecture the dissertation cites;
+* dropout as a module (so ``eval()`` turns it off), then two linear heads: position
+  ``(x, y)`` in standardised units (de-standardised with the training statistics held in
+  the spec) and heading as ``(cos, sin)``, decoded with ``atan2`` (wrap-safe: every heading
+  has one smooth code).
+
+``attention=False`` removes the block and gives the PoseNet-style baseline with the same
+encoder, dropout and heads. :func:`save_localizer` / :func:`load_localizer` store a model as
+``<name>.npz`` (tensors) + ``<name>.json`` (the spec), no pickles; :func:`predict_poses` maps
+uint8 frames to ``(x, y, theta)``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+@dataclass(frozen=True)
+class LocalizerSpec:
+    """Everything needed to rebuild a localizer (stored beside its weights)."""
+
+    attention: bool = True                  # AtLoc-style (True) or PoseNet-style baseline
+    widths: tuple[int, ...] = (16, 32, 64, 128)
+    blocks: int = 1                         # residual blocks per stage
+    feat_dim: int = 256
+    dropout: float = 0.5
+    xy_mean: tuple[float, float] = (0.0, 0.0)   # training-set position statistics (m)
+    xy_scale: tuple[float, float] = (1.0, 1.0)
+
+
+class BasicBlock(nn.Module):
+    """ResNet basic block: two 3x3 conv + BN, identity (or 1x1 projection) shortcut."""
+
+    def __init__(self, c_in: int, c_out: int, stride: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(c_out)
+        self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(c_out)
+        self.shortcut = (nn.Identity() if stride == 1 and c_in == c_out else
+                         nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out)))
+
+    def forward(self, x: Tensor) -> Tensor:
+        out = F.relu(self.bn1(self.conv1(x)))
+        return F.relu(self.bn2(self.conv2(out)) + self.shortcut(x))
+
+
+class Encoder(nn.Module):
+    """Stride-2 stem + max-pool, one downsampling stage per width after the first, pool, fc."""
+
+    def __init__(self, widths: tuple[int, ...], blocks: int, feat_dim: int) -> None:
+        super().__init__()
+        self.stem = nn.Sequential(nn.Conv2d(3, widths[0], 3, 2, 1, bias=False),
+                                  nn.BatchNorm2d(widths[0]), nn.ReLU(), nn.MaxPool2d(2))
+        layers: list[nn.Module] = []
+        for c_in, c_out in zip(widths[:-1], widths[1:]):
+            layers.append(BasicBlock(c_in, c_out, 2))
+            layers += [BasicBlock(c_out, c_out, 1) for _ in range(blocks - 1)]
+        self.stages = nn.Sequential(*layers)
+        self.fc = nn.Linear(widths[-1], feat_dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        x = self.stages(self.stem(x))
+        return F.relu(self.fc(x.mean(dim=(2, 3))))
+
+
+class VectorSelfAttention(nn.Module):
+    """AtLoc's non-local block on a feature vector ``v`` (B, d), with residual connection.
+
+    ``theta, phi, g`` embed ``v`` into ``d/8`` scalars each; ``A = softmax(phi theta^T)``
+    (``d/8 x d/8``, rows sum to one) mixes ``g``; ``W`` maps back: ``z = v + W (A g)``.
+    """
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        inner = max(dim // 8, 1)
+        self.theta = nn.Linear(dim, inner)
+        self.phi = nn.Linear(dim, inner)
+        self.g = nn.Linear(dim, inner)
+        self.W = nn.Linear(inner, dim)
+
+    def affinity(self, v: Tensor) -> Tensor:
+        """The (B, d/8, d/8) attention weights."""
+        return torch.softmax(self.phi(v).unsqueeze(2) @ self.theta(v).unsqueeze(1), dim=-1)
+
+    def forward(self, v: Tensor) -> Tensor:
+        y = (self.affinity(v) @ self.g(v).unsqueeze(2)).squeeze(2)
+        return v + self.W(y)
+
+
+class Localizer(nn.Module):
+    """Image (B, 3, H, W) in [0, 1] -> pose (B, 3): x, y (m) and heading (rad, in (-pi, pi])."""
+
+    def __init__(self, spec: LocalizerSpec) -> None:
+        super().__init__()
+        self.spec = spec
+        self.encoder = Encoder(tuple(spec.widths), spec.blocks, spec.feat_dim)
+        self.attention = VectorSelfAttention(spec.feat_dim) if spec.attention else nn.Identity()
+        self.dropout = nn.Dropout(spec.dropout)
+        self.head_xy = nn.Linear(spec.feat_dim, 2)
+        self.head_heading = nn.Linear(spec.feat_dim, 2)
+        self.register_buffer("xy_mean", torch.tensor(spec.xy_mean, dtype=torch.float32))
+        self.register_buffer("xy_scale", torch.tensor(spec.xy_scale, dtype=torch.float32))
+
+    def codes(self, x: Tensor) -> Tensor:
+        """Raw head outputs (B, 4): standardised x, y, then the (cos, sin) heading code."""
+        f = self.dropout(self.attention(self.encoder(x - 0.5)))
+        return torch.cat([self.head_xy(f), self.head_heading(f)], dim=1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        c = self.codes(x)
+        xy = self.xy_mean + self.xy_scale * c[:, :2]
+        return torch.cat([xy, torch.atan2(c[:, 3:4], c[:, 2:3])], dim=1)
+
+
+def to_input(images: Tensor) -> Tensor:
+    """uint8 frames (B, H, W, 3) -> float (B, 3, H, W) in [0, 1]."""
+    return images.permute(0, 3, 1, 2).float().div_(255.0)
+
+
+def predict_poses(model: Localizer, images: np.ndarray, batch_size: int = 64) -> np.ndarray:
+    """Poses (N, 3) = x, y (m), heading (rad) for uint8 frames (N, H, W, 3), in eval mode."""
+    was_training = model.training
+    model.eval()
+    out = []
+    with torch.inference_mode():
+        for i in range(0, len(images), batch_size):
+            batch = torch.from_numpy(np.ascontiguousarray(images[i:i + batch_size]))
+            out.append(model(to_input(batch)))
+    model.train(was_training)
+    return torch.cat(out).numpy().astype(np.float64) if out else np.zeros((0, 3))
+
+
+def saliency(model: Localizer, images: np.ndarray) -> np.ndarray:
+    """Gradient saliency (N, H, W): max over colour of |d ||codes||_1 / d pixel|, eval mode."""
+    was_training = model.training
+    model.eval()
+    x = to_input(torch.from_numpy(np.ascontiguousarray(images))).requires_grad_(True)
+    model.codes(x).abs().sum().backward()
+    model.train(was_training)
+    return x.grad.abs().amax(dim=1).numpy()
+
+
+def save_localizer(model: Localizer, path: Path) -> None:
+    """Write ``path``.npz (state dict) and ``path``.json (spec)."""
+    path = Path(path)
+    np.savez(path.with_suffix(".npz"), **{k: v.detach().cpu().numpy() for k, v in model.state_dict().items()})
+    path.with_suffix(".json").write_text(json.dumps(asdict(model.spec), indent=2))
+
+
+def load_localizer(path: Path) -> Localizer:
+    """The model written by :func:`save_localizer` at ``path``, in eval mode."""
+    path = Path(path)
+    raw = json.loads(path.with_suffix(".json").read_text())
+    spec = LocalizerSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
+    model = Localizer(spec)
+    with np.load(path.with_suffix(".npz")) as arrays:
+        model.load_state_dict({k: torch.from_numpy(arrays[k]) for k in arrays.files})
+    return model.eval()

@@ -1,0 +1,92 @@
+"""AtLoc-style localizer: shapes, wrap-safe heading, dropout in eval, attention, save/load."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from models.localizer import (
+    Localizer,
+    LocalizerSpec,
+    VectorSelfAttention,
+    load_localizer,
+    predict_poses,
+    saliency,
+    save_localizer,
+    to_input,
+)
+
+SMALL = dict(widths=(8, 16, 32), feat_dim=32, xy_mean=(3.0, 1.0), xy_scale=(2.0, 1.5))
+
+
+@pytest.fixture
+def frames() -> np.ndarray:
+    return np.random.default_rng(0).integers(0, 256, size=(5, 40, 48, 3), dtype=np.uint8)
+
+
+@pytest.mark.parametrize("attention", [True, False])
+def test_shapes_and_heading_range(attention: bool, frames: np.ndarray) -> None:
+    torch.manual_seed(0)
+    model = Localizer(LocalizerSpec(attention=attention, **SMALL)).eval()
+    x = to_input(torch.from_numpy(frames))
+    assert x.shape == (5, 3, 40, 48) and float(x.max()) <= 1.0
+    pose = model(x)
+    assert pose.shape == (5, 3) and model.codes(x).shape == (5, 4)
+    assert torch.all(pose[:, 2].abs() <= math.pi)
+    c = model.codes(x)
+    torch.testing.assert_close(pose[:, 2], torch.atan2(c[:, 3], c[:, 2]))
+    torch.testing.assert_close(pose[:, :2], torch.tensor([3.0, 1.0]) + torch.tensor([2.0, 1.5]) * c[:, :2])
+
+
+def test_variants_differ_only_by_the_attention_block() -> None:
+    atloc, posenet = Localizer(LocalizerSpec(**SMALL)), Localizer(LocalizerSpec(attention=False, **SMALL))
+    extra = set(atloc.state_dict()) - set(posenet.state_dict())
+    assert extra and all(k.startswith("attention.") for k in extra)
+    assert set(posenet.state_dict()) <= set(atloc.state_dict())
+
+
+def test_attention_rows_are_a_distribution_and_residual() -> None:
+    torch.manual_seed(0)
+    att = VectorSelfAttention(64)
+    v = torch.randn(3, 64)
+    a = att.affinity(v)
+    assert a.shape == (3, 8, 8)
+    torch.testing.assert_close(a.sum(-1), torch.ones(3, 8))
+    torch.nn.init.zeros_(att.W.weight)
+    torch.nn.init.zeros_(att.W.bias)
+    torch.testing.assert_close(att(v), v)   # W = 0 leaves only the residual path
+
+
+def test_dropout_is_active_in_train_and_off_in_eval(frames: np.ndarray) -> None:
+    torch.manual_seed(0)
+    model = Localizer(LocalizerSpec(dropout=0.5, **SMALL))
+    x = to_input(torch.from_numpy(frames))
+    model.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(model(x), model(x))
+        model.train()
+        model.encoder.eval()   # isolate dropout from batch-norm batch statistics
+        assert not torch.allclose(model(x), model(x))
+
+
+def test_checkpoint_round_trip_gives_identical_predictions(tmp_path, frames: np.ndarray) -> None:
+    torch.manual_seed(1)
+    model = Localizer(LocalizerSpec(**SMALL))
+    model.train()
+    with torch.no_grad():   # move the batch-norm running statistics away from their initial values
+        model(to_input(torch.from_numpy(frames)))
+    before = predict_poses(model, frames, batch_size=2)
+    assert model.training   # predict restores the mode it found
+    save_localizer(model, tmp_path / "m")
+    loaded = load_localizer(tmp_path / "m")
+    assert loaded.spec == model.spec and not loaded.training
+    np.testing.assert_array_equal(predict_poses(loaded, frames, batch_size=3), before)
+    assert before.shape == (5, 3) and before.dtype == np.float64
+
+
+def test_saliency_shape(frames: np.ndarray) -> None:
+    s = saliency(Localizer(LocalizerSpec(**SMALL)), frames[:2])
+    assert s.shape == (2, 40, 48) and np.all(s >= 0) and s.max() > 0
