@@ -144,6 +144,30 @@ def add_cylinder(cid: int, radius: float, length: float, position: Vec3,
     return add_compound(cid, [part], position, textures=(texture,))
 
 
+def add_quad(cid: int, origin: Vec3, u: Vec3, v: Vec3, rgba: RGBA = (0.7, 0.7, 0.7, 1.0),
+             texture: int | None = None, two_sided: bool = False) -> int:
+    """A flat rectangle with corners ``origin``, ``+u``, ``+u+v``, ``+v`` (2 triangles).
+
+    Its front faces ``u x v``; TinyRenderer culls back faces, so a one-sided quad is
+    invisible from behind (``two_sided`` adds the back). A texture is shown upright with
+    its columns along ``u`` and its rows along ``-v`` (image row 0 at the ``+v`` edge).
+    The cheapest large surface to render: walls, floors, posters.
+    """
+    o, du, dv = (np.asarray(a, float) for a in (origin, u, v))
+    normal = np.cross(du, dv)
+    normal /= np.linalg.norm(normal)
+    corners = [o, o + du, o + du + dv, o + dv]
+    indices = [0, 1, 2, 0, 2, 3] + ([0, 2, 1, 0, 3, 2] if two_sided else [])
+    shape = pb.createVisualShape(pb.GEOM_MESH, vertices=[c.tolist() for c in corners], indices=indices,
+                                 uvs=[[0, 0], [1, 0], [1, 1], [0, 1]], normals=[normal.tolist()] * 4,
+                                 rgbaColor=[1, 1, 1, 1] if texture is not None else list(rgba),
+                                 physicsClientId=cid)
+    body = pb.createMultiBody(0, -1, shape, [0, 0, 0], physicsClientId=cid)
+    if texture is not None:
+        pb.changeVisualShape(body, -1, textureUniqueId=texture, physicsClientId=cid)
+    return body
+
+
 def add_floor(cid: int, half_size: float, rgba: RGBA = (0.6, 0.6, 0.6, 1.0),
               texture: int | None = None, thickness: float = 0.01) -> int:
     """A square floor slab whose top face is the plane z = 0."""
