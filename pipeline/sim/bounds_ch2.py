@@ -1,0 +1,213 @@
+"""Chapter 2 bounds and the theory audit (Theorems 2.1-2.6, Remark 2.2), pure functions.
+
+Every bound is evaluated on the parameters actually used. Where the dissertation's
+printed formula and its own derivation disagree, both are given:
+
+* (2-31) prints the prefactor ``1/lambda_r_hat`` (``lambda_r_hat = 2 k_r_hat``); solving
+  (2-35) for the dwell time gives ``1/lambda_r_tilde`` (``lambda_r_tilde = 2 c_r + 1``).
+* (2-50) needs ``E^T (L x I) E >= Lambda_min ||E||^2``, which no Laplacian satisfies with
+  ``Lambda_min > 0`` (``L 1 = 0``). The leader term of (2-19) makes the closed-loop matrix
+  ``k (L + I)``; with ``mu = lambda_min(L + I)`` the same Lyapunov argument gives
+  ``phi = (k mu - c_1)/2`` and ``eps = (delta + c_2)^2 / (2 (k mu - c_1))``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def relay_dwell_bound(k_r_hat: float, c_r: float, d_r_bar: float, e_M_r: float, e_hat_M_r: float,
+                      prefactor: str = "printed") -> float:
+    """Maximum loss-of-feedback dwell time of the relay, (2-31).
+
+    ``prefactor="printed"`` uses (2-31)'s ``1/lambda_r_hat``; ``"derived"`` the
+    ``1/lambda_r_tilde`` that solving (2-35) gives. 0 when ``e_hat_M_r >= e_M_r``:
+    (2-35) then admits no loss of feedback at all.
+    """
+    lam_tilde = 2 * c_r + 1
+    if e_M_r <= e_hat_M_r:
+        return 0.0
+    log_term = math.log(lam_tilde / d_r_bar ** 2 * (e_M_r - e_hat_M_r) ** 2 + 1)
+    if prefactor == "printed":
+        return log_term / (2 * k_r_hat)
+    if prefactor == "derived":
+        return log_term / lam_tilde
+    raise ValueError("prefactor must be 'printed' or 'derived'")
+
+
+def relay_estimation_growth(dt_u: np.ndarray | float, c_r: float, d_r_bar: float) -> np.ndarray:
+    """(2-34): ``||e~_r|| <= sqrt(d_r^2/lambda_r_tilde (exp(lambda_r_tilde dt) - 1))``."""
+    lam = 2 * c_r + 1
+    return np.sqrt(d_r_bar ** 2 / lam * np.expm1(lam * np.asarray(dt_u, float)))
+
+
+def leader_dwell_bound(c_e: float, d_0_bar: float, e_tilde_M_e: float, e_tilde_m_e: float) -> float:
+    """Maximum loss-of-communication dwell time of the leader, (2-42).
+
+    0 when ``e_tilde_M_e <= e_tilde_m_e`` (Theorem 2.5 requires ``>``; with the paper's
+    equal values 0.05 = 0.05 the logarithm is exactly 0).
+    """
+    lam = 2 * c_e + 1
+    q = d_0_bar ** 2 / lam
+    return max(math.log((e_tilde_M_e ** 2 + q) / (e_tilde_m_e ** 2 + q)) / lam, 0.0)
+
+
+def leader_estimation_growth(dt_u: np.ndarray | float, e0: float, c_e: float, d_0_bar: float) -> np.ndarray:
+    """(2-45): ``||e~_0|| <= sqrt((e0^2 + d^2/lam) exp(lam dt) - d^2/lam)``, ``lam = 2 c_e + 1``."""
+    lam = 2 * c_e + 1
+    q = d_0_bar ** 2 / lam
+    return np.sqrt((e0 ** 2 + q) * np.exp(lam * np.asarray(dt_u, float)) - q)
+
+
+def leader_error_at_service(e_hat_M_e: float, e_tilde_M_e: float) -> float:
+    """(2-46): ``||e_0(t_{m+1}^a)|| <= e^_M,e + e~_M,e``."""
+    return e_hat_M_e + e_tilde_M_e
+
+
+def leader_error_at_loss(e_hat_M_e: float, e_tilde_m_e: float) -> float:
+    """(2-49): ``||e_0(t_m^u)|| <= e^_M,e + e~_m,e``."""
+    return e_hat_M_e + e_tilde_m_e
+
+
+@dataclass(frozen=True)
+class Guub:
+    """``||E(t)|| <= sqrt(||E(t0)||^2 exp(-2 phi (t - t0)) + eps/phi)`` (2-50)."""
+
+    phi: float
+    eps: float
+
+    @property
+    def ultimate(self) -> float:
+        """The ultimate bound ``sqrt(eps/phi)``; inf when ``phi <= 0``."""
+        return math.sqrt(self.eps / self.phi) if self.phi > 0 else math.inf
+
+    def at(self, t: np.ndarray, E0: float) -> np.ndarray:
+        return np.sqrt(E0 ** 2 * np.exp(-2 * self.phi * np.asarray(t, float)) + self.eps / self.phi)
+
+
+def guub_paper(k_ef: float, lambda_min: float, c_1: float, c_2: float, P_norm: float) -> Guub:
+    """Theorem 2.6 as printed: ``phi = k Lambda_min - c_1``, ``eps = (c_1 ||P|| + c_2)^2 / (4k)``."""
+    return Guub(k_ef * lambda_min - c_1, (c_1 * P_norm + c_2) ** 2 / (4 * k_ef))
+
+
+def guub_pinned(k_ef: float, mu: float, c_1: float, c_2: float, P_norm: float) -> Guub:
+    """(2-50) re-derived with ``mu = lambda_min(L + I)`` (see the module docstring)."""
+    gain = k_ef * mu - c_1
+    return Guub(gain / 2, (c_1 * P_norm + c_2) ** 2 / (2 * gain) if gain > 0 else math.inf)
+
+
+def graph_constants(laplacian: np.ndarray) -> dict[str, float]:
+    """Eigen-quantities of the follower graph used by Theorem 2.6 and Assumption 2.1."""
+    eig = np.linalg.eigvalsh(laplacian)
+    mu = np.linalg.eigvalsh(laplacian + np.eye(len(laplacian)))
+    return {"lambda_min_L": float(eig[0]), "lambda_2_L": float(eig[1]) if len(eig) > 1 else 0.0,
+            "norm_L": float(np.abs(eig).max()), "mu_pinned": float(mu[0])}
+
+
+@dataclass(frozen=True)
+class Ch2Theory:
+    """The parameters the chapter-2 bounds read (Table 2-1 plus the constants we choose)."""
+
+    k_r_hat: float
+    c_r: float
+    d_r_bar: float
+    e_M_r: float
+    e_hat_M_r: float
+    e_tilde_M_r: float
+    R_com: float
+    c_e: float
+    d_0_bar: float
+    e_hat_M_e: float
+    e_tilde_M_e: float
+    e_tilde_m_e: float
+    k_ef_hat: float
+    c_1: float
+    P_norm: float
+    laplacian: np.ndarray
+
+    def graph(self) -> dict[str, float]:
+        return graph_constants(self.laplacian)
+
+    def guub(self, c_2: float) -> dict[str, Guub]:
+        """Both readings of (2-50): the paper's with ``Lambda_min = ||L x I||``, and the pinned one."""
+        g = self.graph()
+        return {"paper": guub_paper(self.k_ef_hat, g["norm_L"], self.c_1, c_2, self.P_norm),
+                "pinned": guub_pinned(self.k_ef_hat, g["mu_pinned"], self.c_1, c_2, self.P_norm)}
+
+    def dwell_bounds(self) -> dict[str, float]:
+        return {"relay_printed": relay_dwell_bound(self.k_r_hat, self.c_r, self.d_r_bar, self.e_M_r,
+                                                   self.e_hat_M_r, "printed"),
+                "relay_derived": relay_dwell_bound(self.k_r_hat, self.c_r, self.d_r_bar, self.e_M_r,
+                                                   self.e_hat_M_r, "derived"),
+                "leader": leader_dwell_bound(self.c_e, self.d_0_bar, self.e_tilde_M_e, self.e_tilde_m_e)}
+
+
+def _row(check: str, equation: str, value: float, requirement: str, holds: bool, note: str = "") -> dict:
+    return {"check": check, "equation": equation, "value": float(value), "requirement": requirement,
+            "holds": bool(holds), "note": note}
+
+
+def theory_audit(th: Ch2Theory, observed: Mapping[str, float]) -> list[dict]:
+    """Every precondition and gain condition of Section 2.3 on the parameters used.
+
+    ``observed`` holds the run's numbers: ``relay_loss_max_s``, ``leader_loss_max_s``,
+    ``c_e_observed``, ``c2_observed``, ``explorer_speed_max``, ``v_e_max``,
+    ``relay_init_in_region`` (0/1), ``disturbance_max_ratio`` (max over agents of
+    ``bound / d_bar``), ``literal_et_max`` (max_t ||e~_0|| of a run with the literal
+    ``x^2`` plant) and ``plant_drift_literal`` (0/1, the plant of the main run).
+    """
+    dw, g = th.dwell_bounds(), th.graph()
+    lam_hat, lam_tilde = 2 * th.k_r_hat, 2 * th.c_r + 1
+    literal = bool(observed["plant_drift_literal"])
+    return [
+        _row("relay dwell prefactor: printed 1/lambda_r_hat vs derived 1/lambda_r_tilde", "(2-31) vs (2-35)",
+             lam_tilde / lam_hat, "= 1 (the two prefactors agree)", math.isclose(lam_hat, lam_tilde),
+             f"lambda_r_hat = {lam_hat:g}, lambda_r_tilde = {lam_tilde:g}; "
+             "solving (2-35) gives 1/lambda_r_tilde"),
+        _row("e_hat_M_r < e_M_r", "(2-35)", th.e_M_r - th.e_hat_M_r, "> 0", th.e_M_r > th.e_hat_M_r,
+             "otherwise (2-35) admits no loss of feedback"),
+        _row("e_tilde_M_e > e_tilde_m_e", "Theorem 2.5, (2-42)", th.e_tilde_M_e - th.e_tilde_m_e, "> 0",
+             th.e_tilde_M_e > th.e_tilde_m_e, "Table 2-1 gives 0.05 for both: the (2-42) bound is 0 s"),
+        _row("e_tilde_M_e > e_tilde_M_r", "text after (2-45)", th.e_tilde_M_e - th.e_tilde_M_r, "> 0",
+             th.e_tilde_M_e > th.e_tilde_M_r, "Table 2-1 gives 0.05 < 0.13"),
+        _row("e_tilde_M_r + e_tilde_M_e <= R_com", "Remark 2.2", th.e_tilde_M_r + th.e_tilde_M_e,
+             f"<= R_com = {th.R_com:g} m", th.e_tilde_M_r + th.e_tilde_M_e <= th.R_com),
+        _row("leader dwell bound is positive", "(2-42)", dw["leader"], "> 0 s", dw["leader"] > 0),
+        _row("relay switching within the printed dwell bound", "(2-31)", observed["relay_loss_max_s"],
+             f"<= {dw['relay_printed']:.3g} s", observed["relay_loss_max_s"] <= dw["relay_printed"],
+             "observed longest loss-of-feedback interval"),
+        _row("relay switching within the derived dwell bound", "(2-35)", observed["relay_loss_max_s"],
+             f"<= {dw['relay_derived']:.3g} s", observed["relay_loss_max_s"] <= dw["relay_derived"]),
+        _row("leader switching within the dwell bound", "(2-42)", observed["leader_loss_max_s"],
+             f"<= {dw['leader']:.3g} s", observed["leader_loss_max_s"] <= dw["leader"],
+             "observed longest loss-of-communication interval"),
+        _row("k_ef_hat > c_1 / Lambda_min", "Theorem 2.6", th.k_ef_hat * g["norm_L"] - th.c_1, "phi > 0",
+             th.k_ef_hat * g["norm_L"] > th.c_1,
+             f"Lambda_min = ||L x I|| = {g['norm_L']:g} as the paper defines it"),
+        _row("E^T (L x I) E >= Lambda_min ||E||^2", "(2-53) to (2-54)", g["lambda_min_L"],
+             f">= Lambda_min = {g['norm_L']:g}", g["lambda_min_L"] >= g["norm_L"],
+             "a Laplacian has eigenvalue 0; the pinned re-derivation uses lambda_min(L + I) = "
+             f"{g['mu_pinned']:g}"),
+        _row("follower graph connected", "Assumption 2.1", g["lambda_2_L"], "lambda_2(L) > 0",
+             g["lambda_2_L"] > 1e-12),
+        _row("relay starts in the feedback region", "Assumption 2.6", observed["relay_init_in_region"], "= 1",
+             bool(observed["relay_init_in_region"])),
+        _row("disturbances bounded by d_bar", "Assumption 2.2", observed["disturbance_max_ratio"], "<= 1",
+             observed["disturbance_max_ratio"] <= 1 + 1e-12, "sum-of-sinusoid amplitudes"),
+        _row("c_e is a Lipschitz constant of x^2 on the run", "(2-23), (2-42)", observed["c_e_observed"],
+             f"<= c_e = {th.c_e:g}", observed["c_e_observed"] <= th.c_e,
+             "max_t ||x_0 + x^_0||_inf" + ("" if literal else "; with plant_drift=estimate the drift "
+                                            "cancels in (2-23), so any c_e >= 0 is valid for the plant")),
+        _row("c_2 bounds ||N_d||", "(2-21), (2-50)", observed["c2_observed"], "taken from the run", True,
+             "c_2 = max_t ||N_d(t)||, N_d = -(x^_0' + p_i') with the rotating body-frame offsets"),
+        _row("explorer speed within v_e_max", "Table 2-1, Assumption 2.7", observed["explorer_speed_max"],
+             f"<= {observed['v_e_max']:g} m/s", observed["explorer_speed_max"] <= observed["v_e_max"]),
+        _row("literal x^2 plant keeps e~_0 within e_tilde_M_e", "(2-2) with f_e = x^2, (2-42)",
+             observed["literal_et_max"], f"<= e_tilde_M_e = {th.e_tilde_M_e:g} m",
+             observed["literal_et_max"] <= th.e_tilde_M_e,
+             "max_t ||e~_0|| when the true leader has the x^2 drift: e~_0' = (x_0 + x^_0) e~_0 + d_0"),
+    ]
