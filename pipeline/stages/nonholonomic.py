@@ -1,0 +1,823 @@
+"""Stage ``nonholonomic``: the chapter-3 switched controller in simulation.
+
+A unicycle (3-1) with bounded disturbances (Assumption 3.1) follows an exploration tour
+(3-6) through the five feedback regions of ``conf/world`` under the Section 3.2
+controller, dead-reckoning with the predictor (3-11) between regions and reset by psi
+on arrival. Every bound of Theorems 3.1-3.4 is evaluated along the run, for one recorded
+draw and for a Monte Carlo batch of disturbance draws (one vectorised simulation).
+A second mode runs the (3-80) circle tracking about one landmark (Section 3.4).
+
+Artifacts: ``trace.npz`` (draw 0's signals), ``events.parquet`` (every switch of every
+draw, with its dwell-time bound), ``draws.parquet`` (per-draw worst observed/bound and
+audit extremes), ``circle.npz``, ``metrics.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pipeline import plotting
+from pipeline.config import param
+from pipeline.sim import bounds_ch3 as bnd
+from pipeline.sim import nonholonomic as nh
+from pipeline.sim.disturbance import SinusoidDisturbance, sinusoid_disturbance
+from pipeline.sim.unicycle import circle_errors, circle_reference, simulate_circle_tracking
+from pipeline.stage import Section, Stage, StageContext, register
+
+NOT_CERTIFIABLE = "not certifiable"
+
+
+@dataclass
+class ReferenceConfig:
+    order: list[int] = param([0, 1, 2, 3, 4], ge=0, doc="landmark visiting order of the tour (Remark 3.1)")
+    speed: float = param(0.5, gt=0, doc="m/s, v_d1 (3-9)")
+    omega_peak: float = param(1.5, gt=0, doc="rad/s, peak v_d2 of each turn (Assumption 3.5)")
+    laps: float = param(1.0, gt=0, doc="tours of the landmarks")
+
+
+@dataclass
+class ControllerConfig:
+    k_s: float = param(1.0, gt=0, doc="(3-46)/(3-47); lambda_e = 2 k_s (3-56)")
+    k_n2: float = param(20.0, gt=0, doc="(3-46)/(3-47)")
+    k1_hat: float = param(1.0, gt=0, doc="(3-35), phi = u")
+    k2_hat: float = param(1.0, gt=0, doc="(3-35), phi = u")
+    alpha0: float = param(0.2, gt=0, doc="(3-44)")
+    alpha1: float = param(1.0, gt=0, doc="(3-44)")
+    eps1: float = param(0.05, gt=0, doc="(3-44)")
+    alpha2: float = param(0.2, gt=0, doc="(3-45)")
+    alpha3: float = param(1.0, gt=0, doc="(3-45)")
+    eps2: float = param(0.05, gt=0, doc="(3-45)")
+
+
+@dataclass
+class DisturbanceConfig:
+    dbar: list[float] = param([0.01, 0.01, 0.01], gt=0, doc="d-bar_1..3, Assumption 3.1")
+    dbar4: float = param(0.025, gt=0, doc="Assumption 3.1 / (3-48): > d-bar_1 + d-bar_2")
+    terms: int = param(3, ge=1, doc="sinusoids per draw")
+    freq_hz: list[float] = param([0.05, 0.5], gt=0, doc="frequency range of the sinusoids")
+    fill: float = param(1.0, ge=0, le=1, doc="fraction of the bound the disturbance uses")
+
+    def problems(self):
+        if len(self.dbar) != 3:
+            yield "dbar", "needs 3 entries (d-bar_1, d-bar_2, d-bar_3)"
+        if len(self.freq_hz) != 2 or self.freq_hz[0] > self.freq_hz[1]:
+            yield "freq_hz", "must be [low, high] with low <= high"
+
+
+@dataclass
+class BoundsConfig:
+    c: float = param(0.8, gt=0, doc="(3-74): bound on |v_1| while phi = u; lambda_u = 2c + 1")
+    e_M: float = param(2.0, gt=0, doc="(3-72): user bound on ||e|| at each arrival")
+    e_T: float = param(1.0, gt=0, doc="(3-78): user target for ||e|| at each departure")
+
+
+@dataclass
+class ProjectionConfig:
+    lo: list[float] = param([-2.0, -2.0, -6.3], doc="(3-11): lower corner of the known set (m, m, rad)")
+    hi: list[float] = param([8.0, 5.0, 12.6], doc="(3-11): upper corner of the known set")
+    layer: float = param(0.2, gt=0, doc="boundary layer of the continuous projection")
+
+    def problems(self):
+        if len(self.lo) != 3 or len(self.hi) != 3:
+            yield "lo", "lo and hi need 3 entries (x, y, theta)"
+        elif any(a >= b for a, b in zip(self.lo, self.hi)):
+            yield "hi", "must exceed lo in every coordinate"
+
+
+@dataclass
+class MonteCarloConfig:
+    draws: int = param(1000, ge=1, doc="disturbance draws in one vectorised batch (draw 0 is recorded)")
+
+
+@dataclass
+class CircleConfig:
+    enabled: bool = True
+    landmark: int = param(0, ge=0, doc="index into landmarks")
+    r: float = param(0.8, gt=0, doc="m, Section 3.4")
+    f: float = param(0.05, gt=0, doc="Hz, Section 3.4")
+    k1: float = param(0.5, gt=0, doc="(3-80)")
+    k2: float = param(3.0, gt=0, doc="(3-80)")
+    duration_s: float = param(60.0, gt=0)
+    dt: float = param(0.02, gt=0, doc="s, RK4 step")
+    initial_error: list[float] = param([0.2, -0.2, 0.3], doc="q(0) - q_d(0) (m, m, rad)")
+    settle_s: float = param(30.0, ge=0, doc="steady state is judged after this time")
+    tolerance_m: float = param(0.03, gt=0, doc="steady-state position error tolerance")
+
+
+@dataclass
+class NonholonomicConfig:
+    seed: int = 0
+    landmarks: list[list[float]] = param([[0.0, 0.0]], doc="feedback-region centres, conf/world")
+    region_radius: float = param(0.8, gt=0, doc="m, Section 3.4")
+    dt: float = param(0.02, gt=0, doc="s, RK4 step of the switched loop")
+    initial_error: list[float] = param([0.05, -0.05, 0.05], doc="q(t_0) - q_d(t_0) (m, m, rad)")
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    bounds: BoundsConfig = field(default_factory=BoundsConfig)
+    projection: ProjectionConfig = field(default_factory=ProjectionConfig)
+    montecarlo: MonteCarloConfig = field(default_factory=MonteCarloConfig)
+    circle: CircleConfig = field(default_factory=CircleConfig)
+
+    def problems(self):
+        if not self.landmarks or any(len(p) != 2 for p in self.landmarks):
+            yield "landmarks", "must be a non-empty list of [x, y]"
+        elif any(not 0 <= j < len(self.landmarks) for j in self.reference.order):
+            yield "reference.order", f"indices must lie in [0, {len(self.landmarks)})"
+        elif self.circle.landmark >= len(self.landmarks):
+            yield "circle.landmark", f"must be < {len(self.landmarks)}"
+        if len(self.reference.order) < 2:
+            yield "reference.order", "a tour needs at least 2 landmarks"
+        if len(self.initial_error) != 3:
+            yield "initial_error", "needs 3 entries"
+        if len(self.circle.initial_error) != 3:
+            yield "circle.initial_error", "needs 3 entries"
+
+
+# ----------------------------------------------------------------------------- build
+def controller_params(cfg: NonholonomicConfig) -> nh.ControllerParams:
+    c, d = cfg.controller, cfg.disturbance
+    return nh.ControllerParams(
+        k_s=c.k_s,
+        k_n2=c.k_n2,
+        k1_hat=c.k1_hat,
+        k2_hat=c.k2_hat,
+        alpha0=c.alpha0,
+        alpha1=c.alpha1,
+        eps1=c.eps1,
+        alpha2=c.alpha2,
+        alpha3=c.alpha3,
+        eps2=c.eps2,
+        dbar3=d.dbar[2],
+        dbar4=d.dbar4,
+    )
+
+
+def bound_params(cfg: NonholonomicConfig) -> bnd.BoundParams:
+    c, b = cfg.controller, cfg.bounds
+    return bnd.BoundParams(
+        k_s=c.k_s,
+        k_n2=c.k_n2,
+        k1_hat=c.k1_hat,
+        k2_hat=c.k2_hat,
+        alpha0=c.alpha0,
+        eps1=c.eps1,
+        alpha2=c.alpha2,
+        eps2=c.eps2,
+        dbar=float(np.linalg.norm(cfg.disturbance.dbar)),
+        c=b.c,
+        e_M=b.e_M,
+        e_T=b.e_T,
+    )
+
+
+def plant(cfg: NonholonomicConfig) -> nh.Plant:
+    p = cfg.projection
+    box = nh.ProjectionBox(lo=np.asarray(p.lo, float), hi=np.asarray(p.hi, float), layer=p.layer)
+    return nh.Plant(centers=np.asarray(cfg.landmarks, float), radius=cfg.region_radius, box=box)
+
+
+def reference(cfg: NonholonomicConfig, dt: float | None = None) -> nh.Reference:
+    r = cfg.reference
+    waypoints = np.asarray(cfg.landmarks, float)[r.order]
+    return nh.exploration_reference(waypoints, r.speed, r.omega_peak, r.laps, (dt or cfg.dt) / 2)
+
+
+def disturbances(cfg: NonholonomicConfig, draws: int) -> SinusoidDisturbance:
+    """Draw n gets its own seed (``seed`` spawned), so draw 0 is the same for any batch size."""
+    d = cfg.disturbance
+    seeds = np.random.SeedSequence(cfg.seed).spawn(draws)
+    parts = [
+        sinusoid_disturbance(
+            np.random.default_rng(s),
+            1,
+            3,
+            np.asarray(d.dbar, float),
+            terms=d.terms,
+            freq_hz=tuple(d.freq_hz),
+            fill=d.fill,
+        )
+        for s in seeds
+    ]
+    return SinusoidDisturbance(
+        *(
+            np.concatenate([getattr(p, f) for p in parts])
+            for f in ("amplitude", "freq_hz", "phase", "direction")
+        )
+    )
+
+
+def simulate(
+    cfg: NonholonomicConfig,
+    draws: int,
+    dt: float | None = None,
+    record: int | None = 0,
+    progress=lambda it: it,
+) -> tuple[nh.Reference, nh.LoopResult, SinusoidDisturbance]:
+    """The switched loop for ``draws`` disturbance draws (all starting from the same q(t_0))."""
+    ref = reference(cfg, dt)
+    dist = disturbances(cfg, draws)
+    q0 = np.tile(ref.q_d[0] + np.asarray(cfg.initial_error, float), (draws, 1))
+    res = nh.simulate(
+        ref, q0, controller_params(cfg), bound_params(cfg), plant(cfg), dist, record=record, progress=progress
+    )
+    return ref, res, dist
+
+
+def circle_run(cfg: NonholonomicConfig) -> dict[str, np.ndarray]:
+    c = cfg.circle
+    center = np.asarray(cfg.landmarks[c.landmark], float)
+    t = np.arange(int(round(c.duration_s / c.dt)) + 1) * c.dt
+    dist = disturbances(cfg, 1)
+    q0 = circle_reference(0.0, center, c.r, c.f)[0] + np.asarray(c.initial_error, float)
+    q, q_d, v = simulate_circle_tracking(
+        q0, t, center, c.r, c.f, c.k1, c.k2, disturbance=lambda tk: dist(tk)[0]
+    )
+    return {"t": t, "q": q, "q_d": q_d, "v": v, "center": center}
+
+
+# ----------------------------------------------------------------------------- tables
+def dwell_table(events: pd.DataFrame, t_end: float) -> pd.DataFrame:
+    """One row per feedback interval (its (3-78) minimum) and per loss-of-feedback interval
+    (its (3-72) maximum) of one draw. ``holds`` is judged on closed intervals; an interval
+    still open at the end holds if it already satisfies its condition, else it is open."""
+    ev = events.sort_values("t").reset_index(drop=True)
+    rows, n_a, n_u = [], 0, 0
+    for i, e in ev.iterrows():
+        end = float(ev["t"].iloc[i + 1]) if i + 1 < len(ev) else t_end
+        closed = i + 1 < len(ev)
+        observed = end - float(e["t"])
+        if e["arrival"]:
+            n_a += 1
+            name, eq, ok = (
+                f"feedback {n_a} (region {int(e['region']) + 1})",
+                "(3-78) min",
+                observed > e["bound"],
+            )
+        else:
+            n_u += 1
+            name, eq, ok = f"loss of feedback {n_u}", "(3-72) max", observed <= e["bound"]
+        cert = bool(e["certifiable"])
+        if not cert:
+            status = NOT_CERTIFIABLE
+        elif closed or (ok if e["arrival"] else not ok):
+            status = "holds" if ok else "violated"
+        else:
+            status = "open at end"
+        rows.append(
+            {
+                "interval": name,
+                "equation": eq,
+                "start_s": float(e["t"]),
+                "end_s": end,
+                "bound_s": float(e["bound"]) if cert else NOT_CERTIFIABLE,
+                "observed_s": observed,
+                "holds": status == "holds" if status != "open at end" else True,
+                "status": status,
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def error_rows(
+    trace: dict[str, np.ndarray], q_d: np.ndarray, t: np.ndarray, events: pd.DataFrame, bp: bnd.BoundParams
+) -> pd.DataFrame:
+    """Each theorem's bound against the recorded draw (bound at the worst ratio's time)."""
+    q, qh, fb = trace["q"], trace["q_hat"], trace["phi"]
+    e = np.linalg.norm(q - q_d, axis=1)
+    eh = np.linalg.norm(qh - q_d, axis=1)
+    et = np.linalg.norm(q - qh, axis=1)
+    rows = []
+    for quantity, eq, obs, bound, on in (
+        ("||e|| while phi = a", "(3-54)", e, trace["bound_e"], fb),
+        ("||e^|| while phi = u", "(3-63)", eh, trace["bound_ehat"], ~fb),
+        ("||e~|| while phi = u", "(3-76)", et, trace["bound_etilde"], ~fb),
+        (
+            "||e|| while phi = u",
+            "(3-77) = (3-63) + (3-76)",
+            e,
+            trace["bound_ehat"] + trace["bound_etilde"],
+            ~fb,
+        ),
+    ):
+        if not on.any():
+            continue
+        ratio = np.where(on & (bound > 0), obs / np.where(bound > 0, bound, 1.0), 0.0)
+        k = int(ratio.argmax())
+        rows.append(
+            {
+                "quantity": quantity,
+                "equation": eq,
+                "bound": float(bound[k]),
+                "observed_max": float(obs[on].max()),
+                "holds": bool(ratio.max() <= 1.0),
+                "observed_at_worst": float(obs[k]),
+                "worst_ratio": float(ratio.max()),
+                "t_worst_s": float(t[k]),
+            }
+        )
+    arr, dep = events[events["arrival"] & (events["t"] > 0)], events[~events["arrival"]]
+    for quantity, eq, sel, bound in (
+        ("||e(t_i^a)|| at arrivals", "(3-72)/(3-77): e_M", arr, bp.e_M),
+        ("||e(t_i^u)|| at departures", "(3-78)/(3-79): e_T", dep, bp.e_T),
+    ):
+        if len(sel):
+            m = float(sel["e_norm"].max())
+            rows.append(
+                {
+                    "quantity": quantity,
+                    "equation": eq,
+                    "bound": bound,
+                    "observed_max": m,
+                    "holds": m <= bound,
+                    "observed_at_worst": m,
+                    "worst_ratio": m / bound,
+                    "t_worst_s": float(sel["t"].iloc[int(sel["e_norm"].argmax())]),
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+def draw_ratios(
+    events: pd.DataFrame, worst: pd.DataFrame, draws: int, t_end: float, bp: bnd.BoundParams
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per-draw worst observed/bound for every bound, with a per-draw certifiable mask.
+
+    Dwell times: (3-72) uses observed/maximum over closed loss-of-feedback intervals;
+    (3-78) uses minimum/observed over closed feedback intervals (so <= 1 means it holds).
+    A draw is certifiable for a dwell condition when all its intervals' bounds exist.
+    """
+    out = {name: (worst[name].to_numpy(), np.ones(draws, dtype=bool)) for name in nh.WORST_FIELDS}
+    ev = events.sort_values(["draw", "t"]).reset_index(drop=True)
+    nxt_t = ev.groupby("draw")["t"].shift(-1)
+    closed = nxt_t.notna().to_numpy()
+    dur = (nxt_t.fillna(t_end) - ev["t"]).to_numpy()
+    arrival = ev["arrival"].to_numpy(bool)
+    cert = ev["certifiable"].to_numpy(bool)
+    bound = ev["bound"].to_numpy(float)
+    draw = ev["draw"].to_numpy(int)
+    for name, sel, ratio in (
+        ("dwell_3_72", ~arrival, dur / np.where(cert, bound, 1.0)),
+        ("dwell_3_78", arrival, np.where(cert, bound, 0.0) / np.maximum(dur, 1e-12)),
+    ):
+        r = np.zeros(draws)
+        ok = np.ones(draws, dtype=bool)
+        use = sel & closed & cert
+        np.maximum.at(r, draw[use], ratio[use])
+        np.logical_and.at(ok, draw[sel & ~cert], False)
+        out[name] = (r, ok)
+    for name, sel, lim in (
+        ("e_at_arrival", arrival & (ev["t"].to_numpy() > 0), bp.e_M),
+        ("e_at_departure", ~arrival, bp.e_T),
+    ):
+        r = np.zeros(draws)
+        np.maximum.at(r, draw[sel], ev["e_norm"].to_numpy()[sel] / lim)
+        out[name] = (r, np.ones(draws, dtype=bool))
+    return out
+
+
+MC_LABELS = {
+    "e_3_54": ("||e||/bound while phi = a", "(3-54)"),
+    "ehat_3_63": ("||e^||/bound while phi = u", "(3-63)"),
+    "etilde_3_76": ("||e~||/bound while phi = u", "(3-76)"),
+    "e_3_77": ("||e||/bound while phi = u", "(3-77)"),
+    "e_at_arrival": ("||e(t_i^a)||/e_M", "(3-72)/(3-77)"),
+    "e_at_departure": ("||e(t_i^u)||/e_T", "(3-78)/(3-79)"),
+    "dwell_3_72": ("observed/maximum loss-of-feedback time", "(3-72)"),
+    "dwell_3_78": ("minimum/observed feedback time", "(3-78)"),
+}
+
+
+def montecarlo_table(ratios: dict[str, tuple[np.ndarray, np.ndarray]]) -> pd.DataFrame:
+    rows = []
+    for name, (quantity, eq) in MC_LABELS.items():
+        r, ok = ratios[name]
+        v = r[ok]
+        stats = (
+            {
+                "ratio_min": float(v.min()),
+                "ratio_median": float(np.median(v)),
+                "ratio_p99": float(np.percentile(v, 99)),
+                "ratio_max": float(v.max()),
+            }
+            if v.size
+            else dict.fromkeys(("ratio_min", "ratio_median", "ratio_p99", "ratio_max"), NOT_CERTIFIABLE)
+        )
+        rows.append(
+            {
+                "quantity": quantity,
+                "equation": eq,
+                "draws": int(r.size),
+                "certifiable_draws": int(ok.sum()),
+                **stats,
+                "violating_draws": int((v > 1.0).sum()),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+# ----------------------------------------------------------------------------- run
+def run(cfg: NonholonomicConfig, ctx: StageContext) -> dict[str, float]:
+    draws = cfg.montecarlo.draws
+    ctx.log.info("switched loop: %d draws, dt = %g s", draws, cfg.dt)
+    t0 = time.perf_counter()
+    ref, res, dist = simulate(cfg, draws, progress=lambda it: ctx.progress(it, desc="nonholonomic"))
+    wall = time.perf_counter() - t0
+    np.savez(
+        ctx.out / "trace.npz",
+        t=res.t,
+        q_d=ref.q_d[::2],
+        v_d=ref.v_d[::2],
+        dv_d=ref.dv_d[::2],
+        d_bound=dist.bound,
+        **res.trace,
+    )
+    events = pd.DataFrame({f: res.events[f] for f in nh.EVENT_FIELDS}).astype(
+        {"draw": int, "step": int, "arrival": bool, "region": int, "certifiable": bool}
+    )
+    events.to_parquet(ctx.out / "events.parquet", index=False)
+    per_draw = pd.DataFrame({**res.worst, **res.stats})
+    per_draw.to_parquet(ctx.out / "draws.parquet", index=False)
+    if cfg.circle.enabled:
+        np.savez(ctx.out / "circle.npz", **circle_run(cfg))
+    bp = bound_params(cfg)
+    t_end = float(res.t[-1])
+    dwell = dwell_table(events[events["draw"] == 0], t_end)
+    ratios = draw_ratios(events, per_draw, draws, t_end, bp)
+    closed = dwell[dwell["status"] != "open at end"]
+    metrics = {
+        "wall_s": wall,
+        "realtime_factor_batch": t_end / wall,
+        "draws": float(draws),
+        "visits": float((events[events["draw"] == 0]["arrival"]).sum() - 1),
+        "intervals": float(len(closed)),
+        "certifiable_intervals": float((closed["status"] != NOT_CERTIFIABLE).sum()),
+        "dwell_violations": float((closed["status"] == "violated").sum()),
+        "worst_ratio": float(max(r[ok].max(initial=0.0) for r, ok in ratios.values())),
+        "mc_violations": float(sum(int((r[ok] > 1).sum()) for r, ok in ratios.values())),
+    }
+    (ctx.out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
+    return metrics
+
+
+# ----------------------------------------------------------------------------- report
+def audit_rows(
+    cfg: NonholonomicConfig, trace: dict[str, np.ndarray], per_draw: pd.DataFrame, dwell: pd.DataFrame
+) -> pd.DataFrame:
+    """Every precondition of Theorems 3.1-3.4 on the parameters and the run actually used."""
+    bp, d = bound_params(cfg), cfg.disturbance
+    centers = np.asarray(cfg.landmarks, float)
+    gaps = np.linalg.norm(centers[:, None] - centers[None], axis=-1)[np.triu_indices(len(centers), 1)]
+    min_gap = float(gaps.min()) if gaps.size else float("inf")
+    q0 = trace["q"][0]
+    start_in, _ = nh.region_membership(q0[0], q0[1], centers, cfg.region_radius)
+    broken = dwell[dwell["status"] == "violated"]
+    uncert = dwell[dwell["status"] == NOT_CERTIFIABLE]
+    loss_bad = broken[broken["equation"].str.startswith("(3-72)")]
+    fb_bad = broken[broken["equation"].str.startswith("(3-78)")]
+
+    def listing(rows: pd.DataFrame) -> str:
+        return "; ".join(rows["interval"]) if len(rows) else ""
+
+    rows = [
+        (
+            "d-bar_4 > d-bar_1 + d-bar_2",
+            "Assumption 3.1, (3-48)",
+            d.dbar4,
+            f"> {d.dbar[0] + d.dbar[1]:g}",
+            d.dbar4 > d.dbar[0] + d.dbar[1],
+            "",
+        ),
+        (
+            "max ||d|| bound over draws <= d-bar",
+            "Assumption 3.1",
+            float(trace["d_bound"].max()),
+            f"<= {bp.dbar:.4g}",
+            float(trace["d_bound"].max()) <= bp.dbar + 1e-12,
+            "sum-of-sinusoids, per-axis bounds",
+        ),
+        (
+            "q(t_0) in a feedback region",
+            "Assumption 3.3",
+            float(np.hypot(*(q0[:2] - centers[0]))),
+            "inside F_j",
+            bool(start_in),
+            "",
+        ),
+        (
+            "regions disjoint: min centre distance",
+            "Assumption 3.4",
+            min_gap,
+            f"> {2 * cfg.region_radius:g} m",
+            min_gap > 2 * cfg.region_radius,
+            "",
+        ),
+        (
+            "max ||v_d||, ||v_d'||",
+            "Assumption 3.5",
+            float(np.linalg.norm(trace["v_d"], axis=1).max()),
+            "finite",
+            True,
+            f"||v_d'|| <= {float(np.linalg.norm(trace['dv_d'], axis=1).max()):.3g}",
+        ),
+        (
+            "max |v_1| while phi = u (all draws)",
+            "Assumption 3.6, (3-74)",
+            float(per_draw["v1_max_u"].max()),
+            f"<= c = {bp.c:g}",
+            float(per_draw["v1_max_u"].max()) <= bp.c,
+            "c enters lambda_u = 2c + 1",
+        ),
+        (
+            "max | ||z_d|| - delta_d | (all draws)",
+            "(3-40)/(3-41)",
+            float(per_draw["zd_norm_dev"].max()),
+            "<= 1e-4",
+            float(per_draw["zd_norm_dev"].max()) <= 1e-4,
+            "RK4 integration tolerance",
+        ),
+        (
+            "projection weight (all draws)",
+            "(3-11), (3-52)",
+            float(per_draw["proj_max"].max()),
+            "= 0 (inactive)",
+            float(per_draw["proj_max"].max()) == 0.0,
+            "Theorem 3.2 assumes q^' = S(q^)v",
+        ),
+        (
+            "steps with q outside the projection set",
+            "(3-76)",
+            float(per_draw["outside_box_steps"].max()),
+            "= 0",
+            int(per_draw["outside_box_steps"].max()) == 0,
+            "keeps e~^T(S(q)v - proj) <= c ||e~||^2",
+        ),
+        (
+            "e_T > sqrt(3)(sqrt(beta_1) + beta_3)",
+            "Theorem 3.4, (3-78)",
+            bp.e_T,
+            f"> {bp.ultimate_ball:.4g}",
+            bp.e_T > bp.ultimate_ball,
+            "else (3-78) is not certifiable",
+        ),
+        ("e_M > e_T", "Theorem 3.3", bp.e_M, f"> {bp.e_T:g}", bp.e_M > bp.e_T, ""),
+        (
+            "loss-of-feedback intervals breaking (3-72)",
+            "(3-72)",
+            float(len(loss_bad)),
+            "= 0",
+            len(loss_bad) == 0,
+            listing(loss_bad),
+        ),
+        (
+            "feedback intervals breaking (3-78)",
+            "(3-78)",
+            float(len(fb_bad)),
+            "= 0",
+            len(fb_bad) == 0,
+            listing(fb_bad),
+        ),
+        (
+            "intervals whose dwell bound is not certifiable",
+            "(3-72), (3-78)",
+            float(len(uncert)),
+            "= 0",
+            len(uncert) == 0,
+            listing(uncert),
+        ),
+    ]
+    return pd.DataFrame(
+        [dict(zip(("check", "equation", "value", "requirement", "holds", "note"), r)) for r in rows]
+    )
+
+
+def _regions(ax, cfg: NonholonomicConfig) -> None:
+    th = np.linspace(0, 2 * np.pi, 200)
+    for j, (x, y) in enumerate(cfg.landmarks):
+        ax.fill(
+            x + cfg.region_radius * np.cos(th),
+            y + cfg.region_radius * np.sin(th),
+            color="tab:green",
+            alpha=0.15,
+            label="feedback region $\\mathcal{F}_j$" if j == 0 else None,
+        )
+        ax.plot(x, y, "ks", ms=4, label="landmark" if j == 0 else None)
+        ax.annotate(f"{j + 1}", (x, y), xytext=(5, 5), textcoords="offset points", fontsize=8)
+
+
+def fig_traj(cfg: NonholonomicConfig, tr: dict[str, np.ndarray]):
+    fig, ax = plotting.figure(size=(7.0, 4.2))
+    _regions(ax, cfg)
+    ax.plot(tr["q_d"][:, 0], tr["q_d"][:, 1], "k--", lw=1.0, label="desired $q_d$")
+    ax.plot(tr["q"][:, 0], tr["q"][:, 1], "tab:blue", lw=1.2, label="actual $q$")
+    qh = np.where(tr["phi"][:, None], np.nan, tr["q_hat"])
+    ax.plot(qh[:, 0], qh[:, 1], color="tab:red", lw=1.0, ls=":", label="estimate $\\hat q$ ($\\phi = u$)")
+    ax.plot(*tr["q"][0, :2], "o", color="tab:blue", ms=5, label="start")
+    ax.set_aspect("equal")
+    lo, hi = np.min(cfg.landmarks, axis=0), np.max(cfg.landmarks, axis=0)
+    ax.set_xlim(lo[0] - 1.2, hi[0] + 1.2)
+    ax.set_ylim(lo[1] - 1.0, hi[1] + 2.0)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("Exploration with intermittent feedback (draw 0)")
+    ax.legend(fontsize=7, loc="upper center", ncols=3)
+    return fig
+
+
+def fig_errors(tr: dict[str, np.ndarray], switches: np.ndarray):
+    t, q, qh, qd = tr["t"], tr["q"], tr["q_hat"], tr["q_d"]
+    fig, axes = plotting.figure(3, 1, size=(7.0, 6.5), sharex=True)
+    panels = (
+        (
+            np.linalg.norm(q - qd, axis=1),
+            "$\\|e\\|$",
+            tr["bound_e"],
+            "(3-54), $\\phi = a$",
+            tr["bound_ehat"] + tr["bound_etilde"],
+            "(3-63) + (3-76), $\\phi = u$",
+        ),
+        (np.linalg.norm(qh - qd, axis=1), "$\\|\\hat e\\|$", tr["bound_ehat"], "(3-63)", None, None),
+        (np.linalg.norm(q - qh, axis=1), "$\\|\\tilde e\\|$", tr["bound_etilde"], "(3-76)", None, None),
+    )
+    for ax, (obs, name, b1, l1, b2, l2) in zip(axes, panels):
+        ax.plot(t, obs, "tab:blue", lw=1.0, label=name)
+        ax.plot(t, b1, "tab:red", lw=1.0, label=f"bound {l1}")
+        if b2 is not None:
+            ax.plot(t, b2, "tab:orange", lw=1.0, label=f"bound {l2}")
+        plotting.event_lines(ax, switches, color="0.4", label="switch")
+        ax.set_yscale("log")
+        ax.set_ylabel(f"{name} (m, rad)")
+        ax.legend(fontsize=7, loc="lower right", ncols=3, framealpha=0.9)
+    axes[-1].set_xlabel("t (s)")
+    axes[0].set_title("Errors and their bounds (draw 0)")
+    return fig
+
+
+def fig_montecarlo(ratios: dict[str, tuple[np.ndarray, np.ndarray]]):
+    fig, axes = plotting.figure(2, 4, size=(11.0, 5.0))
+    for ax, (name, (quantity, eq)) in zip(axes.ravel(), MC_LABELS.items()):
+        r, ok = ratios[name]
+        v = r[ok]
+        if v.size:
+            ax.hist(v, bins=30, color="tab:blue", alpha=0.8)
+        ax.axvline(1.0, color="tab:red", ls="--", lw=1.0, label="bound")
+        ax.set_title(f"{eq}", fontsize=8)
+        ax.set_xlabel(quantity, fontsize=7)
+        ax.set_ylabel("draws")
+        ax.set_xlim(left=0)
+    axes[0, 0].legend(fontsize=7)
+    return fig
+
+
+def circle_table(cfg: NonholonomicConfig, c: dict[str, np.ndarray]) -> pd.DataFrame:
+    err = circle_errors(c["q"], c["q_d"])
+    pos = np.hypot(err[:, 0], err[:, 1])
+    tail = c["t"] >= cfg.circle.settle_s
+    rows = [
+        ("max position error after settle_s", float(pos[tail].max()), cfg.circle.tolerance_m),
+        ("max |heading error| after settle_s", float(np.abs(err[tail, 2]).max()), np.nan),
+        ("initial position error", float(pos[0]), np.nan),
+    ]
+    return pd.DataFrame(
+        [
+            {
+                "quantity": n,
+                "value": v,
+                "tolerance": "" if np.isnan(tol) else tol,
+                "holds": bool(v <= tol) if not np.isnan(tol) else True,
+            }
+            for n, v, tol in rows
+        ]
+    )
+
+
+def fig_circle(cfg: NonholonomicConfig, c: dict[str, np.ndarray]):
+    fig, (ax, ax_e) = plotting.figure(1, 2, size=(10.0, 4.0))
+    _regions(ax, cfg)
+    ax.plot(c["q_d"][:, 0], c["q_d"][:, 1], "k--", lw=1.0, label="desired circle")
+    ax.plot(c["q"][:, 0], c["q"][:, 1], "tab:blue", lw=1.0, label="actual (3-80)")
+    m = c["center"]
+    ax.set_xlim(m[0] - 1.5, m[0] + 1.5)
+    ax.set_ylim(m[1] - 1.5, m[1] + 1.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(fontsize=7, loc="upper right")
+    err = circle_errors(c["q"], c["q_d"])
+    ax_e.plot(c["t"], np.hypot(err[:, 0], err[:, 1]), label="position error (m)")
+    ax_e.plot(c["t"], np.abs(err[:, 2]), label="|heading error| (rad)")
+    ax_e.axhline(cfg.circle.tolerance_m, color="tab:red", ls="--", lw=0.8, label="tolerance")
+    ax_e.set_yscale("log")
+    ax_e.set_xlabel("t (s)")
+    ax_e.set_ylabel("error")
+    ax_e.legend(fontsize=7)
+    ax_e.set_title(
+        f"(3-80), k1 = {cfg.circle.k1:g}, k2 = {cfg.circle.k2:g}, r = {cfg.circle.r:g} m, "
+        f"f = {cfg.circle.f:g} Hz",
+        fontsize=8,
+    )
+    return fig
+
+
+def report(cfg: NonholonomicConfig, artifact_dir: Path, paper: dict) -> Section:
+    with np.load(artifact_dir / "trace.npz") as z:
+        tr = {k: z[k] for k in z.files}
+    events = pd.read_parquet(artifact_dir / "events.parquet")
+    per_draw = pd.read_parquet(artifact_dir / "draws.parquet")
+    metrics = json.loads((artifact_dir / "metrics.json").read_text())
+    bp = bound_params(cfg)
+    t_end = float(tr["t"][-1])
+    ev0 = events[events["draw"] == 0]
+    dwell = dwell_table(ev0, t_end)
+    errors = error_rows(tr, tr["q_d"], tr["t"], ev0, bp)
+    ratios = draw_ratios(events, per_draw, cfg.montecarlo.draws, t_end, bp)
+    sec = Section(
+        chapter=3,
+        title="Nonholonomic exploration with intermittent feedback (simulation)",
+        deviations=("ch3.md",),
+    )
+    sec.tables = {
+        "ch3_dwell_times": dwell,
+        "ch3_error_bounds": errors,
+        "ch3_montecarlo": montecarlo_table(ratios),
+    }
+    switches = ev0["t"].to_numpy()[1:]
+    sec.figures = {
+        "fig_3_sim_traj": fig_traj(cfg, tr),
+        "fig_3_sim_errors": fig_errors(tr, switches),
+        "fig_3_montecarlo": fig_montecarlo(ratios),
+    }
+    sec.audit = audit_rows(cfg, tr, per_draw, dwell)
+    ch3 = paper.get("ch3", {})
+    pvo = []
+    if cfg.circle.enabled:
+        with np.load(artifact_dir / "circle.npz") as z:
+            circ = {k: z[k] for k in z.files}
+        sec.tables["ch3_circle_tracking"] = circle_table(cfg, circ)
+        sec.figures["fig_3_circle"] = fig_circle(cfg, circ)
+        circle_paper = ch3.get("circle", {})
+        gains = ch3.get("controller_3_80", {})
+        pvo = [
+            ("(3-80) k_1", gains.get("k1"), cfg.circle.k1),
+            ("(3-80) k_2", gains.get("k2"), cfg.circle.k2),
+            ("(3-80) circle radius r (m)", circle_paper.get("r"), cfg.circle.r),
+            ("(3-80) circle frequency f (Hz)", circle_paper.get("f"), cfg.circle.f),
+        ]
+    pvo.append(("feedback region radius (m)", ch3.get("feedback_region_radius"), cfg.region_radius))
+    sec.paper_vs_ours = pd.DataFrame(
+        [{"quantity": q, "paper": p, "ours": o} for q, p, o in pvo if p is not None]
+    )
+    closed = dwell[dwell["status"] != "open at end"]
+    sec.summary = {
+        **metrics,
+        "ultimate_ball_3_54": bp.ultimate_ball,
+        "lambda_u": bp.lambda_u,
+        "dwell_rows": int(len(dwell)),
+        "dwell_violated": int((closed["status"] == "violated").sum()),
+    }
+    sec.captions = {
+        "ch3_dwell_times": "Draw 0: each feedback interval against its (3-78) minimum and each loss of "
+        "feedback against its (3-72) maximum (computed at the interval's start).",
+        "ch3_error_bounds": "Draw 0: each theorem's bound against the observed maximum; the bounds vary in "
+        "time, so `bound` and `observed_at_worst` are taken at `t_worst_s`, where "
+        "observed/bound is largest (`holds` means observed <= bound at every step).",
+        "ch3_montecarlo": f"{cfg.montecarlo.draws} disturbance draws in one vectorised batch: "
+        "distribution of the per-draw worst observed/bound (<= 1 means the bound holds).",
+        "fig_3_sim_traj": "Regions, desired and actual paths, dead-reckoned estimate between regions.",
+        "fig_3_sim_errors": "Error norms with the bounds of Theorems 3.1-3.3; dashed lines are switches.",
+        "fig_3_montecarlo": "Per-draw worst observed/bound for each bound; the dashed line is the bound.",
+        "ch3_circle_tracking": "(3-80) circle tracking about one landmark under the same disturbance class.",
+        "fig_3_circle": "(3-80) circle tracking: path and errors.",
+    }
+    n_closed = len(closed)
+    sec.markdown = (
+        "The dissertation proves the chapter-3 controller but only reports hardware; here the unicycle "
+        "(3-1) explores the five feedback regions of Section 3.4 with the Section 3.2 controller, the "
+        "predictor (3-11) between regions and the reset map on arrival, and every bound of Theorems "
+        f"3.1-3.4 is evaluated along the run. Draw 0 has {n_closed} closed intervals, "
+        f"{int((closed['status'] == 'violated').sum())} of which break their dwell-time condition; "
+        f"across {cfg.montecarlo.draws} draws the worst observed/bound ratio is "
+        f"{metrics['worst_ratio']:.3g}. "
+        f"Parameters: lambda_e = {bp.lambda_e:g}, lambda_e^ = {bp.lambda_hat:g}, c = {bp.c:g} "
+        f"(lambda_u = {bp.lambda_u:g}), e_M = {bp.e_M:g}, e_T = {bp.e_T:g} (ultimate (3-54) ball "
+        f"{bp.ultimate_ball:.3g})."
+    )
+    return sec
+
+
+STAGE = register(
+    Stage(
+        name="nonholonomic",
+        schema=NonholonomicConfig,
+        run=run,
+        version="1",
+        report=report,
+        description="ch. 3 switched controller with dwell-time conditions, Monte Carlo bounds",
+    )
+)
