@@ -148,13 +148,15 @@ def build_world(cid: int, spec: WorldSpec, texture_dir: Path) -> dict[str, list[
     lo, hi = _arena(spec)
     size = hi - lo
     tex = lambda img: r.load_texture(cid, img, texture_dir)  # noqa: E731
-    cells = np.maximum(np.round(size / 0.5), 1).astype(int)  # 0.5 m floor tiles
-    floor_img = r.checker(2 * TEXTURE_PX, int(cells.max()), (150, 140, 120), (175, 165, 145))
-    floor = r.add_quad(cid, (*lo, 0.0), (size[0], 0, 0), (0, size[1], 0), texture=tex(floor_img))
-    up = (0.0, 0.0, spec.wall_height)
+    # Bodies are drawn in creation order and TinyRenderer depth-tests before shading, so
+    # creating near things first (pillars, clutter, walls, floor) shades each pixel ~once.
+    pillars = []
+    for j, centre in enumerate(spec.landmarks):
+        family = FAMILIES[j % len(FAMILIES)]
+        faces = [tex(pattern(family, f, rng)) for f in range(4)]
+        pillars.append(_pillar(cid, centre, spec.pillar_half_width, spec.pillar_height, faces))
     corners = [((lo[0], lo[1]), (0.0, size[1])), ((hi[0], hi[1]), (0.0, -size[1])),
                ((hi[0], lo[1]), (-size[0], 0.0)), ((lo[0], hi[1]), (size[0], 0.0))]
-    walls = [r.add_quad(cid, (*o, 0.0), (*u, 0.0), up, texture=tex(wall_texture(rng))) for o, u in corners]
     clutter = []
     for k in range(spec.clutter):
         along, inset = rng.uniform(0.1, 0.9), rng.uniform(0.3, 0.8)
@@ -169,11 +171,11 @@ def build_world(cid: int, spec: WorldSpec, texture_dir: Path) -> dict[str, list[
                                      rgba=rgba))
         else:
             clutter.append(r.add_cylinder(cid, rng.uniform(0.08, 0.2), height, (*pos, height / 2), rgba=rgba))
-    pillars = []
-    for j, centre in enumerate(spec.landmarks):
-        family = FAMILIES[j % len(FAMILIES)]
-        faces = [tex(pattern(family, f, rng)) for f in range(4)]
-        pillars.append(_pillar(cid, centre, spec.pillar_half_width, spec.pillar_height, faces))
+    up = (0.0, 0.0, spec.wall_height)
+    walls = [r.add_quad(cid, (*o, 0.0), (*u, 0.0), up, texture=tex(wall_texture(rng))) for o, u in corners]
+    cells = np.maximum(np.round(size / 0.5), 1).astype(int)  # 0.5 m floor tiles
+    floor_img = r.checker(2 * TEXTURE_PX, int(cells.max()), (150, 140, 120), (175, 165, 145))
+    floor = r.add_quad(cid, (*lo, 0.0), (size[0], 0, 0), (0, size[1], 0), texture=tex(floor_img))
     return {"floor": [floor], "walls": walls, "clutter": clutter, "landmarks": pillars}
 
 
@@ -293,8 +295,9 @@ def render_frames(cid: int, cam: r.Camera, mount: Mount, robot: int, q: np.ndarr
         img = r.render(cid, cam, eye[i], target[i], light_direction=aug.light_direction[i],
                        ambient=float(aug.ambient[i]), diffuse=float(aug.diffuse[i]))
         if aug.gain[i] != 1.0 or aug.noise_std[i] > 0:
-            noise = np.random.default_rng(int(aug.noise_seed[i])).normal(0, aug.noise_std[i], img.shape)
-            img = np.clip(img * aug.gain[i] + noise, 0, 255).round().astype(np.uint8)
+            noise = np.random.default_rng(int(aug.noise_seed[i])).standard_normal(img.shape, np.float32)
+            img = img * np.float32(aug.gain[i]) + noise * np.float32(aug.noise_std[i])
+            img = np.clip(np.rint(img), 0, 255).astype(np.uint8)
         out[i] = img
     return out
 

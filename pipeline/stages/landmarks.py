@@ -296,7 +296,7 @@ def _fig_overview(cfg: LandmarksConfig, data: ds.LandmarkDataset):
     ax_top.set_xlabel("x (m)")
     ax_top.set_ylabel("y (m)")
     ax_top.set_title("Driven circles (3-80) by split")
-    ax_top.legend(loc="upper right", fontsize=7, ncols=2)
+    ax_top.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), fontsize=7, ncols=5)
     return fig
 
 
@@ -348,7 +348,8 @@ def report(cfg: LandmarksConfig, artifact_dir: Path, paper: dict) -> Section:
         chapter=3, title="Landmark world and pose dataset (Section 3.4)", markdown=md,
         tables={"landmarks_summary": summary},
         figures={"fig_3_1": _fig_overview(cfg, data), "fig_3_1_frames": _fig_frames(data)},
-        captions={"landmarks_summary": "Frames per split and landmark (splits by sequence).",
+        captions={"landmarks_summary": "Frames per split and landmark (1-based here; 0-based in the dataset "
+                                       "index), with the circle radii of the split's sequences.",
                   "fig_3_1": "Experimental setup (cf. Figure 3-1): rendered world and the driven circles.",
                   "fig_3_1_frames": "Sample camera frames per landmark (train frames are augmented)."},
         audit=audit,
