@@ -1,0 +1,121 @@
+"""Stage `nonholonomic` on the smoke preset: tables, Monte Carlo, violations, step size."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from pipeline.config import validate
+from pipeline.stage import AUDIT_COLUMNS, StageContext
+from pipeline.stages import nonholonomic as stage
+
+ROOT = Path(__file__).resolve().parents[2]
+NO_NAN_TABLES = ("ch3_dwell_times", "ch3_error_bounds", "ch3_montecarlo")
+
+
+def smoke_config(*overrides: str) -> tuple[stage.NonholonomicConfig, dict]:
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base=None):
+        cfg = compose("config", overrides=["experiment=smoke", *overrides])
+    paper = OmegaConf.to_container(cfg.paper, resolve=True)
+    return validate(stage.NonholonomicConfig, cfg.nonholonomic, "nonholonomic"), paper
+
+
+def run_stage(cfg: stage.NonholonomicConfig, out: Path) -> dict[str, float]:
+    ctx = StageContext(out=out, inputs={}, log=logging.getLogger("test"), progress=lambda it, **kw: it)
+    return stage.run(cfg, ctx)
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    cfg, paper = smoke_config()
+    out = tmp_path_factory.mktemp("nonholonomic")
+    metrics = run_stage(cfg, out)
+    return cfg, out, metrics, stage.report(cfg, out, paper)
+
+
+def test_smoke_tables_and_figures(smoke):
+    cfg, out, metrics, sec = smoke
+    assert cfg.montecarlo.draws == 20
+    dwell, errors = sec.tables["ch3_dwell_times"], sec.tables["ch3_error_bounds"]
+    assert {"interval", "equation", "bound_s", "observed_s", "holds"} <= set(dwell.columns)
+    assert {"quantity", "equation", "bound", "observed_max", "holds"} <= set(errors.columns)
+    for name in NO_NAN_TABLES:
+        assert not sec.tables[name].isna().any().any(), name
+    assert metrics["visits"] >= 4 and metrics["certifiable_intervals"] >= 9
+    eqs = dwell["equation"].tolist()
+    assert eqs[0].startswith("(3-78)") and all(a != b for a, b in zip(eqs, eqs[1:]))  # alternating
+    assert dwell["status"].iloc[:-1].eq("holds").all() and metrics["dwell_violations"] == 0
+    assert errors["holds"].all()
+    assert set(sec.figures) == {"fig_3_sim_traj", "fig_3_sim_errors", "fig_3_montecarlo", "fig_3_circle"}
+    assert list(sec.audit.columns) == list(AUDIT_COLUMNS) and sec.audit["holds"].all()
+    assert {"trace.npz", "events.parquet", "draws.parquet", "circle.npz", "metrics.json"} <= {
+        p.name for p in out.iterdir()}
+
+
+def test_montecarlo_20_draws_stay_under_every_certifiable_bound(smoke):
+    mc = smoke[3].tables["ch3_montecarlo"]
+    assert (mc["draws"] == 20).all() and (mc["certifiable_draws"] == 20).all()
+    assert (mc["violating_draws"] == 0).all()
+    assert (mc["ratio_max"].astype(float) <= 1.0).all() and (mc["ratio_min"].astype(float) > 0).all()
+    per_draw = pd.read_parquet(smoke[1] / "draws.parquet")
+    assert len(per_draw) == 20 and per_draw["e_3_54"].nunique() == 20  # distinct disturbance draws
+
+
+def test_circle_mode_tracks_within_tolerance(smoke):
+    circle = smoke[3].tables["ch3_circle_tracking"]
+    row = circle.iloc[0]
+    assert row["value"] < row["tolerance"] and bool(row["holds"])
+    assert circle.iloc[2]["value"] > 0.2  # started off the circle
+
+
+def test_a_config_breaking_the_dwell_conditions_still_runs_and_says_where(tmp_path):
+    cfg, paper = smoke_config("nonholonomic.reference.speed=0.25", "nonholonomic.reference.laps=0.45",
+                              "nonholonomic.montecarlo.draws=2", "nonholonomic.circle.enabled=false",
+                              "nonholonomic.bounds.e_T=0.8")
+    metrics = run_stage(cfg, tmp_path)
+    sec = stage.report(cfg, tmp_path, paper)
+    dwell = sec.tables["ch3_dwell_times"]
+    loss = dwell[dwell["equation"].str.startswith("(3-72)")]
+    assert (loss["status"] == "violated").any() and metrics["dwell_violations"] > 0
+    # e_T below the ultimate ball: every (3-78) row is not certifiable, never NaN
+    fbk = dwell[dwell["equation"].str.startswith("(3-78)")]
+    assert (fbk["bound_s"] == stage.NOT_CERTIFIABLE).all()
+    for name in NO_NAN_TABLES:
+        assert not sec.tables[name].isna().any().any(), name
+    audit = sec.audit.set_index("check")
+    assert not audit.loc["loss-of-feedback intervals breaking (3-72)", "holds"]
+    assert "loss of feedback 1" in audit.loc["loss-of-feedback intervals breaking (3-72)", "note"]
+    assert not audit.loc["e_T > sqrt(3)(sqrt(beta_1) + beta_3)", "holds"]
+    assert "fig_3_circle" not in sec.figures
+
+
+def test_halving_dt_changes_the_tables_little(smoke):
+    """Switch times move by at most one step; bounds and maxima by < 3 % (stated tolerance)."""
+    cfg = smoke[0]
+    tables = []
+    for dt in (cfg.dt, cfg.dt / 2):
+        ref, res, _ = stage.simulate(dataclasses.replace(cfg, dt=dt), draws=1)
+        ev = pd.DataFrame(res.events)
+        tr = {**res.trace, "q_d": ref.q_d[::2]}
+        tables.append((stage.dwell_table(ev, float(res.t[-1])),
+                       stage.error_rows(tr, tr["q_d"], res.t, ev, stage.bound_params(cfg))))
+    (d1, e1), (d2, e2) = tables
+    assert d1["interval"].tolist() == d2["interval"].tolist()
+    np.testing.assert_allclose(d1["observed_s"], d2["observed_s"], atol=2 * cfg.dt)
+    np.testing.assert_allclose(d1["bound_s"].astype(float), d2["bound_s"].astype(float), rtol=0.03)
+    np.testing.assert_allclose(e1["observed_max"], e2["observed_max"], rtol=0.03)
+    np.testing.assert_allclose(e1["worst_ratio"], e2["worst_ratio"], rtol=0.03)
+
+
+def test_draw_zero_does_not_depend_on_the_batch_size():
+    cfg, _ = smoke_config()
+    a = stage.disturbances(cfg, 1)
+    b = stage.disturbances(cfg, 5)
+    np.testing.assert_array_equal(a(np.array([0.3, 7.0]))[0], b(np.array([0.3, 7.0]))[0])
