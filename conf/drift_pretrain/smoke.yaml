@@ -1,0 +1,3 @@
+defaults: [paper, _self_]
+lm:
+  max_epochs: 20

@@ -1,0 +1,157 @@
+"""Levenberg-Marquardt training with MATLAB ``trainlm`` conventions (section 4.5).
+
+Each epoch solves ``(J^T J + mu I) dp = -J^T r`` for the training residuals ``r``.
+A step that lowers the training MSE is taken and ``mu`` shrinks by ``mu_dec``;
+otherwise ``mu`` grows by ``mu_inc`` and the step is re-solved, until ``mu`` exceeds
+``mu_max`` (then training stops). Training stops when the training MSE falls below
+``goal`` or after ``max_fail`` consecutive epochs without a new best validation MSE;
+the parameters with the best validation MSE are returned (as ``trainlm`` does).
+
+:func:`levenberg_marquardt` is generic (any residual/Jacobian function);
+:func:`train_drift_net` applies it to the drift DNN with a random 70/15/15 split.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg.blas import dsyrk
+
+from models.drift import DriftNet, Scaling, flatten, jacobian_scaled, predict_scaled, unflatten
+
+
+@dataclass(frozen=True)
+class LMOptions:
+    """trainlm defaults: mu 1e-3, x0.1 / x10, mu_max 1e10, goal, 6 validation failures."""
+
+    goal: float = 1e-3
+    mu: float = 1e-3
+    mu_dec: float = 0.1
+    mu_inc: float = 10.0
+    mu_max: float = 1e10
+    max_fail: int = 6
+    max_epochs: int = 1000
+
+
+@dataclass(frozen=True)
+class LMResult:
+    params: np.ndarray
+    best_epoch: int
+    epochs: int
+    stop: str  # "goal" | "validation" | "mu_max" | "max_epochs"
+    curve: np.ndarray  # (epochs + 1, 3): train, val, test MSE per epoch (epoch 0 = start)
+    wall_s: float
+
+
+VectorFn = Callable[[np.ndarray], np.ndarray]
+EvalFn = Callable[[np.ndarray], tuple[float, float]]
+
+
+def levenberg_marquardt(
+    residuals: VectorFn,
+    jacobian: VectorFn,
+    p0: np.ndarray,
+    options: LMOptions,
+    held_out: EvalFn | None = None,
+) -> LMResult:
+    """Minimise ``mean(r(p)^2)``; ``held_out(p) -> (val_mse, test_mse)`` drives early stopping.
+
+    ``jacobian(p)`` is ``dr/dp``; it is evaluated once per accepted step only.
+    """
+    start = time.perf_counter()
+    p = np.asarray(p0, dtype=float).copy()
+    r = residuals(p)
+    perf = float(r @ r) / r.size
+    mu, fails, stop, epoch = options.mu, 0, "max_epochs", 0
+    val, test = held_out(p) if held_out else (np.nan, np.nan)
+    best_val, best_p, best_epoch = val, p.copy(), 0
+    curve = [(perf, val, test)]
+    eye = np.eye(p.size)
+    while epoch < options.max_epochs:
+        if perf < options.goal:
+            stop = "goal"
+            break
+        jac = jacobian(p)
+        jj, je = gram(jac), jac.T @ r
+        while mu <= options.mu_max:
+            trial = p - np.linalg.solve(jj + mu * eye, je)
+            r_new = residuals(trial)
+            perf_new = float(r_new @ r_new) / r_new.size
+            if perf_new < perf:
+                p, r, perf = trial, r_new, perf_new
+                mu *= options.mu_dec
+                break
+            mu *= options.mu_inc
+        if mu > options.mu_max:
+            stop = "mu_max"
+            break
+        epoch += 1
+        val, test = held_out(p) if held_out else (np.nan, np.nan)
+        curve.append((perf, val, test))
+        if held_out is None or val < best_val:
+            best_val, best_p, best_epoch, fails = val, p.copy(), epoch, 0
+        else:
+            fails += 1
+            if fails >= options.max_fail:
+                stop = "validation"
+                break
+    if stop == "goal":  # goal met: keep the final parameters
+        best_p, best_epoch = p.copy(), epoch
+    return LMResult(
+        params=best_p,
+        best_epoch=best_epoch,
+        epochs=epoch,
+        stop=stop,
+        curve=np.array(curve),
+        wall_s=time.perf_counter() - start,
+    )
+
+
+def gram(jac: np.ndarray) -> np.ndarray:
+    """``J^T J`` by BLAS ``syrk`` (half the flops of a general product, symmetric result)."""
+    upper = dsyrk(1.0, jac, trans=1)
+    return np.triu(upper) + np.triu(upper, 1).T
+
+
+def split_indices(
+    rng: np.random.Generator, n: int, fractions: tuple[float, float, float]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Random train/validation/test index sets (``dividerand``): 70/15/15 in the paper."""
+    perm = rng.permutation(n)
+    n_train = int(round(fractions[0] * n))
+    n_val = int(round(fractions[1] * n))
+    return perm[:n_train], perm[n_train : n_train + n_val], perm[n_train + n_val :]
+
+
+def train_drift_net(
+    net: DriftNet,
+    x: np.ndarray,
+    y: np.ndarray,
+    rng: np.random.Generator,
+    options: LMOptions,
+    split: tuple[float, float, float] = (0.70, 0.15, 0.15),
+) -> tuple[DriftNet, LMResult]:
+    """Fit ``net`` (its weights are the start point) to ``(x, y)`` in physical units.
+
+    The input and target scalings are re-fitted to the data first (mapminmax), so the
+    MSE, the goal and the curve are in scaled target units.
+    """
+    net = DriftNet(net.weights, net.biases, net.activations, Scaling.fit(x), Scaling.fit(y))
+    ys = net.y_scale.forward(y)
+    i_tr, i_va, i_te = split_indices(rng, x.shape[0], split)
+
+    def residuals(p: np.ndarray) -> np.ndarray:
+        return (predict_scaled(unflatten(net, p), x[i_tr]) - ys[i_tr]).T.ravel()
+
+    def jacobian(p: np.ndarray) -> np.ndarray:
+        return jacobian_scaled(unflatten(net, p), x[i_tr], ys[i_tr])[1]
+
+    def held_out(p: np.ndarray) -> tuple[float, float]:
+        out = predict_scaled(unflatten(net, p), x)
+        return (float(np.mean((out[i_va] - ys[i_va]) ** 2)), float(np.mean((out[i_te] - ys[i_te]) ** 2)))
+
+    result = levenberg_marquardt(residuals, jacobian, flatten(net), options, held_out if i_va.size else None)
+    return unflatten(net, result.params), result
