@@ -109,7 +109,10 @@ def project(qh: Arr, tau: Arr, lo: Arr, hi: Arr, layer: float) -> tuple[Arr, Arr
     error then obeys ``e~_i (tau_i - proj_i) <= 0``, which keeps (3-76) valid.
     Returns the projected velocity and ``p`` where it acted (0 elsewhere).
     """
-    p = np.clip(np.maximum(qh - hi, lo - qh) / layer, 0.0, 1.0)
+    over = np.maximum(qh - hi, lo - qh)
+    if over.max() <= 0:
+        return tau, np.zeros_like(tau)
+    p = np.clip(over / layer, 0.0, 1.0)
     outward = np.where(qh > hi, tau > 0, tau < 0) & (p > 0)
     p = np.where(outward, p, 0.0)
     return tau * (1.0 - p), p
@@ -310,13 +313,14 @@ class Mode:
     k2: Arr
     gain: Arr
     all_fb: bool
+    all_u: bool
 
     @classmethod
     def of(cls, fb: Arr, cp: ControllerParams) -> Mode:
         return cls(fb=fb, alpha=np.where(fb, cp.alpha0, cp.alpha2), rate=np.where(fb, cp.alpha1, cp.alpha3),
                    eps=np.where(fb, cp.eps1, cp.eps2), k1=np.where(fb, cp.k_s, cp.k1_hat),
                    k2=np.where(fb, cp.k_s, cp.k2_hat), gain=np.where(fb, 2 * cp.k_n2, 0.0),
-                   all_fb=bool(np.all(fb)))
+                   all_fb=bool(np.all(fb)), all_u=not np.any(fb))
 
 
 def switched_rhs(x: Arr, q_d: Arr, v_d: Arr, d: Arr, mode: Mode, tau: Arr, cp: ControllerParams,
@@ -436,14 +440,19 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
                 events[name].append(np.asarray(val))
         tau = t - t_sw
         e_n = np.sqrt(((x[0:3] - qd[:, i0, None]) ** 2).sum(axis=0))
-        eh_n = np.sqrt(((x[3:6] - qd[:, i0, None]) ** 2).sum(axis=0))
-        et_n = np.sqrt(((x[0:3] - x[3:6]) ** 2).sum(axis=0))
-        b_e = bnd.error_bound_a(rho_sq, tau, bp)
-        b_eh = bnd.error_bound_u(rho_sq, tau, bp)
-        b_et = bnd.estimation_bound(tau, bp)
         u = ~fb
-        for name, obs, b, on in (("e_3_54", e_n, b_e, fb), ("ehat_3_63", eh_n, b_eh, u),
-                                 ("etilde_3_76", et_n, b_et, u & (tau > 0)), ("e_3_77", e_n, b_eh + b_et, u)):
+        checks = []
+        if not mode.all_u:
+            b_e = bnd.error_bound_a(rho_sq, tau, bp)
+            checks.append(("e_3_54", e_n, b_e, fb))
+        if not mode.all_fb:
+            eh_n = np.sqrt(((x[3:6] - qd[:, i0, None]) ** 2).sum(axis=0))
+            et_n = np.sqrt(((x[0:3] - x[3:6]) ** 2).sum(axis=0))
+            b_eh = bnd.error_bound_u(rho_sq, tau, bp)
+            b_et = bnd.estimation_bound(tau, bp)
+            checks += [("ehat_3_63", eh_n, b_eh, u), ("etilde_3_76", et_n, b_et, u & (tau > 0)),
+                       ("e_3_77", e_n, b_eh + b_et, u)]
+        for name, obs, b, on in checks:
             np.maximum(worst[name], np.where(on, obs / np.where(on, b, 1.0), 0.0), out=worst[name])
         zd_n = np.hypot(x[6], x[7])
         delta_now = delta_profile(tau, mode.alpha, mode.rate, mode.eps)[0]
