@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.sim.relay_explorer import Ch2Stats
+
 
 def relay_dwell_bound(k_r_hat: float, c_r: float, d_r_bar: float, e_M_r: float, e_hat_M_r: float,
                       prefactor: str = "printed") -> float:
@@ -211,3 +213,81 @@ def theory_audit(th: Ch2Theory, observed: Mapping[str, float]) -> list[dict]:
              observed["literal_et_max"] <= th.e_tilde_M_e,
              "max_t ||e~_0|| when the true leader has the x^2 drift: e~_0' = (x_0 + x^_0) e~_0 + d_0"),
     ]
+
+
+@dataclass(frozen=True)
+class Check:
+    """One bound against its observation, per draw (arrays of shape (B,)).
+
+    ``observed`` is NaN in a draw where the instant it is taken at never occurred.
+    ``kind`` is ``"dwell"`` (seconds) or ``"error"`` (metres).
+    """
+
+    agent: str
+    quantity: str
+    equation: str
+    kind: str
+    bound: np.ndarray
+    observed: np.ndarray
+
+    @property
+    def holds(self) -> np.ndarray:
+        return ~(self.observed > self.bound * (1 + 1e-9))
+
+    @property
+    def ratio(self) -> np.ndarray:
+        """observed / bound (inf where the bound is 0 and something was observed)."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            zero_bound = np.where(self.observed > 0, np.inf, 0.0)
+            return np.where(self.bound > 0, self.observed / self.bound, zero_bound)
+
+
+def bound_checks(th: Ch2Theory, stats: Ch2Stats) -> list[Check]:
+    """Every chapter-2 bound against the matching observation of ``stats`` (all draws).
+
+    The GUUB rows compare ``sqrt(max_t ||E^||^2 - ||E^(0)||^2 exp(-2 phi t))`` with
+    ``sqrt(eps/phi)``, which is (2-50) at every t; ``stats.formation_excess`` must hold
+    the paper's and the pinned rate in that order (``Ch2Params.guub_rates``).
+    """
+    def seen(x: np.ndarray) -> np.ndarray:
+        return np.where(np.isfinite(x), x, np.nan)
+
+    B = stats.relay_loss_max_s.shape[0]
+
+    def const(v: float) -> np.ndarray:
+        return np.full(B, float(v))
+
+    dw = th.dwell_bounds()
+    guub = [th.guub(float(c2)) for c2 in stats.c2_observed]
+    rows = [
+        Check("relay", "longest loss-of-feedback interval (printed prefactor)", "(2-31)", "dwell",
+              const(dw["relay_printed"]), stats.relay_loss_max_s),
+        Check("relay", "longest loss-of-feedback interval (prefactor from (2-35))", "(2-35)", "dwell",
+              const(dw["relay_derived"]), stats.relay_loss_max_s),
+        Check("leader", "longest loss-of-communication interval", "(2-42)", "dwell", const(dw["leader"]),
+              stats.leader_loss_max_s),
+        Check("relay", "||e_r|| while phi_r = u_r", "Theorem 2.3, (2-35)", "error", const(th.e_M_r),
+              seen(stats.relay_e_loss)),
+        Check("relay", "||e^_r(t_l^u)||", "Theorem 2.2", "error", const(th.e_hat_M_r),
+              seen(stats.relay_eh_at_exit)),
+        Check("relay", "||e~_r(t_l^a)|| before the reset", "Section 2.3.1", "error", const(th.e_tilde_M_r),
+              seen(stats.relay_et_at_entry)),
+        Check("relay", "||e~_r(t_l^a)|| vs (2-34) at the longest interval", "(2-34)", "error",
+              relay_estimation_growth(stats.relay_loss_max_s, th.c_r, th.d_r_bar),
+              seen(stats.relay_et_at_entry)),
+        Check("leader", "||e^_0(t_m^u)||", "Theorem 2.4", "error", const(th.e_hat_M_e),
+              seen(stats.leader_eh_at_loss)),
+        Check("leader", "||e~_0(t_m^u)||", "Theorem 2.5", "error", const(th.e_tilde_m_e),
+              seen(stats.leader_et_at_loss)),
+        Check("leader", "||e~_0(t_m^a)|| before the reset", "Theorem 2.5, (2-42)", "error",
+              const(th.e_tilde_M_e), seen(stats.leader_et_at_service)),
+        Check("leader", "||e_0(t_m^a)|| before the reset", "(2-46)", "error",
+              const(leader_error_at_service(th.e_hat_M_e, th.e_tilde_M_e)), seen(stats.leader_e_at_service)),
+        Check("leader", "||e_0(t_m^u)||", "(2-49)", "error",
+              const(leader_error_at_loss(th.e_hat_M_e, th.e_tilde_m_e)), seen(stats.leader_e_at_loss)),
+    ]
+    for k, (name, label) in enumerate((("paper", "Lambda_min = ||L x I||"), ("pinned", "lambda_min(L + I)"))):
+        rows.append(Check("followers", f"||E^(t)|| (2-50) with {label}", "(2-50)" if name == "paper"
+                          else "(2-50) re-derived", "error", np.array([g[name].ultimate for g in guub]),
+                          np.sqrt(np.maximum(stats.formation_excess[:, k], 0.0))))
+    return rows
