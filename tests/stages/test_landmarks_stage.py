@@ -46,7 +46,8 @@ def test_smoke_preset_is_the_paper_world_small(smoke):
     cfg, metrics, data = smoke
     assert cfg.workers == 2 and cfg.trajectory.r == 0.8 and cfg.trajectory.k2 == 3.0
     assert len(data.landmarks) == 5 and data.images().shape[1:] == (32, 32, 3)
-    assert metrics["frames"] == len(data.index) == sum(metrics[f"frames_{s}"] for s in ("train", "val", "test"))
+    per_split = sum(metrics[f"frames_{s}"] for s in ("train", "val", "test"))
+    assert metrics["frames"] == len(data.index) == per_split
     assert data.intrinsics["mount_yaw"] == pytest.approx(np.pi / 2)
     assert data.images()[::10].std() > 20  # structured images, not blank
 
