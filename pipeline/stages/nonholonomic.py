@@ -665,7 +665,8 @@ def fig_montecarlo(ratios: dict[str, tuple[np.ndarray, np.ndarray]]):
         r, ok = ratios[name]
         v = r[ok]
         if v.size:
-            ax.hist(v, bins=30, color="tab:blue", alpha=0.8)
+            bins = np.linspace(0.0, max(1.05, 1.05 * float(v.max())), 85)
+            ax.hist(v, bins=bins, color="tab:blue", alpha=0.8)
         ax.axvline(1.0, color="tab:red", ls="--", lw=1.0, label="bound")
         ax.set_title(f"{eq}", fontsize=8)
         ax.set_xlabel(quantity, fontsize=7)
