@@ -819,6 +819,7 @@ STAGE = register(
         run=run,
         version="1",
         report=report,
+        report_version="2",
         description="ch. 3 switched controller with dwell-time conditions, Monte Carlo bounds",
     )
 )
