@@ -34,6 +34,7 @@ augment:                  # applied where a split has augment: true
 # starting phase phase_offset_deg + 360 k / sequences, and its own disturbance seed.
 # Test (and val) radii and phases differ from training; all radii are <= r (inside the region).
 splits:
-  train: {sequences: 6, duration_s: 30.0, radius_offsets_m: [0.0, -0.1, -0.05], phase_offset_deg: 0.0, augment: true}
-  val:   {sequences: 1, duration_s: 30.0, radius_offsets_m: [-0.025], phase_offset_deg: 30.0, augment: false}
-  test:  {sequences: 2, duration_s: 30.0, radius_offsets_m: [-0.075, -0.0125], phase_offset_deg: 45.0, augment: false}
+# One sequence is one lap (1 / f = 20 s): 2000 frames per landmark, 10000 in all.
+  train: {sequences: 7, duration_s: 20.0, radius_offsets_m: [0.0, -0.1, -0.05], phase_offset_deg: 0.0, augment: true}
+  val:   {sequences: 1, duration_s: 20.0, radius_offsets_m: [-0.025], phase_offset_deg: 30.0, augment: false}
+  test:  {sequences: 2, duration_s: 20.0, radius_offsets_m: [-0.075, -0.0125], phase_offset_deg: 45.0, augment: false}

@@ -21,9 +21,9 @@ from pipeline.stages import landmarks as stage
 CONF = Path(__file__).resolve().parents[2] / "conf"
 
 
-def smoke_config(*overrides: str) -> stage.LandmarksConfig:
+def preset_config(*overrides: str, preset: str = "smoke") -> stage.LandmarksConfig:
     with initialize_config_dir(config_dir=str(CONF), version_base=None):
-        cfg = compose("config", overrides=["experiment=smoke", *overrides])
+        cfg = compose("config", overrides=[f"experiment={preset}", *overrides])
     return validate(stage.LandmarksConfig, cfg.landmarks, "landmarks")
 
 
@@ -37,7 +37,7 @@ def run_stage(cfg: stage.LandmarksConfig, out: Path) -> tuple[dict, LandmarkData
 
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory):
-    cfg = smoke_config()
+    cfg = preset_config()
     metrics, data = run_stage(cfg, tmp_path_factory.mktemp("lm") / "two")
     return cfg, metrics, data
 
@@ -82,19 +82,24 @@ def test_landmark_centre_is_in_view_and_is_what_the_camera_sees(smoke):
         world.close()
 
 
-def test_splits_are_disjoint_by_sequence_with_other_radii_and_phases(smoke, tmp_path):
+def test_splits_are_disjoint_by_sequence(smoke):
     cfg, _, data = smoke
     seqs = stage.sequence_table(cfg)
     by_split = {s: set(data.split(s)["sequence"]) for s in ("train", "val", "test")}
     assert not (by_split["train"] & by_split["val"]) and not (by_split["train"] & by_split["test"])
     assert not (by_split["val"] & by_split["test"])
     assert all(data.index.groupby("sequence")["split"].nunique() == 1)
-    train = seqs[seqs["split"] == "train"]
-    test = seqs[seqs["split"] == "test"]
-    assert not set(test["radius"].round(6)) & set(train["radius"].round(6))
-    assert not set(test["phase"].round(6)) & set(train["phase"].round(6))
-    assert not set(test["seed"]) & set(train["seed"])
+    assert set(seqs["sequence"]) == set(data.index["sequence"])
     assert (seqs["radius"] <= cfg.region_radius + 1e-12).all()
+
+
+@pytest.mark.parametrize("preset", ["smoke", "paper"])
+def test_test_sequences_differ_from_training_in_radius_phase_and_seed(preset):
+    seqs = stage.sequence_table(preset_config(preset=preset))
+    train, test = seqs[seqs["split"] == "train"], seqs[seqs["split"] != "train"]
+    for key in ("radius", "phase", "seed"):
+        assert not set(test[key].round(9)) & set(train[key].round(9)), key
+    assert (seqs.groupby("split")["landmark"].nunique() == 5).all()
 
 
 def test_augmentation_only_on_train_frames(smoke):
@@ -121,6 +126,6 @@ def test_corrupted_stage_output_fails_at_load(smoke, tmp_path):
 
 def test_config_rules_name_the_key():
     with pytest.raises(ConfigError, match=r"landmarks\.trajectory\.dt"):
-        smoke_config("landmarks.trajectory.dt=0.03")
+        preset_config("landmarks.trajectory.dt=0.03")
     with pytest.raises(ConfigError, match=r"landmarks\.camera\.far"):
-        smoke_config("landmarks.camera.far=0.01")
+        preset_config("landmarks.camera.far=0.01")
