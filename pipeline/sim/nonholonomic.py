@@ -338,13 +338,17 @@ def switched_rhs(x: Arr, q_d: Arr, v_d: Arr, d: Arr, mode: Mode, tau: Arr, cp: C
     w, z1, z2 = to_auxiliary(xe, ye, te, c, s)
     delta, ddelta = delta_profile(tau, mode.alpha, mode.rate, mode.eps)
     zd1, zd2 = x[6], x[7]
-    kap1, kap2 = kappa(np.abs(w), np.hypot(zd1, zd2) + np.hypot(zd1 - z1, zd2 - z2), cp.dbar3, cp.dbar4)
-    v1, v2, dzd1, dzd2 = dixon_control(w, z1, z2, xe, ye, c, s, zd1, zd2, delta, ddelta,
-                                       mode.k1 + mode.gain * kap1 * kap1, mode.k2 + mode.gain * kap2 * kap2,
+    if mode.all_u:  # constant gains k_ie^ (3-35)
+        k1, k2 = mode.k1, mode.k2
+    else:  # (3-46)/(3-47) with the bounding functions (3-48)/(3-49)
+        kap1, kap2 = kappa(np.abs(w), np.hypot(zd1, zd2) + np.hypot(zd1 - z1, zd2 - z2), cp.dbar3, cp.dbar4)
+        k1, k2 = mode.k1 + mode.gain * kap1 * kap1, mode.k2 + mode.gain * kap2 * kap2
+    v1, v2, dzd1, dzd2 = dixon_control(w, z1, z2, xe, ye, c, s, zd1, zd2, delta, ddelta, k1, k2,
                                        v_d[0], v_d[1])
     out = np.empty_like(x)
-    out[0] = v1 * np.cos(x[2]) + d[0]  # (3-1)
-    out[1] = v1 * np.sin(x[2]) + d[1]
+    cq, sq = (c, s) if mode.all_fb else (np.cos(x[2]), np.sin(x[2]))  # theta^ = theta while phi = a
+    out[0] = v1 * cq + d[0]  # (3-1)
+    out[1] = v1 * sq + d[1]
     out[2] = v2 + d[2]
     out[6], out[7] = dzd1, dzd2
     if mode.all_fb:
