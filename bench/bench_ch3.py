@@ -10,6 +10,7 @@ core for the real-time factor, e.g. ``taskset -c 0``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 from pathlib import Path
@@ -53,8 +54,11 @@ def main() -> None:
     ap.add_argument("--draws", type=int, default=1000, help="Monte Carlo batch size")
     ap.add_argument("--loop", type=int, default=20, help="draws run one by one (extrapolated)")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--dt", type=float, default=None, help="RK4 step (default: the paper preset's)")
     args = ap.parse_args()
     cfg = paper_config()
+    if args.dt:
+        cfg = dataclasses.replace(cfg, dt=args.dt)
     ref = stage.reference(cfg)
     cp, bp, pl = stage.controller_params(cfg), stage.bound_params(cfg), stage.plant(cfg)
     dist = stage.disturbances(cfg, args.draws)
@@ -76,6 +80,7 @@ def main() -> None:
     print(f"one by one:            {per_draw:8.3f} s per draw -> {loop_total:8.1f} s for {args.draws} "
           f"(measured on {args.loop})")
     print(f"batch of {args.draws}:        {t_batch:8.3f} s   ({t_batch / args.draws * 1e3:.2f} ms per draw)")
+    print(f"batch throughput:      {args.draws * horizon / t_batch:8.0f} simulated draw-seconds per second")
     print(f"batch vs loop speed-up: {loop_total / t_batch:7.1f}x (goal >= 20x; 1000 draws goal <= 60 s)")
 
 

@@ -776,7 +776,7 @@ def report(cfg: NonholonomicConfig, artifact_dir: Path, paper: dict) -> Section:
     )
     closed = dwell[dwell["status"] != "open at end"]
     sec.summary = {
-        **metrics,
+        **{k: v for k, v in metrics.items() if k not in ("wall_s", "realtime_factor_batch")},  # deterministic
         "ultimate_ball_3_54": bp.ultimate_ball,
         "lambda_u": bp.lambda_u,
         "dwell_rows": int(len(dwell)),
@@ -819,7 +819,7 @@ STAGE = register(
         run=run,
         version="1",
         report=report,
-        report_version="2",
+        report_version="3",
         description="ch. 3 switched controller with dwell-time conditions, Monte Carlo bounds",
     )
 )
