@@ -137,7 +137,7 @@ def _pillar(cid: int, centre: Sequence[float], w: float, height: float, textures
     return bodies
 
 
-def build_world(cid: int, spec: WorldSpec, texture_dir: Path) -> dict[str, list[list[int]]]:
+def build_world(cid: int, spec: WorldSpec, texture_dir: Path) -> dict[str, list]:
     """Populate client ``cid``: floor, textured walls facing in, clutter, landmark pillars.
 
     Returns body ids by role: ``floor``, ``walls``, ``clutter`` (one list each) and

@@ -264,8 +264,9 @@ def _overview(cfg: LandmarksConfig, data: ds.LandmarkDataset) -> np.ndarray:
     try:
         for c in data.landmarks:
             r.add_ring(world.cid, c, cfg.region_radius, width=0.04, rgba=(0.85, 0.1, 0.1, 1))
-        first = data.index.iloc[len(data.split("train")) // 7]
-        lw.place_robot(world.cid, world.robot, first[["x", "y", "theta"]].to_numpy(float))
+        first = data.index[data.index["sequence"] == data.index["sequence"].min()]  # a lap of landmark 1
+        pose = first.iloc[len(first) // 3]
+        lw.place_robot(world.cid, world.robot, pose[["x", "y", "theta"]].to_numpy(float))
         lo, hi = data.landmarks.min(axis=0), data.landmarks.max(axis=0)
         mid = (lo + hi) / 2
         view = r.Camera(800, 450, 45.0, 0.1, 60.0)
@@ -288,7 +289,7 @@ def _fig_overview(cfg: LandmarksConfig, data: ds.LandmarkDataset):
     theta = np.linspace(0, 2 * np.pi, 200)
     for j, (x, y) in enumerate(data.landmarks):
         rf = cfg.region_radius
-        ax_top.plot(x + rf * np.cos(theta), y + rf * np.sin(theta), "r--", lw=0.8,
+        ax_top.plot(x + rf * np.cos(theta), y + rf * np.sin(theta), "r--", lw=0.9, zorder=3,
                     label="feedback region" if j == 0 else None)
         ax_top.plot(x, y, "ks", ms=5, label="landmark" if j == 0 else None)
         ax_top.annotate(f"{j + 1}", (x, y), xytext=(6, 6), textcoords="offset points")
@@ -353,7 +354,9 @@ def report(cfg: LandmarksConfig, artifact_dir: Path, paper: dict) -> Section:
                   "fig_3_1": "Experimental setup (cf. Figure 3-1): rendered world and the driven circles.",
                   "fig_3_1_frames": "Sample camera frames per landmark (train frames are augmented)."},
         audit=audit,
-        summary={k: metrics[k] for k in ("frames", "frames_per_s", "render_s", "centre_in_view_fraction")},
+        summary={"frames": metrics["frames"], "sequences": metrics["sequences"],
+                 "centre_in_view_fraction": metrics["centre_in_view_fraction"],
+                 "max_radius_error_m": metrics["max_radius_error_m"]},
         deviations=("ch3_experiment.md",))
 
 
