@@ -67,13 +67,13 @@ def desired_velocity_outbound(xh0: np.ndarray, xrd: np.ndarray, v_max: float, k_
     beyond the leader along the ray from the origin (see docs/deviations/ch2.md).
     """
     u = xh0 + k_vrd * (xh0 - xrd)
-    return v_max * u / np.maximum(np.linalg.norm(u, axis=-1, keepdims=True), 1e-12)
+    return v_max * u / np.maximum(np.sqrt(np.add.reduce(u * u, axis=-1, keepdims=True)), 1e-12)
 
 
 def desired_velocity_inbound(goal: np.ndarray, xrd: np.ndarray, v_max: float, k_vrd: float) -> np.ndarray:
     """(2-57): ``v_max * k_vrd (x_goal - x_rd) / ||k_vrd (x_goal - x_rd)||``."""
     u = k_vrd * (goal - xrd)
-    return v_max * u / np.maximum(np.linalg.norm(u, axis=-1, keepdims=True), 1e-12)
+    return v_max * u / np.maximum(np.sqrt(np.add.reduce(u * u, axis=-1, keepdims=True)), 1e-12)
 
 
 def leader_desired(t: np.ndarray, a: float, omega: float) -> tuple[np.ndarray, np.ndarray]:
@@ -204,7 +204,6 @@ class Ch2Stats:
     c2_observed: np.ndarray           # max_t ||N_d|| (2-21), the run's c_2
     c_e_observed: np.ndarray          # max_t ||x_0 + x^_0||_inf: Lipschitz constant of x^2 used
     explorer_speed_max: np.ndarray    # max_t commanded explorer speed (Assumption 2.7, v_e_max)
-    escape_time_s: np.ndarray         # first t with a non-finite or > 1e6 m leader state; NaN if none
 
     def draw(self, i: int) -> dict[str, float]:
         """The scalars of draw ``i`` (formation_excess expanded by index)."""
@@ -255,7 +254,7 @@ def longest_run(flag: np.ndarray) -> np.ndarray:
     return (idx - last_false).max(axis=0)
 
 
-Disturbance = Callable[[float], np.ndarray]
+Disturbance = Callable[[np.ndarray], np.ndarray]
 RUNNING_MAXIMA = ("relay_e_loss", "relay_eh_at_exit", "relay_et_at_entry", "leader_eh_at_loss",
                   "leader_et_at_loss", "leader_et_at_service", "leader_e_at_loss", "leader_e_at_service",
                   "leader_e_max", "leader_et_max", "formation_max", "c2_observed", "c_e_observed",
@@ -264,13 +263,18 @@ RUNNING_MAXIMA = ("relay_e_loss", "relay_eh_at_exit", "relay_et_at_entry", "lead
 
 @dataclass(frozen=True)
 class AgentDisturbance:
-    """Independent bounded disturbances for every (draw, agent): ``d(t)`` is (B, A, 2)."""
+    """Independent bounded disturbances for every (draw, agent): ``d(t)`` is (T, B, A, 2)."""
 
     source: SinusoidDisturbance  # B * A rows, row ``b * A + j`` bounded by ``d_bar_j``
     agents: int
 
-    def __call__(self, t: float) -> np.ndarray:
-        return self.source(t).reshape(-1, self.agents, 2)
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        """The source's sum of sinusoids, as one batched matmul over the terms (not einsum)."""
+        src, t = self.source, np.atleast_1d(np.asarray(t, float))
+        s = src.amplitude[:, None, :] * np.sin(2 * np.pi * src.freq_hz[:, None, :] * t[None, :, None]
+                                               + src.phase[:, None, :])
+        d = s @ src.direction  # (B * A, T, terms) @ (B * A, terms, 2)
+        return d.reshape(-1, self.agents, t.size, 2).transpose(2, 0, 1, 3)
 
 
 def agent_disturbance(rng: np.random.Generator, draws: int, bounds: np.ndarray, terms: int = 3,
@@ -283,16 +287,17 @@ def agent_disturbance(rng: np.random.Generator, draws: int, bounds: np.ndarray, 
     return AgentDisturbance(scaled, bounds.size)
 
 
-def simulate(prm: Ch2Params, disturbance: Disturbance, draws: int, record: bool = False
-             ) -> tuple[Ch2Stats, Ch2Record | None]:
+def simulate(prm: Ch2Params, disturbance: Disturbance, draws: int, record: bool = False,
+             block_bytes: int = 8 << 20) -> tuple[Ch2Stats, Ch2Record | None]:
     """Integrate the closed loop with forward Euler on ``t_k = k dt``, k = 0..steps.
 
-    ``disturbance(t)`` returns (draws, A, 2) with ``||d_j|| <= d_bar_j`` (Assumption 2.2).
-    At each step: switching signals and resets from the current state, then controls,
-    then one Euler step. Returns the per-draw :class:`Ch2Stats` and, with ``record``,
-    the trajectories.
+    ``disturbance(t)`` maps times (T,) to (T, draws, A, 2) with ``||d_j|| <= d_bar_j``
+    (Assumption 2.2); it is evaluated in blocks of about ``block_bytes``. At each step:
+    switching signals and resets from the current state, then controls, then one Euler
+    step. Returns the per-draw :class:`Ch2Stats` and, with ``record``, the trajectories.
     """
     n, dt, B, N = prm.steps, prm.dt, draws, prm.n_followers
+    A = 2 + N
     t = np.arange(n + 1) * dt
     x0d_all, x0d_dot_all = leader_desired(t, prm.a, prm.omega)
     p_all, pdot_all = formation_offsets(t, np.asarray(prm.p_body, float), prm.omega)
@@ -301,6 +306,8 @@ def simulate(prm: Ch2Params, disturbance: Disturbance, draws: int, record: bool 
     rho2, com2, turn2 = prm.region_radius ** 2, prm.R_com ** 2, prm.turn_radius ** 2
     literal = prm.plant_drift == "literal"
     rates = np.asarray(prm.guub_rates, float)
+    block = int(max(1, min(n, block_bytes // (B * A * 16))))
+    sq = np.add.reduce  # sums over the follower axis, without the ndarray.sum wrapper
 
     # initial conditions: exact estimates (Assumption 2.6), explorers on their desired paths
     xr = np.tile(np.asarray(prm.x_r_init, float), (B, 1))
@@ -315,86 +322,88 @@ def simulate(prm: Ch2Params, disturbance: Disturbance, draws: int, record: bool 
     E0_sq = float(((xhf[0] - xh0[0] - p_all[0]) ** 2).sum())
     transient = E0_sq * np.exp(-2 * np.outer(t, rates))  # (T, R)
 
-    neg = np.full(B, -np.inf)
-    acc = {k: neg.copy() for k in RUNNING_MAXIMA}
+    # running maxima of squared norms (square roots taken at the end)
+    acc = {k: np.full(B, -np.inf) for k in RUNNING_MAXIMA}
     excess = np.full((B, rates.size), -np.inf)
-    escape = np.full(B, np.nan)
     phi_r = np.zeros((n + 1, B), bool)
     phi_e = np.zeros((n + 1, B), bool)
     if record:
-        A = 2 + N
         rec_x, rec_xh, rec_xd = (np.zeros((n + 1, B, A, 2)) for _ in range(3))
         rec_out = np.zeros((n + 1, B), bool)
 
-    def runmax(name: str, value: np.ndarray, mask: np.ndarray | None = None) -> None:
-        acc[name] = np.maximum(acc[name], value if mask is None else np.where(mask, value, -np.inf))
+    def runmax(name: str, value_sq: np.ndarray, mask: np.ndarray | None = None) -> None:
+        np.maximum(acc[name], value_sq if mask is None else np.where(mask, value_sq, -np.inf), out=acc[name])
 
-    def norm(v: np.ndarray) -> np.ndarray:
-        return np.sqrt((v * v).sum(-1))
+    def dist2(v: np.ndarray) -> np.ndarray:  # squared planar norm; explicit: a reduce over 2 is slow
+        return v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1]
 
     with np.errstate(over="ignore", invalid="ignore"):
         for k in range(n + 1):
-            tk = t[k]
             x0d, x0d_dot, p, pdot = x0d_all[k], x0d_dot_all[k], p_all[k], pdot_all[k]
             # --- switching signals and reset maps (2.2.3) ---
-            dc = xr - center
-            fb = (dc * dc).sum(-1) <= rho2
+            fb = dist2(xr - center) <= rho2
             x_r0 = x0 - xr
-            com = (x_r0 * x_r0).sum(-1) <= com2
-            entering = fb & ~fb_prev
-            if entering.any():
-                runmax("relay_et_at_entry", norm(xr - xhr), entering)
-                runmax("relay_e_loss", norm(xr - xrd), entering)
+            r0_sq = dist2(x_r0)
+            com = r0_sq <= com2
+            turning = outbound & (r0_sq <= turn2)
+            if (fb ^ fb_prev).any() or (com ^ com_prev).any() or turning.any():
+                entering, leaving = fb & ~fb_prev, fb_prev & ~fb
+                serviced, lost = com & ~com_prev, com_prev & ~com
+                runmax("relay_et_at_entry", dist2(xr - xhr), entering)
+                runmax("relay_e_loss", dist2(xr - xrd), entering)
                 to_out = entering & ~outbound
-                outbound |= to_out
+                outbound = outbound | to_out
                 xrd = np.where(to_out[:, None], xr, xrd)  # x_rd <- x^_r (= x_r after the reset)
-            xhr = reset_relay(xr, xhr, fb)  # feedback available: the estimate is the state
-            turning = outbound & ((x_r0 * x_r0).sum(-1) <= turn2)
-            if turning.any():
-                outbound &= ~turning
+                xhr = reset_relay(xr, xhr, fb)
+                outbound = outbound & ~turning
                 xrd = np.where(turning[:, None], xhr, xrd)
-            leaving = ~fb & fb_prev
-            if leaving.any():
-                runmax("relay_eh_at_exit", norm(xhr - xrd), leaving)
-            serviced = com & ~com_prev
-            if serviced.any():
-                runmax("leader_et_at_service", norm(x0 - xh0), serviced)
-                runmax("leader_e_at_service", norm(x0 - x0d), serviced)
+                runmax("relay_eh_at_exit", dist2(xhr - xrd), leaving)
+                runmax("leader_et_at_service", dist2(x0 - xh0), serviced)
+                runmax("leader_e_at_service", dist2(x0 - x0d), serviced)
                 xh0 = reset_leader(xhr, x_r0, xh0, serviced)
                 if prm.follower_reset:
                     xhf = reset_followers(xh0, xf - x0[:, None], xhf, serviced)
-            lost = ~com & com_prev
-            if lost.any():
-                runmax("leader_eh_at_loss", norm(xh0 - x0d), lost)
-                runmax("leader_et_at_loss", norm(x0 - xh0), lost)
-                runmax("leader_e_at_loss", norm(x0 - x0d), lost)
+                runmax("leader_eh_at_loss", dist2(xh0 - x0d), lost)
+                runmax("leader_et_at_loss", dist2(x0 - xh0), lost)
+                runmax("leader_e_at_loss", dist2(x0 - x0d), lost)
+            elif fb.all():
+                xhr = xr  # feedback available: the estimate is the state
+            elif fb.any():
+                xhr = reset_relay(xr, xhr, fb)
             fb_prev, com_prev = fb, com
             phi_r[k], phi_e[k] = fb, com
-            # --- controls ---
-            xrd_dot = np.where(outbound[:, None],
-                               desired_velocity_outbound(xh0, xrd, prm.v_r_max, prm.k_vrd),
-                               desired_velocity_inbound(center, xrd, prm.v_r_max, prm.k_vrd))
-            v_r = np.where(fb[:, None], relay_control_feedback(xr - xrd, xrd_dot, prm.k_r, prm.d_r_bar),
-                           relay_control_estimate(xhr - xrd, xrd_dot, prm.k_r_hat))
+            # --- controls (each branch is the np.where of both, without computing the unused one) ---
+            if outbound.all():
+                xrd_dot = desired_velocity_outbound(xh0, xrd, prm.v_r_max, prm.k_vrd)
+            elif not outbound.any():
+                xrd_dot = desired_velocity_inbound(center, xrd, prm.v_r_max, prm.k_vrd)
+            else:
+                xrd_dot = np.where(outbound[:, None],
+                                   desired_velocity_outbound(xh0, xrd, prm.v_r_max, prm.k_vrd),
+                                   desired_velocity_inbound(center, xrd, prm.v_r_max, prm.k_vrd))
+            if not fb.any():
+                v_r = relay_control_estimate(xhr - xrd, xrd_dot, prm.k_r_hat)
+                runmax("relay_e_loss", dist2(xr - xrd))
+            else:
+                v_r = np.where(fb[:, None], relay_control_feedback(xr - xrd, xrd_dot, prm.k_r, prm.d_r_bar),
+                               relay_control_estimate(xhr - xrd, xrd_dot, prm.k_r_hat))
+                runmax("relay_e_loss", dist2(xr - xrd), ~fb)
             v0 = leader_control(xh0, x0d, x0d_dot, prm.k_e0_hat)
             xh0_dot = drift_square(xh0) + v0                       # observer (2-11)
             v_f = follower_control(xhf, xh0, p, lap, prm.k_ef_hat)  # (2-19); 2.4: no follower drift
             # --- observations at t_k ---
-            runmax("relay_e_loss", norm(xr - xrd), ~fb)
-            e0 = norm(x0 - x0d)
-            runmax("leader_e_max", e0)
-            runmax("leader_et_max", norm(x0 - xh0))
+            e0 = x0 - x0d
+            et0 = x0 - xh0
+            runmax("leader_e_max", dist2(e0))
+            runmax("leader_et_max", dist2(et0))
             E = xhf - xh0[:, None] - p                              # (2-12), stacked
-            E_sq = (E * E).sum((1, 2))
-            runmax("formation_max", np.sqrt(E_sq))
-            excess = np.maximum(excess, E_sq[:, None] - transient[k])
+            E_sq = sq(dist2(E), axis=-1)
+            runmax("formation_max", E_sq)
+            np.maximum(excess, E_sq[:, None] - transient[k], out=excess)
             N_d = xh0_dot[:, None] + pdot                           # -N_d of (2-21) with f = 0
-            runmax("c2_observed", np.sqrt((N_d * N_d).sum((1, 2))))
-            runmax("c_e_observed", np.abs(x0 + xh0).max(-1))
-            runmax("explorer_speed_max", np.maximum(norm(xh0_dot), norm(v_f).max(-1)))
-            gone = np.isnan(escape) & ~(e0 < 1e6)
-            if gone.any():
-                escape[gone] = tk
+            runmax("c2_observed", sq(dist2(N_d), axis=-1))
+            runmax("c_e_observed", np.abs(x0 + xh0).max(-1) ** 2)
+            runmax("explorer_speed_max", np.maximum(dist2(xh0_dot), dist2(v_f).max(-1)))
             if record:
                 rec_x[k, :, 0], rec_x[k, :, 1], rec_x[k, :, 2:] = xr, x0, xf
                 rec_xh[k, :, 0], rec_xh[k, :, 1], rec_xh[k, :, 2:] = xhr, xh0, xhf
@@ -403,7 +412,9 @@ def simulate(prm: Ch2Params, disturbance: Disturbance, draws: int, record: bool 
             if k == n:
                 break
             # --- one Euler step ---
-            d = disturbance(tk)
+            if k % block == 0:
+                d_block = disturbance(t[k:min(k + block, n)])
+            d = d_block[k % block]
             xr = xr + dt * (v_r + d[:, RELAY])
             xhr = xhr + dt * v_r                                   # observer (2-6), f_r = 0
             xrd = xrd + dt * xrd_dot
@@ -413,8 +424,9 @@ def simulate(prm: Ch2Params, disturbance: Disturbance, draws: int, record: bool 
             xf = xf + dt * (v_f + d[:, 2:])
             xhf = xhf + dt * v_f                                   # observer (2-10), no drift
 
+    roots = {k: np.where(v >= 0, np.sqrt(np.maximum(v, 0.0)), -np.inf) for k, v in acc.items()}
     stats = Ch2Stats(relay_loss_max_s=longest_run(~phi_r) * dt, leader_loss_max_s=longest_run(~phi_e) * dt,
-                     formation_excess=excess, escape_time_s=escape, **acc)
+                     formation_excess=excess, **roots)
     if not record:
         return stats, None
     return stats, Ch2Record(t=t, x=rec_x, xh=rec_xh, xd=rec_xd, p=p_all, phi_r=phi_r, phi_e=phi_e,

@@ -31,7 +31,7 @@ def test_relay_feedback_loop_decays_at_k_r_despite_the_disturbance():
     worst = 0.0
     for k in range(len(t) - 1):
         v = rx.relay_control_feedback(x - xrd[k], xrd_dot[k], k_r, d_bar)
-        x = x + dt * (v + d(t[k])[:, 0])
+        x = x + dt * (v + d(t[k])[0, :, 0])
         bound = e0 * np.exp(-k_r * t[k + 1]) + 2 * d_bar * dt  # one step of sgn chatter
         worst = max(worst, np.linalg.norm(x - xrd[k + 1]) - bound)
     assert worst <= 0.0
@@ -122,7 +122,6 @@ def test_paper_run_events_and_bounded_errors():
     np.testing.assert_allclose(ev["feedback_region_entry"][:4], [0, 19, 34, 49], atol=2.5)
     np.testing.assert_allclose(ev["service"][:4], [8, 25, 40, 57], atol=3.5)
     assert stats.leader_et_at_service[0] < 0.05 and stats.relay_e_loss[0] < 0.05
-    assert np.isnan(stats.escape_time_s[0])
     err = rec.errors()
     np.testing.assert_allclose(err["e_tilde"][:, 0, 0], rec.x[:, 0, 0] - rec.xh[:, 0, 0])
 
