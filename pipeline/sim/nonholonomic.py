@@ -126,19 +126,17 @@ class ProjectionBox:
     hi: np.ndarray
     layer: float
 
-    def contains(self, x: Arr, y: Arr, th: Arr) -> Arr:
-        """Whether (x, y, theta) lies in the box (where (3-76) holds under projection)."""
-        lo, hi = self.lo, self.hi
-        return ((x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1])
-                & (th >= lo[2]) & (th <= hi[2]))
+    def contains(self, q: Arr) -> Arr:
+        """Whether poses q (3, ...) lie in the box (where (3-76) holds under projection)."""
+        shape = (3,) + (1,) * (np.ndim(q) - 1)
+        return np.all((q >= self.lo.reshape(shape)) & (q <= self.hi.reshape(shape)), axis=0)
 
 
 def region_membership(x: Arr, y: Arr, centers: np.ndarray, radius: float) -> tuple[Arr, Arr]:
     """phi (Definition 3.1): True where (x, y) lies in a feedback disc F_j; and the index of
     the nearest centre."""
     d2 = (np.asarray(x)[..., None] - centers[:, 0]) ** 2 + (np.asarray(y)[..., None] - centers[:, 1]) ** 2
-    j = d2.argmin(axis=-1)
-    return np.take_along_axis(d2, j[..., None], axis=-1)[..., 0] <= radius ** 2, j
+    return d2.min(axis=-1) <= radius ** 2, d2.argmin(axis=-1)
 
 
 def _turn_curve(dpsi: float, T: float, speed: float, n: int = 4001) -> tuple[np.ndarray, np.ndarray]:
@@ -322,6 +320,13 @@ class Mode:
                    k2=np.where(fb, cp.k_s, cp.k2_hat), gain=np.where(fb, 2 * cp.k_n2, 0.0),
                    all_fb=bool(np.all(fb)), all_u=not np.any(fb))
 
+    def first(self) -> Mode:
+        """Draw 0's parameters as Python scalars (numpy scalar arithmetic is several times
+        cheaper than on 1-element arrays, which is what a single run is made of)."""
+        return Mode(fb=bool(self.fb[0]), alpha=float(self.alpha[0]), rate=float(self.rate[0]),
+                    eps=float(self.eps[0]), k1=float(self.k1[0]), k2=float(self.k2[0]),
+                    gain=float(self.gain[0]), all_fb=self.all_fb, all_u=self.all_u)
+
 
 def switched_rhs(x: Arr, q_d: Arr, v_d: Arr, d: Arr, mode: Mode, tau: Arr, cp: ControllerParams,
                  box: ProjectionBox) -> tuple[Arr, Arr, Arr, Arr]:
@@ -354,7 +359,9 @@ def switched_rhs(x: Arr, q_d: Arr, v_d: Arr, d: Arr, mode: Mode, tau: Arr, cp: C
     if mode.all_fb:
         out[3:6] = out[0:3]
         return out, v1, v2, np.zeros_like(v1)
-    proj, p = project(x[3:6], np.stack([v1 * c, v1 * s, v2]), box.lo[:, None], box.hi[:, None], box.layer)
+    shape = (3,) + (1,) * (x.ndim - 1)
+    proj, p = project(x[3:6], np.stack([v1 * c, v1 * s, v2]), box.lo.reshape(shape), box.hi.reshape(shape),
+                      box.layer)
     out[3:6] = np.where(mode.fb, out[0:3], proj)
     return out, v1, v2, p.max(axis=0)
 
@@ -400,6 +407,7 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
     qd, vd = ref.q_d.T.copy(), ref.v_d.T.copy()
     fb = np.zeros(N, dtype=bool)
     mode = Mode.of(fb, cp)
+    mode_1 = mode.first()
     t_sw, rho_sq = np.zeros(N), np.zeros(N)
     worst = {n: np.zeros(N) for n in WORST_FIELDS}
     stats = {"v1_max_u": np.zeros(N), "proj_max": np.zeros(N), "outside_box_steps": np.zeros(N, dtype=int),
@@ -410,7 +418,16 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
               "v": np.empty((T, 2)), "zd_norm": np.empty(T), "delta": np.empty(T),
               "bound_e": np.full(T, np.nan), "bound_ehat": np.full(T, np.nan),
               "bound_etilde": np.full(T, np.nan)} if record is not None else {})
-    dc, c0 = np.zeros((3, 0, N)), -1
+    dc, c0, base = np.zeros((3, 0, N)), -1, 0
+
+    def rhs(xs: Arr, i: int, ts: Arr) -> tuple[Arr, Arr, Arr, Arr]:
+        """switched_rhs at reference index i; a single draw runs on scalars."""
+        if N > 1:
+            return switched_rhs(xs, qd[:, i], vd[:, i], dc[:, i - base], mode, ts, cp, plant.box)
+        out, v1, v2, p = switched_rhs(xs[:, 0], qd[:, i], vd[:, i], dc[:, i - base, 0], mode_1, float(ts[0]),
+                                      cp, plant.box)
+        return out[:, None], v1, v2, p
+
     for k in progress(range(T)):
         i0 = 2 * k
         if i0 // (2 * chunk) != c0:
@@ -423,6 +440,7 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
         if switched.any():
             fb = inside
             mode = Mode.of(fb, cp)
+            mode_1 = mode.first()
             arrive = switched & fb
             x[3:6] = np.where(arrive, x[0:3], x[3:6])  # reset map psi: q^ <- q
             c, s = np.cos(x[5]), np.sin(x[5])
@@ -461,9 +479,9 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
         zd_n = np.hypot(x[6], x[7])
         delta_now = delta_profile(tau, mode.alpha, mode.rate, mode.eps)[0]
         np.maximum(stats["zd_norm_dev"], np.abs(zd_n - delta_now), out=stats["zd_norm_dev"])
-        stats["outside_box_steps"] += ~plant.box.contains(x[0], x[1], x[2])
-        ia = i0 - base
-        k1, v1, v2, p1 = switched_rhs(x, qd[:, i0], vd[:, i0], dc[:, ia], mode, tau, cp, plant.box)
+        stats["outside_box_steps"] += ~plant.box.contains(x[0:3])
+        k1, v1, v2, p1 = rhs(x, i0, tau)
+        v1, v2 = np.atleast_1d(v1, v2)
         np.maximum(stats["v1_max_u"], np.where(u, np.abs(v1), 0.0), out=stats["v1_max_u"])
         if record is not None:
             r = record
@@ -476,11 +494,9 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
                 trace["bound_ehat"][k], trace["bound_etilde"][k] = b_eh[r], b_et[r]
         if k == steps:
             break
-        im, ie, box = i0 + 1, i0 + 2, plant.box
-        k2 = switched_rhs(x + dt / 2 * k1, qd[:, im], vd[:, im], dc[:, ia + 1], mode, tau + dt / 2, cp, box)
-        k3 = switched_rhs(x + dt / 2 * k2[0], qd[:, im], vd[:, im], dc[:, ia + 1], mode, tau + dt / 2, cp,
-                          box)
-        k4 = switched_rhs(x + dt * k3[0], qd[:, ie], vd[:, ie], dc[:, ia + 2], mode, tau + dt, cp, box)
+        k2 = rhs(x + dt / 2 * k1, i0 + 1, tau + dt / 2)
+        k3 = rhs(x + dt / 2 * k2[0], i0 + 1, tau + dt / 2)
+        k4 = rhs(x + dt * k3[0], i0 + 2, tau + dt)
         x = x + dt / 6 * (k1 + 2 * k2[0] + 2 * k3[0] + k4[0])
         np.maximum(stats["proj_max"], np.maximum.reduce([p1, k2[3], k3[3], k4[3]]), out=stats["proj_max"])
     ev = {f: np.concatenate(v) if v else np.zeros(0) for f, v in events.items()}
