@@ -43,6 +43,7 @@ class LMResult:
     epochs: int
     stop: str  # "goal" | "validation" | "mu_max" | "max_epochs"
     curve: np.ndarray  # (epochs + 1, 3): train, val, test MSE per epoch (epoch 0 = start)
+    mu: np.ndarray  # (epochs + 1,): damping after each epoch
     wall_s: float
 
 
@@ -68,7 +69,7 @@ def levenberg_marquardt(
     mu, fails, stop, epoch = options.mu, 0, "max_epochs", 0
     val, test = held_out(p) if held_out else (np.nan, np.nan)
     best_val, best_p, best_epoch = val, p.copy(), 0
-    curve = [(perf, val, test)]
+    curve, mus = [(perf, val, test)], [mu]
     eye = np.eye(p.size)
     while epoch < options.max_epochs:
         if perf < options.goal:
@@ -91,6 +92,7 @@ def levenberg_marquardt(
         epoch += 1
         val, test = held_out(p) if held_out else (np.nan, np.nan)
         curve.append((perf, val, test))
+        mus.append(mu)
         if held_out is None or val < best_val:
             best_val, best_p, best_epoch, fails = val, p.copy(), epoch, 0
         else:
@@ -106,6 +108,7 @@ def levenberg_marquardt(
         epochs=epoch,
         stop=stop,
         curve=np.array(curve),
+        mu=np.array(mus),
         wall_s=time.perf_counter() - start,
     )
 

@@ -22,7 +22,7 @@ retraining:
   latency: paper                        # paper: its durations (12.4 s, 5.9 s); measured: our LM wall time
   reference: ${paper.ch4.retraining}    # section 4.5: 25 -> 37.4 s and 62.4 -> 68.3 s
   lm:                                   # same trainer as drift_pretrain (trainlm conventions)
-    goal: ${paper.ch4.training.target_mse}
+    goal: 1.0e-4                        # ours, as drift_pretrain (paper: 1e-3, see docs/deviations/ch4.md)
     mu: 1.0e-3
     mu_dec: 0.1
     mu_inc: 10.0
