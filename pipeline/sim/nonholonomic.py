@@ -389,20 +389,50 @@ class LoopResult:
     trace: dict[str, Arr] = field(default_factory=dict)
 
 
+def _chunk_statistics(xs: Arr, q_d: Arr, fb: Arr, tau: Arr, rho_sq: Arr, v1: Arr, cp: ControllerParams,
+                      bp: bnd.BoundParams, box: ProjectionBox) -> tuple[dict[str, Arr], dict[str, Arr]]:
+    """Bounds and audit signals for a block of steps at once (arrays are (steps, ..., N)).
+
+    ``xs`` (n, 8, N) are the states at the step starts, ``q_d`` (n, 3) the reference there.
+    Returns per-step signals (norms, bounds, delta_d, ||z_d||) and the ratios observed/bound
+    (0 where a bound does not apply).
+    """
+    qd = q_d[:, :, None]
+    e_n = np.sqrt(((xs[:, 0:3] - qd) ** 2).sum(axis=1))
+    eh_n = np.sqrt(((xs[:, 3:6] - qd) ** 2).sum(axis=1))
+    et_n = np.sqrt(((xs[:, 0:3] - xs[:, 3:6]) ** 2).sum(axis=1))
+    b_e = bnd.error_bound_a(rho_sq, tau, bp)
+    b_eh = bnd.error_bound_u(rho_sq, tau, bp)
+    b_et = bnd.estimation_bound(tau, bp)
+    u = ~fb
+    ratios = {}
+    for name, obs, b, on in (("e_3_54", e_n, b_e, fb), ("ehat_3_63", eh_n, b_eh, u),
+                             ("etilde_3_76", et_n, b_et, u & (tau > 0)), ("e_3_77", e_n, b_eh + b_et, u)):
+        ratios[name] = np.where(on, obs / np.where(on, b, 1.0), 0.0)
+    delta = delta_profile(tau, np.where(fb, cp.alpha0, cp.alpha2), np.where(fb, cp.alpha1, cp.alpha3),
+                          np.where(fb, cp.eps1, cp.eps2))[0]
+    signals = {"zd_norm": np.hypot(xs[:, 6], xs[:, 7]), "delta": delta, "bound_e": np.where(fb, b_e, np.nan),
+               "bound_ehat": np.where(u, b_eh, np.nan), "bound_etilde": np.where(u, b_et, np.nan),
+               "outside": ~box.contains(np.moveaxis(xs[:, 0:3], 1, 0)), "v1_u": np.where(u, np.abs(v1), 0.0)}
+    return signals, ratios
+
+
 def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams, plant: Plant,
-             disturbance: Callable[[Arr], Arr], record: int | None = 0, chunk: int = 500,
+             disturbance: Callable[[Arr], Arr], record: int | None = 0, chunk: int = 250,
              progress: Callable = lambda it: it) -> LoopResult:
     """Run the switched closed loop (3-1), (3-29), (3-11), psi for a batch of draws.
 
     ``q0`` is (N, 3); ``disturbance(t)`` maps times (C,) to d (N, C, 3). Fixed-step RK4
     with ``dt = 2 ref.h`` (the reference grid holds the RK stage times). phi is sampled
-    at the start of each step and held over it, so switch times lie on the grid. At each
-    step the bounds (3-54), (3-63), (3-76) and (3-77) = (3-63) + (3-76) are evaluated from
-    the composite errors stored at the last switch.
+    at the start of each step and held over it, so switch times lie on the grid. The
+    bounds (3-54), (3-63), (3-76) and (3-77) = (3-63) + (3-76) are evaluated at every step
+    start from the composite errors stored at the last switch (in blocks of ``chunk``
+    steps, which also sets how much disturbance is drawn at once).
     """
     q0 = np.asarray(q0, dtype=float)
     N, dt = len(q0), 2 * ref.h
     steps = (len(ref.t) - 1) // 2
+    T = steps + 1
     x = np.concatenate([q0.T, q0.T, np.zeros((2, N))])
     qd, vd = ref.q_d.T.copy(), ref.v_d.T.copy()
     fb = np.zeros(N, dtype=bool)
@@ -413,12 +443,12 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
     stats = {"v1_max_u": np.zeros(N), "proj_max": np.zeros(N), "outside_box_steps": np.zeros(N, dtype=int),
              "zd_norm_dev": np.zeros(N)}
     events: dict[str, list[Arr]] = {f: [] for f in EVENT_FIELDS}
-    T = steps + 1
     trace = ({"q": np.empty((T, 3)), "q_hat": np.empty((T, 3)), "phi": np.empty(T, dtype=bool),
-              "v": np.empty((T, 2)), "zd_norm": np.empty(T), "delta": np.empty(T),
-              "bound_e": np.full(T, np.nan), "bound_ehat": np.full(T, np.nan),
-              "bound_etilde": np.full(T, np.nan)} if record is not None else {})
-    dc, c0, base = np.zeros((3, 0, N)), -1, 0
+              "v": np.empty((T, 2)), "zd_norm": np.empty(T), "delta": np.empty(T), "bound_e": np.empty(T),
+              "bound_ehat": np.empty(T), "bound_etilde": np.empty(T)} if record is not None else {})
+    buf_x, buf_v = np.empty((chunk, 8, N)), np.empty((chunk, 2, N))
+    buf_tau, buf_rho, buf_fb = np.empty((chunk, N)), np.empty((chunk, N)), np.empty((chunk, N), dtype=bool)
+    dc, base = np.zeros((3, 0, N)), 0
 
     def rhs(xs: Arr, i: int, ts: Arr) -> tuple[Arr, Arr, Arr, Arr]:
         """switched_rhs at reference index i; a single draw runs on scalars."""
@@ -428,11 +458,26 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
                                       cp, plant.box)
         return out[:, None], v1, v2, p
 
+    def flush(k0: int, n: int) -> None:
+        sig, ratios = _chunk_statistics(buf_x[:n], ref.q_d[2 * k0: 2 * (k0 + n): 2], buf_fb[:n], buf_tau[:n],
+                                        buf_rho[:n], buf_v[:n, 0], cp, bp, plant.box)
+        for name, r in ratios.items():
+            np.maximum(worst[name], r.max(axis=0), out=worst[name])
+        dev = np.abs(sig["zd_norm"] - sig["delta"]).max(axis=0)
+        np.maximum(stats["zd_norm_dev"], dev, out=stats["zd_norm_dev"])
+        np.maximum(stats["v1_max_u"], sig["v1_u"].max(axis=0), out=stats["v1_max_u"])
+        stats["outside_box_steps"] += sig["outside"].sum(axis=0)
+        if record is not None:
+            rows, r = slice(k0, k0 + n), record
+            trace["q"][rows], trace["q_hat"][rows] = buf_x[:n, 0:3, r], buf_x[:n, 3:6, r]
+            trace["phi"][rows], trace["v"][rows] = buf_fb[:n, r], buf_v[:n, :, r]
+            for name in ("zd_norm", "delta", "bound_e", "bound_ehat", "bound_etilde"):
+                trace[name][rows] = sig[name][:, r]
+
     for k in progress(range(T)):
-        i0 = 2 * k
-        if i0 // (2 * chunk) != c0:
-            c0 = i0 // (2 * chunk)
-            base = 2 * chunk * c0
+        i0, row = 2 * k, k % chunk
+        if row == 0:
+            base = i0
             dc = np.ascontiguousarray(disturbance(ref.t[base: base + 2 * chunk + 1]).transpose(2, 1, 0))
         t = ref.t[i0]
         inside, region = region_membership(x[0], x[1], plant.centers, plant.radius)
@@ -461,37 +506,11 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
             for name, val in zip(EVENT_FIELDS, values):
                 events[name].append(np.asarray(val))
         tau = t - t_sw
-        e_n = np.sqrt(((x[0:3] - qd[:, i0, None]) ** 2).sum(axis=0))
-        u = ~fb
-        checks = []
-        if not mode.all_u:
-            b_e = bnd.error_bound_a(rho_sq, tau, bp)
-            checks.append(("e_3_54", e_n, b_e, fb))
-        if not mode.all_fb:
-            eh_n = np.sqrt(((x[3:6] - qd[:, i0, None]) ** 2).sum(axis=0))
-            et_n = np.sqrt(((x[0:3] - x[3:6]) ** 2).sum(axis=0))
-            b_eh = bnd.error_bound_u(rho_sq, tau, bp)
-            b_et = bnd.estimation_bound(tau, bp)
-            checks += [("ehat_3_63", eh_n, b_eh, u), ("etilde_3_76", et_n, b_et, u & (tau > 0)),
-                       ("e_3_77", e_n, b_eh + b_et, u)]
-        for name, obs, b, on in checks:
-            np.maximum(worst[name], np.where(on, obs / np.where(on, b, 1.0), 0.0), out=worst[name])
-        zd_n = np.hypot(x[6], x[7])
-        delta_now = delta_profile(tau, mode.alpha, mode.rate, mode.eps)[0]
-        np.maximum(stats["zd_norm_dev"], np.abs(zd_n - delta_now), out=stats["zd_norm_dev"])
-        stats["outside_box_steps"] += ~plant.box.contains(x[0:3])
         k1, v1, v2, p1 = rhs(x, i0, tau)
-        v1, v2 = np.atleast_1d(v1, v2)
-        np.maximum(stats["v1_max_u"], np.where(u, np.abs(v1), 0.0), out=stats["v1_max_u"])
-        if record is not None:
-            r = record
-            trace["q"][k], trace["q_hat"][k], trace["phi"][k] = x[0:3, r], x[3:6, r], fb[r]
-            trace["v"][k] = v1[r], v2[r]
-            trace["zd_norm"][k], trace["delta"][k] = zd_n[r], delta_now[r]
-            if fb[r]:
-                trace["bound_e"][k] = b_e[r]
-            else:
-                trace["bound_ehat"][k], trace["bound_etilde"][k] = b_eh[r], b_et[r]
+        buf_x[row], buf_tau[row], buf_rho[row], buf_fb[row] = x, tau, rho_sq, fb
+        buf_v[row, 0], buf_v[row, 1] = v1, v2
+        if row == chunk - 1 or k == steps:
+            flush(k - row, row + 1)
         if k == steps:
             break
         k2 = rhs(x + dt / 2 * k1, i0 + 1, tau + dt / 2)
