@@ -295,11 +295,24 @@ def render_frames(cid: int, cam: r.Camera, mount: Mount, robot: int, q: np.ndarr
         img = r.render(cid, cam, eye[i], target[i], light_direction=aug.light_direction[i],
                        ambient=float(aug.ambient[i]), diffuse=float(aug.diffuse[i]))
         if aug.gain[i] != 1.0 or aug.noise_std[i] > 0:
-            noise = np.random.default_rng(int(aug.noise_seed[i])).standard_normal(img.shape, np.float32)
-            img = img * np.float32(aug.gain[i]) + noise * np.float32(aug.noise_std[i])
-            img = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+            noise = sensor_noise(int(aug.noise_seed[i]), img.shape, float(aug.noise_std[i]))
+            img = np.clip(np.rint(img * np.float32(aug.gain[i]) + noise), 0, 255).astype(np.uint8)
         out[i] = img
     return out
+
+
+_TRIANGULAR_STD = np.sqrt(2 * (256**2 - 1) / 12)  # of the sum of two uniform bytes
+
+
+def sensor_noise(seed: int, shape: tuple[int, ...], std: float) -> np.ndarray:
+    """Zero-mean pixel noise with standard deviation ``std`` (float32, ``shape``).
+
+    The sum of two uniform random bytes (a triangular distribution, bell-like and
+    bounded): a tenth of the cost of Gaussian draws, which dominated the render time.
+    """
+    n = int(np.prod(shape))
+    raw = np.frombuffer(np.random.default_rng(seed).bytes(2 * n), np.uint8).reshape(2, *shape)
+    return (raw[0].astype(np.float32) + raw[1] - np.float32(255)) * np.float32(std / _TRIANGULAR_STD)
 
 
 class Renderer:

@@ -14,7 +14,7 @@ from pipeline import render as r
 from pipeline.config import validate
 from pipeline.dataset import IMAGES, LandmarkDataset
 from pipeline.errors import ConfigError, DataError
-from pipeline.landmark_world import Renderer, camera_pose, in_image, landmark_centre_pixels
+from pipeline.landmark_world import Renderer, camera_pose, in_image, landmark_centre_pixels, sensor_noise
 from pipeline.stage import StageContext
 from pipeline.stages import landmarks as stage
 
@@ -109,6 +109,13 @@ def test_augmentation_only_on_train_frames(smoke):
     train = (data.index["split"] == "train").to_numpy()
     assert (aug.noise_std[train] > 0).all() and (aug.noise_std[~train] == 0).all()
     assert (aug.gain[~train] == 1).all() and np.unique(aug.gain[train]).size == train.sum()
+
+
+def test_sensor_noise_is_seeded_zero_mean_with_the_requested_spread():
+    a, b = sensor_noise(5, (200, 96, 3), 3.0), sensor_noise(5, (200, 96, 3), 3.0)
+    np.testing.assert_array_equal(a, b)
+    assert abs(a.mean()) < 0.05 and a.std() == pytest.approx(3.0, rel=0.02)
+    assert not np.array_equal(a, sensor_noise(6, (200, 96, 3), 3.0))
 
 
 def test_corrupted_stage_output_fails_at_load(smoke, tmp_path):
