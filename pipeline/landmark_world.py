@@ -259,7 +259,7 @@ class Augment:
     ambient: np.ndarray          # (N,)
     diffuse: np.ndarray          # (N,)
     gain: np.ndarray             # (N,) brightness multiplier
-    noise_std: np.ndarray        # (N,) grey levels, additive Gaussian
+    noise_std: np.ndarray        # (N,) grey levels, additive zero-mean noise (sensor_noise)
     noise_seed: np.ndarray       # (N,) uint64
 
     def take(self, rows: slice) -> Augment:

@@ -29,7 +29,7 @@ augment:                  # applied where a split has augment: true
   light_jitter: 0.5       # light direction perturbation (per component)
   ambient: [0.45, 0.75]   # ambient coefficient range (diffuse = 0.95 - ambient)
   gain: [0.8, 1.2]        # brightness multiplier range
-  noise_std: 3.0          # grey levels, additive Gaussian
+  noise_std: 3.0          # grey levels: std of additive zero-mean (triangular) pixel noise
 # Splits are by sequence. A sequence k of a split uses radius r + radius_offsets_m[k mod n],
 # starting phase phase_offset_deg + 360 k / sequences, and its own disturbance seed.
 # Test (and val) radii and phases differ from training; all radii are <= r (inside the region).
