@@ -360,5 +360,5 @@ def report(cfg: LandmarksConfig, artifact_dir: Path, paper: dict) -> Section:
         deviations=("ch3_experiment.md",))
 
 
-STAGE = register(Stage(name="landmarks", schema=LandmarksConfig, run=run, version="1", report=report,
+STAGE = register(Stage(name="landmarks", schema=LandmarksConfig, run=run, version="2", report=report,
                        description="PyBullet landmark world and rendered pose dataset (Section 3.4)"))
