@@ -152,7 +152,7 @@ def _turn_curve(dpsi: float, T: float, speed: float, n: int = 4001) -> tuple[np.
 @dataclass(frozen=True)
 class Reference:
     """The desired trajectory on a uniform grid ``t`` (step ``h``): q_d (M, 3), v_d (M, 2),
-    v_d' (M, 2); ``visits`` are the corner (landmark) indices passed, in order."""
+    v_d' (M, 2)."""
 
     t: np.ndarray
     q_d: np.ndarray
@@ -180,9 +180,11 @@ def tour_schedule(waypoints: np.ndarray, speed: float, omega_peak: float
         if abs(dpsi[k]) < 1e-12:
             curves.append(None)
             continue
+        if abs(np.sin(dpsi[k])) < 1e-9:
+            raise ValueError(f"waypoint {k} reverses the tour (a U-turn): choose another order")
         T[k] = 2 * abs(dpsi[k]) / omega_peak
         pos, psi = _turn_curve(dpsi[k], T[k], speed)
-        setback[k] = pos[-1, 1] / np.sin(dpsi[k]) if abs(np.sin(dpsi[k])) > 1e-9 else pos[-1, 0] / 2
+        setback[k] = pos[-1, 1] / np.sin(dpsi[k])  # the turn is symmetric about the corner's bisector
         curves.append((pos, psi))
     straight = np.linalg.norm(edges, axis=1) - setback - np.roll(setback, -1)
     if np.any(straight < 0):

@@ -151,3 +151,20 @@ def test_batched_draws_match_one_by_one(ref):
                              nh.Plant(WP, 0.8, BOX), one)
         for name in nh.WORST_FIELDS:
             assert single.worst[name][0] == pytest.approx(batch.worst[name][n], rel=1e-9, abs=1e-12)
+
+
+def test_projection_keeps_the_estimate_in_the_known_set(ref):
+    """A heading cap below the tour's last legs makes (3-11)'s projection act while phi = u."""
+    box = nh.ProjectionBox(lo=BOX.lo, hi=np.array([8.0, 5.0, 4.0]), layer=0.5)
+    dist = sinusoid_disturbance(np.random.default_rng(0), 1, 3, DBAR)
+    res = nh.simulate(ref, ref.q_d[:1] + 0.05, CP, BP, nh.Plant(WP, 0.8, box), dist)
+    u = ~res.trace["phi"]
+    assert res.stats["proj_max"][0] > 0
+    assert res.trace["q_hat"][u, 2].max() <= 4.0 + 0.5 + 1e-9
+    assert res.trace["q"][u, 2].max() > 4.1  # the true heading leaves the set (the audit flags it)
+    assert res.stats["outside_box_steps"][0] > 0
+
+
+def test_a_u_turn_in_the_tour_is_rejected():
+    with pytest.raises(ValueError, match="U-turn"):
+        nh.tour_schedule(np.array([[0.0, 0.0], [3.0, 0.0], [6.0, 0.0]])[[0, 1, 2, 1]], 0.5, 1.5)
