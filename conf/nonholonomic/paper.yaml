@@ -46,7 +46,7 @@ circle:                   # second mode: (3-80) circle tracking about one landma
   k1: ${paper.ch3.controller_3_80.k1}  # (3-80)
   k2: ${paper.ch3.controller_3_80.k2}  # (3-80)
   duration_s: 60.0
-  dt: 0.02
+  dt: 0.05                # s, RK4 step ((3-80) is not stiff; the landmarks stage uses the same)
   initial_error: [0.2, -0.2, 0.3]
   settle_s: 30.0
   tolerance_m: 0.03       # steady-state position error; the disturbance (d-bar) keeps it above 0

@@ -104,7 +104,7 @@ class CircleConfig:
     k1: float = param(0.5, gt=0, doc="(3-80)")
     k2: float = param(3.0, gt=0, doc="(3-80)")
     duration_s: float = param(60.0, gt=0)
-    dt: float = param(0.02, gt=0, doc="s, RK4 step")
+    dt: float = param(0.05, gt=0, doc="s, RK4 step")
     initial_error: list[float] = param([0.2, -0.2, 0.3], doc="q(0) - q_d(0) (m, m, rad)")
     settle_s: float = param(30.0, ge=0, doc="steady state is judged after this time")
     tolerance_m: float = param(0.03, gt=0, doc="steady-state position error tolerance")
