@@ -119,3 +119,18 @@ def test_draw_zero_does_not_depend_on_the_batch_size():
     a = stage.disturbances(cfg, 1)
     b = stage.disturbances(cfg, 5)
     np.testing.assert_array_equal(a(np.array([0.3, 7.0]))[0], b(np.array([0.3, 7.0]))[0])
+
+
+def test_same_config_and_seed_give_identical_artifacts(tmp_path):
+    overrides = ("nonholonomic.reference.laps=0.3", "nonholonomic.montecarlo.draws=3",
+                 "nonholonomic.circle.enabled=false")
+    cfg, _ = smoke_config(*overrides)
+    outs = [tmp_path / "a", tmp_path / "b"]
+    for out in outs:
+        out.mkdir()
+        run_stage(cfg, out)
+    for name in ("events.parquet", "draws.parquet"):
+        pd.testing.assert_frame_equal(pd.read_parquet(outs[0] / name), pd.read_parquet(outs[1] / name))
+    other, _ = smoke_config(*overrides, "seed=1")
+    run_stage(other, tmp_path)
+    assert not pd.read_parquet(tmp_path / "draws.parquet").equals(pd.read_parquet(outs[0] / "draws.parquet"))
