@@ -523,7 +523,7 @@ def audit_rows(
             "Assumption 3.5",
             float(np.linalg.norm(trace["v_d"], axis=1).max()),
             "finite",
-            True,
+            bool(np.isfinite(trace["v_d"]).all() and np.isfinite(trace["dv_d"]).all()),
             f"||v_d'|| <= {float(np.linalg.norm(trace['dv_d'], axis=1).max()):.3g}",
         ),
         (
@@ -819,7 +819,7 @@ STAGE = register(
         run=run,
         version="1",
         report=report,
-        report_version="3",
+        report_version="4",
         description="ch. 3 switched controller with dwell-time conditions, Monte Carlo bounds",
     )
 )
