@@ -27,7 +27,7 @@ from pipeline import render as pbr
 from pipeline.config import param
 from pipeline.sim import bounds_ch2 as bnd
 from pipeline.sim import relay_explorer as rx
-from pipeline.stage import Section, Stage, StageContext, register
+from pipeline.stage import AUDIT_COLUMNS, Section, Stage, StageContext, register
 
 
 @dataclass
@@ -315,7 +315,7 @@ def _error_figure(rec: rx.Ch2Record, agent: int, name: str, events: dict, relay:
     ax.set_xlabel("time (s)")
     ax.set_ylabel("error norm (m)")
     ax.set_title(name)
-    ax.set_yscale("symlog", linthresh=1e-3)
+    ax.ticklabel_format(axis="y", style="sci", scilimits=(-2, 2))
     ax.legend(fontsize=7, loc="upper right")
     return fig
 
@@ -411,8 +411,8 @@ def _render_world(cfg: RelayExplorerConfig, rec: rx.Ch2Record, k: int) -> np.nda
                                (np.sin(np.pi / 4), 0, 0, np.cos(np.pi / 4)))
                       for dx in (-0.11, 0.11) for dy in (-0.16, 0.16)]
             pbr.add_compound(cid, [chassis, *wheels], (x[j, 0], x[j, 1], 0.09), yaw=heading)
-        cam = pbr.Camera(640, 400, 50.0, 0.1, 60.0)
-        return pbr.render(cid, cam, eye=(-1.5, -11.0, 9.5), target=(2.6, -2.6, 0.0), ambient=0.7, diffuse=0.3)
+        cam = pbr.Camera(800, 450, 42.0, 0.1, 60.0)
+        return pbr.render(cid, cam, eye=(-2.5, -10.0, 6.5), target=(2.7, -2.4, 0.0), ambient=0.7, diffuse=0.3)
     finally:
         pbr.disconnect(cid)
 
@@ -450,7 +450,7 @@ def report(cfg: RelayExplorerConfig, artifact_dir: Path, paper: dict) -> Section
         columns={"observed": "observed_max"}).assign(holds=err["holds"].to_numpy())
     ev = event_rows(events, ch2["events"])
     mc_table = montecarlo_table(mc)
-    audit = pd.DataFrame(result["audit"])
+    audit = pd.DataFrame(result["audit"])[list(AUDIT_COLUMNS)]
 
     pvo = [{"quantity": f"Table 2-1 {r.parameter}", "paper": r.paper_value, "ours": r.value}
            for r in t21.itertuples() if not math.isnan(r.paper_value)]
@@ -540,5 +540,6 @@ relay's error grows linearly.
                    summary=summary, deviations=("ch2.md",))
 
 
-STAGE = register(Stage(name="relay_explorer", schema=RelayExplorerConfig, run=run, version="1", report=report,
+STAGE = register(Stage(name="relay_explorer", schema=RelayExplorerConfig, run=run, version="2", report=report,
+                       report_version="2",
                        description="chapter 2: relay-explorer simulation, bounds, Monte Carlo"))

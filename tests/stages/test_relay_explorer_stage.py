@@ -1,4 +1,4 @@
-"""Stage `relay_explorer` on the smoke preset: through the runner into a report, determinism, config rules."""
+"""Stage `relay_explorer` on the smoke preset: runner + report section, determinism, config rules."""
 
 from __future__ import annotations
 
@@ -14,8 +14,9 @@ from omegaconf import OmegaConf
 from pipeline import runner
 from pipeline.config import validate
 from pipeline.errors import ConfigError
-from pipeline.stage import StageContext
+from pipeline.stage import AUDIT_COLUMNS, StageContext
 from pipeline.stages import relay_explorer as stage
+from pipeline.stages.report import paper_vs_ours
 
 ROOT = Path(__file__).resolve().parents[2]
 COLUMNS = {"table_2_1": ["parameter", "symbol", "paper_value", "value", "unit", "source"],
@@ -35,43 +36,42 @@ def stage_config(*overrides: str) -> stage.RelayExplorerConfig:
 
 @pytest.fixture(scope="module")
 def report_run(tmp_path_factory):
+    """The stage through the runner (store, manifest), then its report section (figures unsaved)."""
     tmp = tmp_path_factory.mktemp("ch2")
-    cfg = compose_cfg("target=report", "report.sections=[relay_explorer]", "tracking=none",
-                      f"paths.data={tmp / 'data'}", f"paths.outputs={tmp / 'outputs'}")
+    cfg = compose_cfg("target=relay_explorer", "tracking=none", f"paths.data={tmp / 'data'}",
+                      f"paths.outputs={tmp / 'outputs'}")
     results = runner.run(cfg, "smoke")
-    return tmp, results
+    paper = OmegaConf.to_container(cfg.paper, resolve=True)
+    used = validate(stage.RelayExplorerConfig, cfg.relay_explorer, "relay_explorer")
+    return results, stage.report(used, results["relay_explorer"].path, paper)
 
 
-def test_smoke_run_through_the_runner_writes_the_ch2_tables(report_run):
-    tmp, results = report_run
-    out = tmp / "outputs" / "reports" / "smoke"
+def test_smoke_run_through_the_runner_gives_the_ch2_tables(report_run):
+    results, sec = report_run
     for name, cols in COLUMNS.items():
-        df = pd.read_csv(out / "tables" / f"{name}.csv")
-        assert list(df.columns[:len(cols)]) == cols, name
-    events = pd.read_csv(out / "tables" / "ch2_events.csv")
+        assert list(sec.tables[name].columns[:len(cols)]) == cols, name
+    events = sec.tables["ch2_events"]
     first = events[(events["event"] == "service") & (events["index"] == 0)].iloc[0]
     assert abs(first["t_s"] - 8.0) < 1.0  # the first service lands near the paper's 8 s
-    mc = pd.read_csv(out / "tables" / "ch2_montecarlo.csv")
+    mc = sec.tables["ch2_montecarlo"]
     assert (mc["draws"] == 20).all()
     pinned = mc[mc["equation"] == "(2-50) re-derived"].iloc[0]
     assert pinned["violations"] == 0 and 0 < pinned["ratio_max"] <= 1
-    audit = pd.read_csv(out / "theory_audit.csv")
-    ch2 = audit[audit["stage"] == "relay_explorer"].set_index("check")
-    assert not ch2.loc["e_tilde_M_e > e_tilde_m_e", "holds"]
-    assert ch2.loc["e_tilde_M_r + e_tilde_M_e <= R_com", "holds"]
-    pvo = pd.read_csv(out / "paper_vs_ours.csv")
+    audit = sec.audit.set_index("check")
+    assert list(sec.audit.columns) == list(AUDIT_COLUMNS)
+    assert not audit.loc["e_tilde_M_e > e_tilde_m_e", "holds"]
+    assert audit.loc["e_tilde_M_r + e_tilde_M_e <= R_com", "holds"]
+    pvo = paper_vs_ours([sec.paper_vs_ours])
     assert (pvo["quantity"].str.startswith("Table 2-1")).sum() >= 14
     assert (pvo["quantity"].str.startswith("ch2 service")).sum() == 4
-    for fig in ("fig_2_1", "fig_2_2", "fig_2_3", "fig_2_4", "fig_2_5", "fig_2_6", "fig_2_7",
-                "fig_2_montecarlo"):
-        assert (out / "figures" / f"{fig}.png").stat().st_size > 1000, fig
+    assert {f"fig_2_{i}" for i in range(1, 8)} | {"fig_2_montecarlo"} <= set(sec.figures)
     metrics = results["relay_explorer"].manifest["metrics"]
     assert metrics["dwell_bound_relay_s"] == pytest.approx(math.log(0.09 / 1e-6 + 1))
     assert metrics["dwell_observed_relay_s"] > metrics["dwell_bound_relay_s"]  # reported, never patched
 
 
 def test_same_config_and_seed_give_identical_artifacts(report_run, tmp_path):
-    tmp, results = report_run
+    results, _ = report_run
     ctx = StageContext(out=tmp_path, inputs={}, log=logging.getLogger("test"), progress=lambda it, **kw: it)
     stage.run(stage_config(), ctx)
     first = results["relay_explorer"].path
