@@ -632,7 +632,7 @@ def fig_traj(cfg: NonholonomicConfig, tr: dict[str, np.ndarray]):
 
 def fig_errors(tr: dict[str, np.ndarray], switches: np.ndarray):
     t, q, qh, qd = tr["t"], tr["q"], tr["q_hat"], tr["q_d"]
-    fig, axes = plotting.figure(3, 1, size=(7.0, 6.5), sharex=True)
+    fig, axes = plotting.figure(3, 1, size=(9.0, 6.5), sharex=True)
     panels = (
         (
             np.linalg.norm(q - qd, axis=1),
@@ -653,7 +653,7 @@ def fig_errors(tr: dict[str, np.ndarray], switches: np.ndarray):
         plotting.event_lines(ax, switches, color="0.4", label="switch")
         ax.set_yscale("log")
         ax.set_ylabel(f"{name} (m, rad)")
-        ax.legend(fontsize=7, loc="lower right", ncols=3, framealpha=0.9)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     axes[-1].set_xlabel("t (s)")
     axes[0].set_title("Errors and their bounds (draw 0)")
     return fig
@@ -819,7 +819,7 @@ STAGE = register(
         run=run,
         version="1",
         report=report,
-        report_version="4",
+        report_version="5",
         description="ch. 3 switched controller with dwell-time conditions, Monte Carlo bounds",
     )
 )
