@@ -257,6 +257,19 @@ def run(cfg: LandmarksConfig, ctx: StageContext) -> dict[str, float]:
 
 
 # ----------------------------------------------------------------------------- report
+def driven_circles(index: pd.DataFrame, seqs: pd.DataFrame, centres: np.ndarray) -> pd.DataFrame:
+    """Per sequence: nominal radius, mean driven radius and the lap frequency actually driven."""
+    rows = []
+    for seq, part in index.groupby("sequence", sort=True):
+        c = centres[int(part["landmark"].iloc[0])]
+        dx, dy = part["x"].to_numpy() - c[0], part["y"].to_numpy() - c[1]
+        polar = np.unwrap(np.arctan2(dy, dx))
+        rate = np.polyfit(part["t"].to_numpy(), polar, 1)[0] if len(part) > 1 else np.nan
+        rows.append({"sequence": seq, "radius_mean_m": float(np.hypot(dx, dy).mean()),
+                     "f_hz": float(rate / (2 * np.pi))})
+    return seqs[["sequence", "split", "landmark", "radius"]].merge(pd.DataFrame(rows), on="sequence")
+
+
 def _overview(cfg: LandmarksConfig, data: ds.LandmarkDataset) -> np.ndarray:
     """A perspective render of the world with the feedback regions drawn on the floor."""
     spec, (_, mount) = world_spec(cfg), camera(cfg)
@@ -337,6 +350,15 @@ def report(cfg: LandmarksConfig, artifact_dir: Path, paper: dict) -> Section:
          "holds": metrics["centre_in_view_fraction"] == 1.0, "note": "camera perpendicular to heading"},
     ])
     cam = data.intrinsics
+    circles = driven_circles(data.index, seqs, data.landmarks)
+    nominal = circles[np.isclose(circles["radius"], cfg.trajectory.r)]
+    ch3 = paper.get("ch3", {}).get("circle", {})
+    pvo = pd.DataFrame([
+        {"quantity": "ch3 experiment circle radius r (m), mean driven at offset 0",
+         "paper": ch3.get("r", np.nan), "ours": float(nominal["radius_mean_m"].mean())},
+        {"quantity": "ch3 experiment circle frequency f (Hz), driven",
+         "paper": ch3.get("f", np.nan), "ours": float(circles["f_hz"].mean())},
+    ])
     md = (f"The Section 3.4 experiment rebuilt in PyBullet: {len(data.landmarks)} patterned landmark pillars "
           f"at the feedback-region centres, walls and clutter, and a Kobuki-like robot whose camera looks "
           f"perpendicular to its heading. The robot drives circles of radius r = {cfg.trajectory.r:g} m "
@@ -353,7 +375,7 @@ def report(cfg: LandmarksConfig, artifact_dir: Path, paper: dict) -> Section:
                                        "index), with the circle radii of the split's sequences.",
                   "fig_3_1": "Experimental setup (cf. Figure 3-1): rendered world and the driven circles.",
                   "fig_3_1_frames": "Sample camera frames per landmark (train frames are augmented)."},
-        audit=audit,
+        audit=audit, paper_vs_ours=pvo,
         summary={"frames": metrics["frames"], "sequences": metrics["sequences"],
                  "centre_in_view_fraction": metrics["centre_in_view_fraction"],
                  "max_radius_error_m": metrics["max_radius_error_m"]},
@@ -361,4 +383,5 @@ def report(cfg: LandmarksConfig, artifact_dir: Path, paper: dict) -> Section:
 
 
 STAGE = register(Stage(name="landmarks", schema=LandmarksConfig, run=run, version="2", report=report,
+                       report_version="2",
                        description="PyBullet landmark world and rendered pose dataset (Section 3.4)"))

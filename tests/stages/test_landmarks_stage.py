@@ -102,6 +102,14 @@ def test_test_sequences_differ_from_training_in_radius_phase_and_seed(preset):
     assert (seqs.groupby("split")["landmark"].nunique() == 5).all()
 
 
+def test_driven_circles_track_the_nominal_radius_and_frequency(smoke):
+    cfg, _, data = smoke
+    circles = stage.driven_circles(data.index, stage.sequence_table(cfg), data.landmarks)
+    assert len(circles) == data.index["sequence"].nunique()
+    np.testing.assert_allclose(circles["radius_mean_m"], circles["radius"], atol=0.05)
+    np.testing.assert_allclose(circles["f_hz"], cfg.trajectory.f, rtol=0.3)  # 1-2 s arcs in smoke
+
+
 def test_augmentation_only_on_train_frames(smoke):
     cfg, _, data = smoke
     seqs = stage.sequence_table(cfg)
