@@ -10,7 +10,7 @@ reference:                # exploration tour (3-6)-(3-9), Remark 3.1
   order: [0, 1, 2, 3, 4]  # landmark visiting order; a closed tour, one lap = 5 arrivals
   speed: 0.5              # m/s, v_d1 (constant)
   omega_peak: 1.5         # rad/s, peak v_d2 of the C^1 raised-cosine turns (Assumption 3.5)
-  laps: 1.0
+  laps: 1.04              # one tour, then ~2 s back in F_1 (past its (3-78) minimum)
 controller:
   k_s: 1.0                # (3-46)/(3-47); lambda_e = 2 k_s (3-56)
   k_n2: 20.0              # (3-46)/(3-47)
