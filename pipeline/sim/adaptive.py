@@ -80,16 +80,18 @@ class StackedNets:
     """The inner layers of B networks of one architecture, stacked for the fast loop."""
 
     def __init__(self, nets: Sequence[DriftNet]):
-        self.activations = nets[0].activations[:-1]
-        self.weights = [np.stack([n.weights[i] for n in nets]) for i in range(len(self.activations))]
-        self.biases = [
-            np.stack([n.biases[i] for n in nets])[:, None, :] for i in range(len(self.activations))
-        ]
+        hidden = range(len(nets[0].weights) - 1)
+        self.acts = [ACTIVATIONS[nets[0].activations[i]][0] for i in hidden]
+        self.weights = [np.stack([n.weights[i] for n in nets]) for i in hidden]
+        self.biases = [np.stack([n.biases[i] for n in nets])[:, None, :] for i in hidden]
         self.x_gain = np.stack([n.x_scale.gain for n in nets])
         self.x_offset = np.stack([n.x_scale.offset for n in nets])
+        batch = len(nets)
+        self._xs = np.empty((batch, 1, self.x_gain.shape[1]))
+        self._h = [np.empty((batch, 1, w.shape[2])) for w in self.weights]
 
     def replace(self, case: int, net: DriftNet) -> None:
-        for i in range(len(self.activations)):
+        for i in range(len(self.weights)):
             self.weights[i][case] = net.weights[i]
             self.biases[i][case, 0] = net.biases[i]
         self.x_gain[case] = net.x_scale.gain
@@ -100,12 +102,15 @@ class StackedNets:
 
         With a trailing 1 this is ``sigma(Phi_i(x))``, as ``models.drift.features``.
         """
-        h = (x * self.x_gain + self.x_offset)[:, None, :]
-        last = len(self.weights) - 1
-        for i, (w, b, act) in enumerate(zip(self.weights, self.biases, self.activations)):
-            z = h @ w
+        h = self._xs
+        np.multiply(x[:, None, :], self.x_gain[:, None, :], out=h)
+        h += self.x_offset[:, None, :]
+        for w, b, act, z in zip(self.weights, self.biases, self.acts, self._h):
+            np.matmul(h, w, out=z)
             z += b
-            h = ACTIVATIONS[act][0](z, out=out[:, None, :] if i == last else z)
+            act(z, out=z)
+            h = z
+        out[:] = h[:, 0, :]
 
     def features(self, x: np.ndarray) -> np.ndarray:
         """``sigma(Phi_i(x))`` (B, L)."""
@@ -172,48 +177,77 @@ def run_segment(
     Euler for the tracking error, whose stiff part is the linear feedback ``-a e`` with
     ``a = k theta / theta_hat`` (the plant's own gain, known to the simulator):
     ``e(t+dt) = e + dt phi(a dt) e'``, ``phi(z) = (1 - exp(-z))/z``, exact for the
-    decay of the initial error at any step; (4-9) and (4-10) by forward Euler.
+    decay of the initial error at any step (``phi`` is refreshed once per sample row:
+    ``theta_hat`` moves slowly); (4-9) and (4-10) by the trapezoid rule in ``e`` over the
+    step (the fast variable; ``sigma`` is taken at the step's start). Every array is
+    preallocated: the step is a fixed sequence of in-place numpy calls.
     """
     x, w_hat, th = state.x, state.w_hat, state.theta_hat
     k, k_s, gw, gth, th_min = gains.k, gains.k_s, gains.gamma_w, gains.gamma_theta, gains.theta_min
     batch, n = x.shape
     sigma = np.ones((batch, 1, w_hat.shape[1]))
+    sigma_t, hidden = sigma.transpose(0, 2, 1), sigma[:, 0, :-1]
     f_hat, outer = np.empty((batch, 1, n)), np.empty_like(w_hat)
-    e, e2, u, x_dot, f = (np.empty_like(x) for _ in range(5))
-    acc_e2 = np.zeros_like(x)
+    e, e0, u, x_dot, tmp, dphi, acc_e2 = (np.empty_like(x) for _ in range(7))
     sps = steps_per_sample
     for i in range(row0 * sps, row1 * sps):
         row, first = divmod(i, sps)
-        nets.features_into(x, sigma[:, 0, :-1])
+        nets.features_into(x, hidden)
         np.matmul(sigma, w_hat, out=f_hat)
         np.subtract(x, xd[i], out=e)
+        # (4-8): u = (xd' - W^T sigma - k e - k_s sgn(e)) / theta_hat
+        np.sign(e, out=tmp)
+        tmp *= k_s
         np.subtract(xd_dot[i], f_hat[:, 0], out=u)
-        u -= k * e + k_s * np.sign(e)
+        u -= tmp
+        np.multiply(e, k, out=tmp)
+        u -= tmp
         u /= th
-        np.add(drift(x, f), u * theta, out=x_dot)
+        drift(x, x_dot)
+        np.multiply(u, theta, out=tmp)
+        x_dot += tmp
         if first == 0:
             log.t[row] = i * dt
             log.x[row], log.e[row], log.u[row] = x, e, u
             log.w_hat[row], log.theta_hat[row] = w_hat, th
-            acc_e2[:] = 0.0
-        elif first == 1:  # finite difference of two consecutive state measurements
-            log.x_rate[row] = (x - log.x[row]) / dt
-        np.matmul(sigma.transpose(0, 2, 1), e[:, None, :], out=outer)
-        w_hat += (dt * gw) * outer
-        z = (k * dt) * theta / th
-        phi = -np.expm1(-z) / z
-        th += (dt * gth) * (u * e)
-        if th.min() < th_min:
+            # phi(a dt) of the exponential-Euler step, refreshed once per sample row
+            z = (k * dt) * theta / th
+            np.divide(-np.expm1(-z), z, out=dphi)
+            dphi *= dt
+            np.multiply(e, e, out=acc_e2)
+            acc_e2 *= 0.5  # trapezoid rule: half weight on the row's first point
+        else:
+            np.multiply(e, e, out=tmp)
+            acc_e2 += tmp
+            if first == 1:  # finite difference of two consecutive state measurements
+                log.x_rate[row] = (x - log.x[row]) / dt
+        # e(t+dt) = e + dt phi (x' - xd'); x = xd + e
+        np.copyto(e0, e)
+        np.subtract(x_dot, xd_dot[i], out=tmp)
+        tmp *= dphi
+        e += tmp
+        np.add(xd[i + 1], e, out=x)
+        # (4-9): W_hat += dt Gamma_W sigma e^T, e by the trapezoid rule over the step
+        np.add(e0, e, out=tmp)
+        tmp *= 0.5 * dt * gw
+        np.matmul(sigma_t, tmp[:, None, :], out=outer)
+        w_hat += outer
+        # (4-10): theta_hat += dt Gamma_theta diag(u) e, trapezoid rule; u at the step's end
+        # differs from u by its fast part -k (e(t+dt) - e(t)) / theta_hat
+        np.subtract(e, e0, out=tmp)
+        tmp *= k
+        tmp /= th
+        np.subtract(u, tmp, out=tmp)
+        tmp *= e
+        e0 *= u
+        tmp += e0
+        tmp *= 0.5 * dt * gth
+        th += tmp
+        if th.min() < th_min:  # projection onto theta_hat >= theta_min
             log.projected += (th < th_min).any(axis=1)
             np.maximum(th, th_min, out=th)
-        # e(t+dt) = e + dt phi (x' - xd'); x = xd + e; e^2 integrated by the trapezoid rule
-        np.multiply(e, e, out=e2)
-        acc_e2 += e2
-        e += (dt * phi) * (x_dot - xd_dot[i])
-        np.add(xd[i + 1], e, out=x)
-        acc_e2 += e * e
         if first == sps - 1:
-            log.e2_mean[row] = acc_e2 / (2 * sps)
+            log.e2_mean[row] = (acc_e2 + 0.5 * e * e) / sps
 
 
 def deploy(state: LoopState, nets: StackedNets, case: int, net: DriftNet) -> None:
