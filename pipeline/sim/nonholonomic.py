@@ -44,7 +44,7 @@ def chi_terms(d1: Arr, d2: Arr, d3: Arr, c: Arr, s: Arr, w: Arr, z1: Arr, z2: Ar
     """(3-23)/(3-24): the disturbance terms ``chi_1`` and ``chi_2 = (chi_21, chi_22)`` of (3-18)."""
     along = d1 * c + d2 * s
     chi1 = 2 * (d1 * s - d2 * c) + d3 * (z2 + z1 / 2 * (w + z1 * z2)) - z1 * along
-    return chi1, d3 + 0 * z1, along - d3 / 2 * (w + z1 * z2)
+    return chi1, np.broadcast_to(d3, np.shape(chi1)), along - d3 / 2 * (w + z1 * z2)
 
 
 def auxiliary_input(v1: Arr, v2: Arr, xe: Arr, ye: Arr, te: Arr, c: Arr, s: Arr, vd1: Arr, vd2: Arr
