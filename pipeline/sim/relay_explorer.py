@@ -327,19 +327,39 @@ def simulate(prm: Ch2Params, disturbance: Disturbance, draws: int, record: bool 
     excess = np.full((B, rates.size), -np.inf)
     phi_r = np.zeros((n + 1, B), bool)
     phi_e = np.zeros((n + 1, B), bool)
-    if record:
-        rec_x, rec_xh, rec_xd = (np.zeros((n + 1, B, A, 2)) for _ in range(3))
-        rec_out = np.zeros((n + 1, B), bool)
+    # per-step snapshots, folded into the maxima one span at a time (the whole run when recording)
+    span = n + 1 if record else block
+    X, XH = np.empty((span, B, A, 2)), np.empty((span, B, A, 2))
+    XRD, XH0D, VF = np.empty((span, B, 2)), np.empty((span, B, 2)), np.empty((span, B, N, 2))
+    OUT = np.empty((span, B), bool)
 
-    def runmax(name: str, value_sq: np.ndarray, mask: np.ndarray | None = None) -> None:
-        np.maximum(acc[name], value_sq if mask is None else np.where(mask, value_sq, -np.inf), out=acc[name])
+    def runmax(name: str, value_sq: np.ndarray, mask: np.ndarray) -> None:
+        np.maximum(acc[name], np.where(mask, value_sq, -np.inf), out=acc[name])
+
+    def fold(name: str, value_sq: np.ndarray) -> None:
+        np.maximum(acc[name], value_sq.max(axis=0), out=acc[name])
 
     def dist2(v: np.ndarray) -> np.ndarray:  # squared planar norm; explicit: a reduce over 2 is slow
         return v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1]
 
+    def observe(k0: int, m: int) -> None:
+        """Fold the snapshots of steps k0 .. k0+m-1 into the running maxima."""
+        sl = slice(k0, k0 + m)
+        xr, x0, xh0, xhf = X[:m, :, 0], X[:m, :, 1], XH[:m, :, 1], XH[:m, :, 2:]
+        runmax("relay_e_loss", dist2(xr - XRD[:m]).max(axis=0, initial=-np.inf, where=~phi_r[sl]), True)
+        fold("leader_e_max", dist2(x0 - x0d_all[sl, None]))
+        fold("leader_et_max", dist2(x0 - xh0))
+        E_sq = sq(dist2(xhf - xh0[:, :, None] - p_all[sl, None]), axis=-1)  # ||E^||^2, (2-12) stacked
+        fold("formation_max", E_sq)
+        np.maximum(excess, (E_sq[:, :, None] - transient[sl, None]).max(axis=0), out=excess)
+        N_d = XH0D[:m, :, None] + pdot_all[sl, None]                       # -N_d of (2-21) with f = 0
+        fold("c2_observed", sq(dist2(N_d), axis=-1))
+        fold("c_e_observed", np.abs(x0 + xh0).max(-1) ** 2)
+        fold("explorer_speed_max", np.maximum(dist2(XH0D[:m]), dist2(VF[:m]).max(-1)))
+
     with np.errstate(over="ignore", invalid="ignore"):
         for k in range(n + 1):
-            x0d, x0d_dot, p, pdot = x0d_all[k], x0d_dot_all[k], p_all[k], pdot_all[k]
+            x0d, x0d_dot, p = x0d_all[k], x0d_dot_all[k], p_all[k]
             # --- switching signals and reset maps (2.2.3) ---
             fb = dist2(xr - center) <= rho2
             x_r0 = x0 - xr
@@ -383,32 +403,19 @@ def simulate(prm: Ch2Params, disturbance: Disturbance, draws: int, record: bool 
                                    desired_velocity_inbound(center, xrd, prm.v_r_max, prm.k_vrd))
             if not fb.any():
                 v_r = relay_control_estimate(xhr - xrd, xrd_dot, prm.k_r_hat)
-                runmax("relay_e_loss", dist2(xr - xrd))
             else:
                 v_r = np.where(fb[:, None], relay_control_feedback(xr - xrd, xrd_dot, prm.k_r, prm.d_r_bar),
                                relay_control_estimate(xhr - xrd, xrd_dot, prm.k_r_hat))
-                runmax("relay_e_loss", dist2(xr - xrd), ~fb)
             v0 = leader_control(xh0, x0d, x0d_dot, prm.k_e0_hat)
             xh0_dot = drift_square(xh0) + v0                       # observer (2-11)
             v_f = follower_control(xhf, xh0, p, lap, prm.k_ef_hat)  # (2-19); 2.4: no follower drift
-            # --- observations at t_k ---
-            e0 = x0 - x0d
-            et0 = x0 - xh0
-            runmax("leader_e_max", dist2(e0))
-            runmax("leader_et_max", dist2(et0))
-            E = xhf - xh0[:, None] - p                              # (2-12), stacked
-            E_sq = sq(dist2(E), axis=-1)
-            runmax("formation_max", E_sq)
-            np.maximum(excess, E_sq[:, None] - transient[k], out=excess)
-            N_d = xh0_dot[:, None] + pdot                           # -N_d of (2-21) with f = 0
-            runmax("c2_observed", sq(dist2(N_d), axis=-1))
-            runmax("c_e_observed", np.abs(x0 + xh0).max(-1) ** 2)
-            runmax("explorer_speed_max", np.maximum(dist2(xh0_dot), dist2(v_f).max(-1)))
-            if record:
-                rec_x[k, :, 0], rec_x[k, :, 1], rec_x[k, :, 2:] = xr, x0, xf
-                rec_xh[k, :, 0], rec_xh[k, :, 1], rec_xh[k, :, 2:] = xhr, xh0, xhf
-                rec_xd[k, :, 0], rec_xd[k, :, 1], rec_xd[k, :, 2:] = xrd, x0d, x0d + p
-                rec_out[k] = outbound
+            # --- snapshot at t_k ---
+            j = k % span
+            X[j, :, 0], X[j, :, 1], X[j, :, 2:] = xr, x0, xf
+            XH[j, :, 0], XH[j, :, 1], XH[j, :, 2:] = xhr, xh0, xhf
+            XRD[j], XH0D[j], VF[j], OUT[j] = xrd, xh0_dot, v_f, outbound
+            if j == span - 1 or k == n:
+                observe(k - j, j + 1)
             if k == n:
                 break
             # --- one Euler step ---
@@ -429,5 +436,6 @@ def simulate(prm: Ch2Params, disturbance: Disturbance, draws: int, record: bool 
                      formation_excess=excess, **roots)
     if not record:
         return stats, None
-    return stats, Ch2Record(t=t, x=rec_x, xh=rec_xh, xd=rec_xd, p=p_all, phi_r=phi_r, phi_e=phi_e,
-                            outbound=rec_out)
+    xd = np.empty_like(X)
+    xd[:, :, 0], xd[:, :, 1], xd[:, :, 2:] = XRD, x0d_all[:, None], (x0d_all[:, None] + p_all)[:, None]
+    return stats, Ch2Record(t=t, x=X, xh=XH, xd=xd, p=p_all, phi_r=phi_r, phi_e=phi_e, outbound=OUT)
