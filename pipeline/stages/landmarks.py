@@ -278,7 +278,8 @@ def _overview(cfg: LandmarksConfig, data: ds.LandmarkDataset) -> np.ndarray:
         for c in data.landmarks:
             r.add_ring(world.cid, c, cfg.region_radius, width=0.04, rgba=(0.85, 0.1, 0.1, 1))
         first = data.index[data.index["sequence"] == data.index["sequence"].min()]  # a lap of landmark 1
-        pose = first.iloc[len(first) // 3]
+        polar = np.arctan2(first["y"] - data.landmarks[0, 1], first["x"] - data.landmarks[0, 0])
+        pose = first.iloc[int(np.argmin(np.abs(polar + np.pi / 3)))]  # in front of the pillar
         lw.place_robot(world.cid, world.robot, pose[["x", "y", "theta"]].to_numpy(float))
         lo, hi = data.landmarks.min(axis=0), data.landmarks.max(axis=0)
         mid = (lo + hi) / 2
@@ -383,5 +384,5 @@ def report(cfg: LandmarksConfig, artifact_dir: Path, paper: dict) -> Section:
 
 
 STAGE = register(Stage(name="landmarks", schema=LandmarksConfig, run=run, version="2", report=report,
-                       report_version="2",
+                       report_version="3",
                        description="PyBullet landmark world and rendered pose dataset (Section 3.4)"))
