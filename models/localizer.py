@@ -46,6 +46,7 @@ class LocalizerSpec:
     widths: tuple[int, ...] = (16, 32, 64, 128)
     blocks: int = 1                         # residual blocks per stage
     feat_dim: int = 256
+    pool_grid: int = 1                      # 1: global average pooling (AtLoc); g: a g x g grid
     dropout: float = 0.5
     xy_mean: tuple[float, float] = (0.0, 0.0)   # training-set position statistics (m)
     xy_scale: tuple[float, float] = (1.0, 1.0)
@@ -71,7 +72,7 @@ class BasicBlock(nn.Module):
 class Encoder(nn.Module):
     """Stride-2 stem + max-pool, one downsampling stage per width after the first, pool, fc."""
 
-    def __init__(self, widths: tuple[int, ...], blocks: int, feat_dim: int) -> None:
+    def __init__(self, widths: tuple[int, ...], blocks: int, feat_dim: int, pool_grid: int = 1) -> None:
         super().__init__()
         self.stem = nn.Sequential(nn.Conv2d(3, widths[0], 3, 2, 1, bias=False),
                                   nn.BatchNorm2d(widths[0]), nn.ReLU(), nn.MaxPool2d(2))
@@ -80,11 +81,12 @@ class Encoder(nn.Module):
             layers.append(BasicBlock(c_in, c_out, 2))
             layers += [BasicBlock(c_out, c_out, 1) for _ in range(blocks - 1)]
         self.stages = nn.Sequential(*layers)
-        self.fc = nn.Linear(widths[-1], feat_dim)
+        self.pool = nn.AdaptiveAvgPool2d(pool_grid)
+        self.fc = nn.Linear(widths[-1] * pool_grid**2, feat_dim)
 
     def forward(self, x: Tensor) -> Tensor:
-        x = self.stages(self.stem(x))
-        return F.relu(self.fc(x.mean(dim=(2, 3))))
+        x = self.pool(self.stages(self.stem(x)))
+        return F.relu(self.fc(x.flatten(1)))
 
 
 class VectorSelfAttention(nn.Module):
@@ -117,7 +119,7 @@ class Localizer(nn.Module):
     def __init__(self, spec: LocalizerSpec) -> None:
         super().__init__()
         self.spec = spec
-        self.encoder = Encoder(tuple(spec.widths), spec.blocks, spec.feat_dim)
+        self.encoder = Encoder(tuple(spec.widths), spec.blocks, spec.feat_dim, spec.pool_grid)
         self.attention = VectorSelfAttention(spec.feat_dim) if spec.attention else nn.Identity()
         self.dropout = nn.Dropout(spec.dropout)
         self.head_xy = nn.Linear(spec.feat_dim, 2)

@@ -1,0 +1,9 @@
+# Seconds-long localizer for tests and CI: a tiny encoder, a few epochs.
+defaults: [paper, _self_]
+model:
+  widths: [8, 16, 32]
+  feat_dim: 32
+max_epochs: 3
+patience: 3
+batch_size: 32
+threads: 1                     # CI shares its 2 cores with other jobs: one thread never oversubscribes
