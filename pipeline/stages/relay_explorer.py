@@ -465,6 +465,9 @@ def report(cfg: RelayExplorerConfig, artifact_dir: Path, paper: dict) -> Section
     literal_m = m["leader_e_tilde_max_m" if main_is_literal else "alternative_leader_e_tilde_max_m"]
     literal_events = events if main_is_literal else result["alternative_events"]
     failing = [r["check"] for r in result["audit"] if not r["holds"]]
+    label = mc_table["agent"] + " " + mc_table["equation"]
+    always = label[mc_table["violations"] == mc_table["draws"]].tolist()
+    sometimes = label[(mc_table["violations"] > 0) & (mc_table["violations"] < mc_table["draws"])].tolist()
     md = f"""
 Section 2.4 rebuilt as a planar simulation: a relay (x_r' = v_r + d_r, controllers (2-13)/(2-14),
 observer (2-6)) shuttles between the feedback region (centre {cfg.region.center}, radius
@@ -495,8 +498,15 @@ relay's error grows linearly.
 
 **Audit.** {len(failing)} of {len(audit)} checks fail: {'; '.join(failing) if failing else 'none'}.
 
-**Monte Carlo.** {cfg.montecarlo.draws} disturbance draws in one batch; {int(m['mc_violations'])}
-(draw, bound) violations in total, per bound in `ch2_montecarlo`.
+**Formation (2-50).** c_1 = {cfg.c_1:g} (drift-free followers), c_2 = {_fmt(m['c2'])} m/s (max ||N_d|| on
+the run), Lambda_min = ||L x I|| = {_fmt(result['graph']['norm_L'])}: the printed bound is
+{_fmt(result['guub']['paper']['ultimate'])} m while ||E^|| reaches {_fmt(m['formation_max_m'])} m;
+re-derived with lambda_min(L + I) = {_fmt(result['graph']['mu_pinned'])} it is
+{_fmt(result['guub']['pinned']['ultimate'])} m.
+
+**Monte Carlo.** {cfg.montecarlo.draws} disturbance draws in one batch. Violated in every draw:
+{', '.join(always) or 'none'}; in some draws: {', '.join(sometimes) or 'none'}; every other bound holds in
+every draw (`ch2_montecarlo`, `fig_2_montecarlo`).
 """
     summary = {k: m[k] for k in ("dwell_bound_relay_s", "dwell_observed_relay_s", "dwell_bound_leader_s",
                                  "dwell_observed_leader_s", "leader_e_tilde_max_m", "formation_max_m",
