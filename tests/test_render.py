@@ -85,3 +85,22 @@ def test_checker_and_ring(cid):
     radius_px = np.hypot(hit[:, 0] - 31.5, hit[:, 1] - 31.5)
     expected = 0.8 * top.focal / 2.0
     assert abs(np.median(radius_px) - expected) < 2
+
+
+def test_quad_faces_u_cross_v_and_shows_its_texture_upright(cid, tmp_path):
+    tex = np.zeros((16, 16, 3), np.uint8)
+    tex[:8] = (250, 0, 0)   # top half red
+    tex[8:] = (0, 0, 250)   # bottom half blue
+    tid = r.load_texture(cid, tex, tmp_path)
+    # a 2 m x 2 m quad at x = 2 facing -x (towards the camera at the origin)
+    front = r.add_quad(cid, (2.0, 1.0, -0.75), (0, -2, 0), (0, 0, 2), texture=tid)
+    flat = dict(ambient=1.0, diffuse=0.0, specular=0.0)
+    rgb, seg = r.render(cid, CAM, (0, 0, 0.25), (1, 0, 0.25), segmentation=True, **flat)
+    assert (seg == front).mean() > 0.3
+    np.testing.assert_array_equal(rgb[20, 48], (250, 0, 0))  # upper image half: texture row 0
+    np.testing.assert_array_equal(rgb[44, 48], (0, 0, 250))
+    _, seg = r.render(cid, CAM, (4, 0, 0.25), (3, 0, 0.25), segmentation=True)  # from behind
+    assert not (seg == front).any()
+    both = r.add_quad(cid, (2.5, 1.0, -0.75), (0, -2, 0), (0, 0, 2), rgba=(0, 1, 0, 1), two_sided=True)
+    _, seg = r.render(cid, CAM, (4, 0, 0.25), (3, 0, 0.25), segmentation=True)
+    assert (seg == both).mean() > 0.3
