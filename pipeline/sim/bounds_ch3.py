@@ -89,6 +89,11 @@ def rho_bound(rho_sq: np.ndarray, tau: np.ndarray, p: BoundParams) -> np.ndarray
     return np.sqrt(rho_sq * ex + (1 - ex) / (2 * p.lambda_e * p.k_n2))
 
 
+def rho_hat_bound(rhoh_sq: np.ndarray, tau: np.ndarray, p: BoundParams) -> np.ndarray:
+    """(3-68): bound on ||rho_e^(t)||, t = t_i^u + tau (an equality when k_1e^ = k_2e^)."""
+    return np.sqrt(rhoh_sq * np.exp(-p.lambda_hat * tau))
+
+
 def error_bound_a(rho_sq: np.ndarray, tau: np.ndarray, p: BoundParams) -> np.ndarray:
     """(3-54): bound on ||e(t)|| while phi = a."""
     b0, b2 = betas_arrival(rho_sq, p)

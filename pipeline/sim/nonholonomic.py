@@ -369,7 +369,7 @@ def switched_rhs(x: Arr, q_d: Arr, v_d: Arr, d: Arr, mode: Mode, tau: Arr, cp: C
 
 
 EVENT_FIELDS = ("draw", "step", "t", "arrival", "region", "rho_sq", "e_norm", "bound", "certifiable")
-WORST_FIELDS = ("e_3_54", "ehat_3_63", "etilde_3_76", "e_3_77")
+WORST_FIELDS = ("rho_3_59", "rhohat_3_68", "e_3_54", "ehat_3_63", "etilde_3_76", "e_3_77")
 
 
 @dataclass
@@ -403,17 +403,23 @@ def _chunk_statistics(xs: Arr, q_d: Arr, fb: Arr, tau: Arr, rho_sq: Arr, v1: Arr
     e_n = np.sqrt(((xs[:, 0:3] - qd) ** 2).sum(axis=1))
     eh_n = np.sqrt(((xs[:, 3:6] - qd) ** 2).sum(axis=1))
     et_n = np.sqrt(((xs[:, 0:3] - xs[:, 3:6]) ** 2).sum(axis=1))
+    w, z1, z2 = to_auxiliary(*(xs[:, 3:6] - qd).transpose(1, 0, 2), np.cos(xs[:, 5]), np.sin(xs[:, 5]))
+    rho = np.sqrt(w ** 2 + (xs[:, 6] - z1) ** 2 + (xs[:, 7] - z2) ** 2)  # (3-58)/(3-67), on q^
+    b_rho = np.where(fb, bnd.rho_bound(rho_sq, tau, bp), bnd.rho_hat_bound(rho_sq, tau, bp))
     b_e = bnd.error_bound_a(rho_sq, tau, bp)
     b_eh = bnd.error_bound_u(rho_sq, tau, bp)
     b_et = bnd.estimation_bound(tau, bp)
     u = ~fb
     ratios = {}
-    for name, obs, b, on in (("e_3_54", e_n, b_e, fb), ("ehat_3_63", eh_n, b_eh, u),
-                             ("etilde_3_76", et_n, b_et, u & (tau > 0)), ("e_3_77", e_n, b_eh + b_et, u)):
+    moved = tau > 0  # at the switch instant (3-59), (3-68) hold with equality
+    for name, obs, b, on in (("rho_3_59", rho, b_rho, fb & moved), ("rhohat_3_68", rho, b_rho, u & moved),
+                             ("e_3_54", e_n, b_e, fb), ("ehat_3_63", eh_n, b_eh, u),
+                             ("etilde_3_76", et_n, b_et, u & moved), ("e_3_77", e_n, b_eh + b_et, u)):
         ratios[name] = np.where(on, obs / np.where(on, b, 1.0), 0.0)
     delta = delta_profile(tau, np.where(fb, cp.alpha0, cp.alpha2), np.where(fb, cp.alpha1, cp.alpha3),
                           np.where(fb, cp.eps1, cp.eps2))[0]
-    signals = {"zd_norm": np.hypot(xs[:, 6], xs[:, 7]), "delta": delta, "bound_e": np.where(fb, b_e, np.nan),
+    signals = {"zd_norm": np.hypot(xs[:, 6], xs[:, 7]), "delta": delta, "rho": rho, "bound_rho": b_rho,
+               "bound_e": np.where(fb, b_e, np.nan),
                "bound_ehat": np.where(u, b_eh, np.nan), "bound_etilde": np.where(u, b_et, np.nan),
                "outside": ~box.contains(np.moveaxis(xs[:, 0:3], 1, 0)), "v1_u": np.where(u, np.abs(v1), 0.0)}
     return signals, ratios
@@ -447,7 +453,8 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
     events: dict[str, list[Arr]] = {f: [] for f in EVENT_FIELDS}
     trace = ({"q": np.empty((T, 3)), "q_hat": np.empty((T, 3)), "phi": np.empty(T, dtype=bool),
               "v": np.empty((T, 2)), "zd_norm": np.empty(T), "delta": np.empty(T), "bound_e": np.empty(T),
-              "bound_ehat": np.empty(T), "bound_etilde": np.empty(T)} if record is not None else {})
+              "bound_ehat": np.empty(T), "bound_etilde": np.empty(T), "rho": np.empty(T),
+              "bound_rho": np.empty(T)} if record is not None else {})
     buf_x, buf_v = np.empty((chunk, 8, N)), np.empty((chunk, 2, N))
     buf_tau, buf_rho, buf_fb = np.empty((chunk, N)), np.empty((chunk, N)), np.empty((chunk, N), dtype=bool)
     dc, base = np.zeros((3, 0, N)), 0
@@ -473,7 +480,7 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
             rows, r = slice(k0, k0 + n), record
             trace["q"][rows], trace["q_hat"][rows] = buf_x[:n, 0:3, r], buf_x[:n, 3:6, r]
             trace["phi"][rows], trace["v"][rows] = buf_fb[:n, r], buf_v[:n, :, r]
-            for name in ("zd_norm", "delta", "bound_e", "bound_ehat", "bound_etilde"):
+            for name in ("zd_norm", "delta", "rho", "bound_rho", "bound_e", "bound_ehat", "bound_etilde"):
                 trace[name][rows] = sig[name][:, r]
 
     for k in progress(range(T)):

@@ -31,6 +31,7 @@ from pipeline.sim.unicycle import circle_errors, circle_reference, simulate_circ
 from pipeline.stage import Section, Stage, StageContext, register
 
 NOT_CERTIFIABLE = "not certifiable"
+HOLD_TOL = 1e-6  # observed/bound may exceed 1 by this much (RK4 error where a bound is an equality)
 
 
 @dataclass
@@ -293,8 +294,12 @@ def error_rows(
     e = np.linalg.norm(q - q_d, axis=1)
     eh = np.linalg.norm(qh - q_d, axis=1)
     et = np.linalg.norm(q - qh, axis=1)
+    moved = np.ones(len(t), dtype=bool)
+    moved[events["step"].to_numpy(int)] = False  # (3-59), (3-68) are equalities at the switch
     rows = []
     for quantity, eq, obs, bound, on in (
+        ("||rho_e|| while phi = a", "(3-59)", trace["rho"], trace["bound_rho"], fb & moved),
+        ("||rho_e^|| while phi = u", "(3-68)", trace["rho"], trace["bound_rho"], ~fb & moved),
         ("||e|| while phi = a", "(3-54)", e, trace["bound_e"], fb),
         ("||e^|| while phi = u", "(3-63)", eh, trace["bound_ehat"], ~fb),
         ("||e~|| while phi = u", "(3-76)", et, trace["bound_etilde"], ~fb),
@@ -316,7 +321,7 @@ def error_rows(
                 "equation": eq,
                 "bound": float(bound[k]),
                 "observed_max": float(obs[on].max()),
-                "holds": bool(ratio.max() <= 1.0),
+                "holds": bool(ratio.max() <= 1.0 + HOLD_TOL),
                 "observed_at_worst": float(obs[k]),
                 "worst_ratio": float(ratio.max()),
                 "t_worst_s": float(t[k]),
@@ -383,6 +388,8 @@ def draw_ratios(
 
 
 MC_LABELS = {
+    "rho_3_59": ("||rho_e||/bound while phi = a", "(3-59)"),
+    "rhohat_3_68": ("||rho_e^||/bound while phi = u", "(3-68)"),
     "e_3_54": ("||e||/bound while phi = a", "(3-54)"),
     "ehat_3_63": ("||e^||/bound while phi = u", "(3-63)"),
     "etilde_3_76": ("||e~||/bound while phi = u", "(3-76)"),
@@ -416,7 +423,7 @@ def montecarlo_table(ratios: dict[str, tuple[np.ndarray, np.ndarray]]) -> pd.Dat
                 "draws": int(r.size),
                 "certifiable_draws": int(ok.sum()),
                 **stats,
-                "violating_draws": int((v > 1.0).sum()),
+                "violating_draws": int((v > 1.0 + HOLD_TOL).sum()),
             }
         )
     return pd.DataFrame(rows)
@@ -460,7 +467,7 @@ def run(cfg: NonholonomicConfig, ctx: StageContext) -> dict[str, float]:
         "certifiable_intervals": float((closed["status"] != NOT_CERTIFIABLE).sum()),
         "dwell_violations": float((closed["status"] == "violated").sum()),
         "worst_ratio": float(max(r[ok].max(initial=0.0) for r, ok in ratios.values())),
-        "mc_violations": float(sum(int((r[ok] > 1).sum()) for r, ok in ratios.values())),
+        "mc_violations": float(sum(int((r[ok] > 1 + HOLD_TOL).sum()) for r, ok in ratios.values())),
     }
     (ctx.out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
     return metrics
@@ -660,7 +667,7 @@ def fig_errors(tr: dict[str, np.ndarray], switches: np.ndarray):
 
 
 def fig_montecarlo(ratios: dict[str, tuple[np.ndarray, np.ndarray]]):
-    fig, axes = plotting.figure(2, 4, size=(11.0, 5.0))
+    fig, axes = plotting.figure(2, 5, size=(13.5, 5.0))
     for ax, (name, (quantity, eq)) in zip(axes.ravel(), MC_LABELS.items()):
         r, ok = ratios[name]
         v = r[ok]
@@ -817,9 +824,9 @@ STAGE = register(
         name="nonholonomic",
         schema=NonholonomicConfig,
         run=run,
-        version="1",
+        version="2",
         report=report,
-        report_version="5",
+        report_version="6",
         description="ch. 3 switched controller with dwell-time conditions, Monte Carlo bounds",
     )
 )

@@ -63,7 +63,8 @@ def test_montecarlo_20_draws_stay_under_every_certifiable_bound(smoke):
     mc = smoke[3].tables["ch3_montecarlo"]
     assert (mc["draws"] == 20).all() and (mc["certifiable_draws"] == 20).all()
     assert (mc["violating_draws"] == 0).all()
-    assert (mc["ratio_max"].astype(float) <= 1.0).all() and (mc["ratio_min"].astype(float) > 0).all()
+    assert (mc["ratio_max"].astype(float) <= 1.0 + stage.HOLD_TOL).all()
+    assert (mc["ratio_min"].astype(float) > 0).all()
     per_draw = pd.read_parquet(smoke[1] / "draws.parquet")
     assert len(per_draw) == 20 and per_draw["e_3_54"].nunique() == 20  # distinct disturbance draws
 
