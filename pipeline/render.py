@@ -132,7 +132,11 @@ def add_compound(cid: int, parts: Sequence[Part], position: Vec3 = (0, 0, 0), ya
 
 def add_box(cid: int, half_extents: Vec3, position: Vec3, yaw: float = 0.0,
             rgba: RGBA = (0.7, 0.7, 0.7, 1.0), texture: int | None = None) -> int:
-    """A static box; with ``texture`` the colour is white so the texture shows as is."""
+    """A static box; with ``texture`` the colour is white so the texture shows as is.
+
+    PyBullet's box maps each face to a part of the texture only; :func:`add_quad` shows a
+    whole image on a face.
+    """
     part = Part("box", tuple(half_extents), rgba=(1, 1, 1, 1) if texture is not None else rgba)
     return add_compound(cid, [part], position, yaw, textures=(texture,))
 
