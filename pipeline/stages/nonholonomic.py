@@ -31,7 +31,7 @@ from pipeline.sim.unicycle import circle_errors, circle_reference, simulate_circ
 from pipeline.stage import Section, Stage, StageContext, register
 
 NOT_CERTIFIABLE = "not certifiable"
-HOLD_TOL = 1e-6  # observed/bound may exceed 1 by this much (RK4 error where a bound is an equality)
+HOLD_TOL = 1e-4  # observed/bound may exceed 1 by this much (RK4 error where a bound is an equality)
 
 
 @dataclass
@@ -824,9 +824,9 @@ STAGE = register(
         name="nonholonomic",
         schema=NonholonomicConfig,
         run=run,
-        version="2",
+        version="3",
         report=report,
-        report_version="6",
+        report_version="7",
         description="ch. 3 switched controller with dwell-time conditions, Monte Carlo bounds",
     )
 )

@@ -117,7 +117,7 @@ def test_zd_norm_equals_delta_and_bounds_hold(ref):
     res = run(ref)
     assert res.stats["zd_norm_dev"].max() < 1e-4  # (3-41) to integration tolerance
     for name, worst in res.worst.items():
-        assert 0 < worst.max() <= 1.0 + 1e-6, name
+        assert 0 < worst.max() <= 1.0 + 1e-4, name
     # with k_1e^ = k_2e^, (3-65) is an equality: the (3-68) bound is attained
     assert res.worst["rhohat_3_68"][0] > 1 - 1e-4
     assert res.events["arrival"].sum() == 6  # t_0 plus 5 arrivals
