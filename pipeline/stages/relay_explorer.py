@@ -5,7 +5,8 @@ one recorded run of the other reading of (2-2) for comparison, and a Monte Carlo
 ``montecarlo.draws`` disturbance draws simulated as one vectorised batch. Every bound of
 Section 2.3 is checked against each draw.
 
-Artifacts: ``trajectory.npz`` and ``alternative.npz`` (recorded runs, draw 0),
+Artifacts: ``trajectory.npz`` and ``alternative.npz`` (recorded runs, draw 0: states,
+estimates, desired positions, errors e / e_hat / e_tilde, phi_r, phi_e),
 ``checks.parquet`` (every bound vs the recorded run), ``montecarlo.parquet`` (every bound
 vs every draw), ``result.json`` (events, bounds, audit, metrics).
 """
@@ -21,6 +22,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from matplotlib.ticker import NullFormatter
 
 from pipeline import plotting
 from pipeline import render as pbr
@@ -184,8 +186,11 @@ def event_rows(events: dict[str, list[float]], paper_events: dict[str, list[floa
 
 
 def _save_record(path: Path, rec: rx.Ch2Record) -> None:
+    """Draw 0: states, estimates, desired positions (agents relay, leader, followers), the three
+    errors of every agent, the switching signals and the relay's leg."""
+    errors = {k: v[:, 0] for k, v in rec.errors().items()}
     np.savez_compressed(path, t=rec.t, x=rec.x[:, 0], xh=rec.xh[:, 0], xd=rec.xd[:, 0], p=rec.p,
-                        phi_r=rec.phi_r[:, 0], phi_e=rec.phi_e[:, 0], outbound=rec.outbound[:, 0])
+                        phi_r=rec.phi_r[:, 0], phi_e=rec.phi_e[:, 0], outbound=rec.outbound[:, 0], **errors)
 
 
 def load_record(path: Path) -> rx.Ch2Record:
@@ -376,9 +381,12 @@ def _fig_montecarlo(mc: pd.DataFrame):
     fig, axes = plotting.figure(rows, cols, size=(13.0, 2.3 * rows), squeeze=False)
     for ax, ((_, agent, quantity, equation), g) in zip(axes.flat, groups):
         r = g["ratio"].to_numpy(float)
-        finite = r[np.isfinite(r)]
-        if finite.size:
-            ax.hist(finite, bins=30, color="tab:blue")
+        finite = r[np.isfinite(r) & (r > 0)]
+        if finite.size:  # log-spaced bins spanning the data and the bound (ratio 1)
+            lo, hi = min(finite.min(), 1.0) / 1.3, max(finite.max(), 1.0) * 1.3
+            ax.hist(finite, bins=np.geomspace(lo, hi, 40), color="tab:blue")
+            ax.set_xscale("log")
+            ax.xaxis.set_minor_formatter(NullFormatter())
             ax.axvline(1.0, color="r", ls="--", lw=0.8)
         else:
             ax.text(0.5, 0.5, "bound = 0: ratio infinite", ha="center", va="center", transform=ax.transAxes)
