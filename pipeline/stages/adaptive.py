@@ -270,8 +270,8 @@ def run(cfg: AdaptiveConfig, ctx: StageContext) -> dict[str, float]:
         {
             "case": cfg.cases[r.case],
             "iteration": r.iteration,
-            "start_s": r.start_row * cfg.sample_dt,
-            "end_s": r.deploy_row * cfg.sample_dt,
+            "start_s": round(r.start_row * cfg.sample_dt, 9),
+            "end_s": round(r.deploy_row * cfg.sample_dt, 9),
             "samples": r.samples,
             **r.info,
         }
