@@ -333,8 +333,8 @@ def _circle(ax, center, radius, **kw) -> None:
 def _fig_2_2(cfg: RelayExplorerConfig, rec: rx.Ch2Record):
     fig, ax = plotting.figure(size=(5.6, 5.2))
     xh, xd = rec.xh[:, 0], rec.xd[:, 0]
-    ax.plot(xh[:, 0, 0], xh[:, 0, 1], "b-", lw=1.2, label="relay estimate $\\hat x_r$")
-    ax.plot(xd[:, 0, 0], xd[:, 0, 1], "k--", lw=0.8, label="relay desired $x_{rd}$")
+    ax.plot(xd[:, 0, 0], xd[:, 0, 1], color="0.6", lw=4, alpha=0.6, label="relay desired $x_{rd}$")
+    ax.plot(xh[:, 0, 0], xh[:, 0, 1], "b-", lw=1.0, label="relay estimate $\\hat x_r$")
     ax.plot(xh[:, 1, 0], xh[:, 1, 1], color="tab:orange", lw=0.8, label="leader estimate $\\hat x_0$")
     _circle(ax, cfg.region.center, cfg.region.radius, color="r", ls="--", label="feedback region")
     for k, i in enumerate(np.flatnonzero(rec.phi_e[:, 0] & ~np.r_[False, rec.phi_e[:-1, 0]])):
@@ -471,7 +471,8 @@ def report(cfg: RelayExplorerConfig, artifact_dir: Path, paper: dict) -> Section
     alt_drift = result["alternative_plant_drift"]
     main_is_literal = cfg.plant_drift == "literal"
     literal_m = m["leader_e_tilde_max_m" if main_is_literal else "alternative_leader_e_tilde_max_m"]
-    literal_events = events if main_is_literal else result["alternative_events"]
+    literal_services = (events if main_is_literal else result["alternative_events"])["service"]
+    first_literal = _fmt(literal_services[0]) if literal_services else "never"
     failing = [r["check"] for r in result["audit"] if not r["holds"]]
     label = mc_table["agent"] + " " + mc_table["equation"]
     always = label[mc_table["violations"] == mc_table["draws"]].tolist()
@@ -484,12 +485,12 @@ observer (2-6)) shuttles between the feedback region (centre {cfg.region.center}
 dt = {cfg.dt:g} s over {cfg.horizon_s:g} s; disturbances are seeded sums of sinusoids with
 ||d|| <= d_bar.
 
-**Leader plant.** The default preset uses `plant_drift={cfg.plant_drift}`. With the literal reading
-of (2-2) (`x_0' = x_0^2 + v_0 + d_0`) the estimation error obeys e~_0' = (x_0 + x^_0) e~_0 + d_0:
-in that run max ||e~_0|| = {_fmt(literal_m)} m (e~_M,e = {cfg.e_tilde_M_e:g} m) and the relay
-services the leader {len(literal_events['service'])} times instead of 4 (first at
-{_fmt(literal_events['service'][0]) if literal_events['service'] else 'never'} s), because the true
-leader leaves the estimate the relay steers to. See `fig_2_literal_drift` and docs/deviations/ch2.md.
+**Leader plant.** This run uses `plant_drift={cfg.plant_drift}` (paper preset: `estimate`). With the
+literal reading of (2-2) (`x_0' = x_0^2 + v_0 + d_0`) the estimation error obeys
+e~_0' = (x_0 + x^_0) e~_0 + d_0: in that run max ||e~_0|| = {_fmt(literal_m)} m
+(e~_M,e = {cfg.e_tilde_M_e:g} m) and the relay services the leader {len(literal_services)} times in
+{cfg.horizon_s:g} s (paper: 4 in 64 s; first at {first_literal} s), because the true leader leaves the
+estimate the relay steers to. See `fig_2_literal_drift` and docs/deviations/ch2.md.
 
 **Events.** Feedback-region entries at {', '.join(_fmt(t) for t in events['feedback_region_entry'])} s
 (paper 0, 19, 34, 49) and services at {', '.join(_fmt(t) for t in events['service'])} s (paper 8, 25,
