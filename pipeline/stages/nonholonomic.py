@@ -466,7 +466,11 @@ def run(cfg: NonholonomicConfig, ctx: StageContext) -> dict[str, float]:
         "intervals": float(len(closed)),
         "certifiable_intervals": float((closed["status"] != NOT_CERTIFIABLE).sum()),
         "dwell_violations": float((closed["status"] == "violated").sum()),
-        "worst_ratio": float(max(r[ok].max(initial=0.0) for r, ok in ratios.values())),
+        # theorems' error and dwell-time bounds; the Lyapunov-level (3-59)/(3-68) are reported apart
+        "worst_ratio": float(
+            max(r[ok].max(initial=0.0) for n, (r, ok) in ratios.items() if not n.startswith("rho"))
+        ),
+        "worst_ratio_rho": float(max(ratios[n][0].max() for n in ("rho_3_59", "rhohat_3_68"))),
         "mc_violations": float(sum(int((r[ok] > 1 + HOLD_TOL).sum()) for r, ok in ratios.values())),
     }
     (ctx.out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
@@ -804,14 +808,24 @@ def report(cfg: NonholonomicConfig, artifact_dir: Path, paper: dict) -> Section:
         "fig_3_circle": "(3-80) circle tracking: path and errors.",
     }
     n_closed = len(closed)
+
+    def tight(name: str) -> str:
+        r, ok = ratios[name]
+        return f"{r[ok].max():.3g}" if ok.any() else NOT_CERTIFIABLE
+
     sec.markdown = (
         "The dissertation proves the chapter-3 controller but only reports hardware; here the unicycle "
         "(3-1) explores the five feedback regions of Section 3.4 with the Section 3.2 controller, the "
         "predictor (3-11) between regions and the reset map on arrival, and every bound of Theorems "
-        f"3.1-3.4 is evaluated along the run. Draw 0 has {n_closed} closed intervals, "
+        f"3.1-3.4 is evaluated along the run. Draw 0 has {n_closed} judged intervals, "
         f"{int((closed['status'] == 'violated').sum())} of which break their dwell-time condition; "
-        f"across {cfg.montecarlo.draws} draws the worst observed/bound ratio is "
-        f"{metrics['worst_ratio']:.3g}. "
+        f"across {cfg.montecarlo.draws} draws the worst observed/bound ratio of the error and dwell-time "
+        "bounds is "
+        f"{metrics['worst_ratio']:.3g}. The Lyapunov-level bounds are nearly attained (worst "
+        f"||rho||/bound: (3-59) {tight('rho_3_59')}, (3-68) {tight('rhohat_3_68')}), while the "
+        f"error-level bounds derived from them are loose (worst ||e||/bound (3-54) {tight('e_3_54')}, "
+        f"||e^||/bound (3-63) {tight('ehat_3_63')}): the slack comes from converting rho to e through "
+        "(3-61)/(3-70) and the sqrt(3) norm step. "
         f"Parameters: lambda_e = {bp.lambda_e:g}, lambda_e^ = {bp.lambda_hat:g}, c = {bp.c:g} "
         f"(lambda_u = {bp.lambda_u:g}), e_M = {bp.e_M:g}, e_T = {bp.e_T:g} (ultimate (3-54) ball "
         f"{bp.ultimate_ball:.3g})."
@@ -824,9 +838,9 @@ STAGE = register(
         name="nonholonomic",
         schema=NonholonomicConfig,
         run=run,
-        version="3",
+        version="4",
         report=report,
-        report_version="7",
+        report_version="9",
         description="ch. 3 switched controller with dwell-time conditions, Monte Carlo bounds",
     )
 )
