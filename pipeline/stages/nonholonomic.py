@@ -314,7 +314,7 @@ def error_rows(
         if not on.any():
             continue
         ratio = np.where(on & (bound > 0), obs / np.where(bound > 0, bound, 1.0), 0.0)
-        k = int(ratio.argmax())
+        k = int(np.flatnonzero(on)[ratio[on].argmax()])
         rows.append(
             {
                 "quantity": quantity,
@@ -840,7 +840,7 @@ STAGE = register(
         run=run,
         version="4",
         report=report,
-        report_version="9",
+        report_version="10",
         description="ch. 3 switched controller with dwell-time conditions, Monte Carlo bounds",
     )
 )

@@ -135,3 +135,14 @@ def test_same_config_and_seed_give_identical_artifacts(tmp_path):
     other, _ = smoke_config(*overrides, "seed=1")
     run_stage(other, tmp_path)
     assert not pd.read_parquet(tmp_path / "draws.parquet").equals(pd.read_parquet(outs[0] / "draws.parquet"))
+
+
+def test_zero_disturbance_tables_have_no_nan(tmp_path):
+    cfg, paper = smoke_config("nonholonomic.disturbance.fill=0.0", "nonholonomic.montecarlo.draws=2",
+                              "nonholonomic.reference.laps=0.3", "nonholonomic.circle.enabled=false")
+    run_stage(cfg, tmp_path)
+    sec = stage.report(cfg, tmp_path, paper)
+    errors = sec.tables["ch3_error_bounds"].set_index("equation")
+    assert errors.loc["(3-76)", "observed_max"] == 0.0 and bool(errors.loc["(3-76)", "holds"])
+    for name in NO_NAN_TABLES:
+        assert not sec.tables[name].isna().any().any(), name
