@@ -560,5 +560,5 @@ every draw (`ch2_montecarlo`, `fig_2_montecarlo`).
 
 
 STAGE = register(Stage(name="relay_explorer", schema=RelayExplorerConfig, run=run, version="2", report=report,
-                       report_version="2",
+                       report_version="3",
                        description="chapter 2: relay-explorer simulation, bounds, Monte Carlo"))
