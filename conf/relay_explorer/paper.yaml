@@ -36,14 +36,14 @@ a: ${paper.ch2.explorers.desired_circle.a}          # m, x_0d radius (Section 2.
 omega: ${paper.ch2.explorers.desired_circle.omega}  # rad/s
 adjacency: [[0.0, 1.0], [1.0, 0.0]]   # follower graph (Section 1.3.2, Assumption 2.1); ours: the two followers linked
 follower_reset: true      # at a service x^_i <- x^_0 + (x_i - x_0); ours (the paper only says "updated")
-d_0_bar: 0.001            # m/s, leader disturbance bound (Assumption 2.2); omitted, ours = d_r_bar
-d_f_bar: 0.001            # m/s, follower disturbance bound; omitted, ours
+d_0_bar: 0.002            # m/s, leader disturbance bound (Assumption 2.2); omitted, ours = 2 d_r_bar
+d_f_bar: 0.002            # m/s, follower disturbance bound; omitted, ours = d_0_bar
 c_e: 2.2                  # Lipschitz constant of x^2 on |x| <= a + e_hat_M_e + margin (2-42); ours
 c_1: 0.0                  # MVT constant of N~ (2-21): 0, the followers of Section 2.4 have no drift
 
 disturbance:              # Assumption 2.2: bounded sum of sinusoids (pipeline/sim/disturbance.py)
   terms: 3
-  freq_hz: [0.05, 0.5]
+  freq_hz: [0.005, 0.05]  # Hz: periods 20-200 s, drift-like over a 15 s loss of feedback
   fill: 1.0               # the disturbance may use the whole bound d_bar
 
 montecarlo:               # issue 7 section 3: N seeded disturbance draws in one vectorised batch

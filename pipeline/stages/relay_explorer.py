@@ -41,7 +41,7 @@ class RegionConfig:
 @dataclass
 class DisturbanceConfig:
     terms: int = param(3, ge=1, doc="sinusoids per component (Assumption 2.2)")
-    freq_hz: list[float] = param([0.05, 0.5], gt=0, doc="frequency range, Hz")
+    freq_hz: list[float] = param([0.005, 0.05], gt=0, doc="frequency range, Hz")
     fill: float = param(1.0, gt=0, le=1, doc="fraction of d_bar the disturbance may use")
 
     def problems(self):
@@ -85,8 +85,8 @@ class RelayExplorerConfig:
     omega: float = param(0.1, doc="rad/s, desired circle rate")
     adjacency: list[list[float]] = param([[0.0, 1.0], [1.0, 0.0]], ge=0, doc="follower graph (Section 1.3.2)")
     follower_reset: bool = True
-    d_0_bar: float = param(0.001, gt=0, doc="m/s, leader disturbance bound, omitted")
-    d_f_bar: float = param(0.001, gt=0, doc="m/s, follower disturbance bound, omitted")
+    d_0_bar: float = param(0.002, gt=0, doc="m/s, leader disturbance bound, omitted")
+    d_f_bar: float = param(0.002, gt=0, doc="m/s, follower disturbance bound, omitted")
     c_e: float = param(2.2, ge=0, doc="Lipschitz constant of f_e, (2-42)")
     c_1: float = param(0.0, ge=0, doc="MVT constant of N~, (2-50)")
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
@@ -559,6 +559,6 @@ every draw (`ch2_montecarlo`, `fig_2_montecarlo`).
                    summary=summary, deviations=("ch2.md",))
 
 
-STAGE = register(Stage(name="relay_explorer", schema=RelayExplorerConfig, run=run, version="2", report=report,
+STAGE = register(Stage(name="relay_explorer", schema=RelayExplorerConfig, run=run, version="3", report=report,
                        report_version="3",
                        description="chapter 2: relay-explorer simulation, bounds, Monte Carlo"))

@@ -10,13 +10,14 @@ from pipeline.sim import relay_explorer as rx
 PAPER = rx.Ch2Params(
     dt=0.01, horizon_s=64.0, k_r=0.3, k_r_hat=0.5, d_r_bar=0.001, v_r_max=0.75, R_com=1.5, k_vrd=2.0,
     region_center=(5.5, -5.5), region_radius=1.5, turn_radius=0.8, x_r_init=(5.15, -5.15), k_e0_hat=0.2,
-    a=1.0, omega=0.1, d_0_bar=0.001, plant_drift="estimate", k_ef_hat=0.4,
-    p_body=((-1.5, -0.86), (-1.5, 0.86)), adjacency=((0.0, 1.0), (1.0, 0.0)), d_f_bar=0.001,
+    a=1.0, omega=0.1, d_0_bar=0.002, plant_drift="estimate", k_ef_hat=0.4,
+    p_body=((-1.5, -0.86), (-1.5, 0.86)), adjacency=((0.0, 1.0), (1.0, 0.0)), d_f_bar=0.002,
     follower_reset=True, guub_rates=(0.8, 0.2))
 
 
-def _dist(prm, draws, seed=0):
-    return rx.agent_disturbance(np.random.default_rng(seed), draws, prm.disturbance_bounds)
+def _dist(prm, draws, seed=0):  # as conf/relay_explorer/paper.yaml
+    return rx.agent_disturbance(np.random.default_rng(seed), draws, prm.disturbance_bounds,
+                                freq_hz=(0.005, 0.05))
 
 
 def test_relay_feedback_loop_decays_at_k_r_despite_the_disturbance():
@@ -124,6 +125,10 @@ def test_paper_run_events_and_bounded_errors():
     assert stats.leader_et_at_service[0] < 0.05 and stats.relay_e_loss[0] < 0.05
     err = rec.errors()
     np.testing.assert_allclose(err["e_tilde"][:, 0, 0], rec.x[:, 0, 0] - rec.xh[:, 0, 0])
+    # each service hands the relay's estimation error to the leader (2.2.3), and here improves it
+    for k in np.rint(ev["service"] / PAPER.dt).astype(int):
+        np.testing.assert_allclose(err["e_tilde"][k, 0, 1], err["e_tilde"][k, 0, 0], atol=1e-12)
+        assert np.linalg.norm(err["e_tilde"][k, 0, 1]) < np.linalg.norm(err["e_tilde"][k - 1, 0, 1])
 
 
 def test_literal_drift_loses_the_leader():
@@ -131,7 +136,7 @@ def test_literal_drift_loses_the_leader():
     prm = dataclasses.replace(PAPER, plant_drift="literal", horizon_s=12.0)
     literal, rec = rx.simulate(prm, _dist(prm, 1), 1, record=True)
     matched, _ = rx.simulate(dataclasses.replace(prm, plant_drift="estimate"), _dist(prm, 1), 1)
-    assert literal.leader_et_max[0] > 1.0 > 100 * matched.leader_et_max[0]
+    assert literal.leader_et_max[0] > 1.0 > 20 * matched.leader_et_max[0]
     assert len(rec.events()["service"]) == 0  # the true leader has left the relay's path by t = 8 s
 
 
