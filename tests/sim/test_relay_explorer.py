@@ -162,3 +162,14 @@ def test_halving_the_step_changes_events_and_maxima_little():
         np.testing.assert_allclose(times, r2.events()[name], atol=0.05, err_msg=name)
     for name in ("relay_e_loss", "leader_e_max", "formation_max", "c2_observed", "leader_et_at_service"):
         np.testing.assert_allclose(getattr(s1, name), getattr(s2, name), rtol=0.05, atol=2e-4, err_msg=name)
+
+
+def test_agent_disturbance_is_bounded_per_agent_and_matches_the_source():
+    bounds = np.array([0.001, 0.002, 0.003, 0.004])
+    d = rx.agent_disturbance(np.random.default_rng(2), 5, bounds, freq_hz=(0.005, 0.05))
+    t = np.linspace(0.0, 200.0, 801)
+    values = d(t)  # (T, B, A, 2)
+    assert values.shape == (801, 5, 4, 2)
+    assert np.all(np.linalg.norm(values, axis=-1) <= bounds + 1e-15)
+    assert np.linalg.norm(values, axis=-1).max(axis=(0, 1)) == pytest.approx(bounds, rel=0.5)  # uses it
+    np.testing.assert_allclose(values.transpose(1, 2, 0, 3).reshape(20, 801, 2), d.source(t), atol=1e-15)
