@@ -311,7 +311,7 @@ def _error_figure(rec: rx.Ch2Record, agent: int, name: str, events: dict, relay:
     n = _norms(rec)
     fig, ax = plotting.figure(size=(6.4, 3.6))
     sub = "r" if relay else str(agent - 1)
-    ax.plot(rec.t, n["e"][:, agent], label=f"$\\|e_{{{sub}}}\\|$")
+    ax.plot(rec.t, n["e"][:, agent], lw=3.0, alpha=0.6, label=f"$\\|e_{{{sub}}}\\|$")  # wide: may coincide
     ax.plot(rec.t, n["e_hat"][:, agent], label=f"$\\|\\hat e_{{{sub}}}\\|$")
     ax.plot(rec.t, n["e_tilde"][:, agent], label=f"$\\|\\tilde e_{{{sub}}}\\|$")
     if relay:
@@ -560,5 +560,5 @@ every draw (`ch2_montecarlo`, `fig_2_montecarlo`).
 
 
 STAGE = register(Stage(name="relay_explorer", schema=RelayExplorerConfig, run=run, version="3", report=report,
-                       report_version="3",
+                       report_version="4",
                        description="chapter 2: relay-explorer simulation, bounds, Monte Carlo"))
