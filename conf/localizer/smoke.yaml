@@ -6,4 +6,4 @@ model:
 max_epochs: 3
 patience: 3
 batch_size: 32
-threads: 1                     # CI shares its 2 cores with other jobs: one thread never oversubscribes
+workers: 1                     # in-process: spawning workers costs more than the training

@@ -20,13 +20,16 @@ from __future__ import annotations
 
 import json
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 import torch
+from matplotlib.ticker import MaxNLocator
 
 from models.localizer import LocalizerSpec, predict_poses, saliency, save_localizer
 from models.pose_loss import orientation_error_deg, position_error
@@ -61,7 +64,8 @@ class LossInit:
 @dataclass
 class LocalizerConfig:
     seed: int = 0
-    threads: int = param(2, ge=1, doc="torch intra-op threads")
+    threads: int = param(1, ge=1, doc="torch intra-op threads per training process")
+    workers: int = param(1, ge=1, doc="variants trained in parallel (spawned processes)")
     variants: list[str] = field(default_factory=lambda: ["atloc", "posenet"])
     model: ModelConfig = field(default_factory=ModelConfig)
     loss_init: LossInit = field(default_factory=LossInit)
@@ -110,11 +114,63 @@ def error_table(pred: pd.DataFrame, variants: list[str]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _split(ds: LandmarkDataset, images: np.ndarray, name: str) -> tuple[pd.DataFrame, np.ndarray, np.ndarray]:
+def _rows(ds: LandmarkDataset, name: str) -> pd.DataFrame:
     rows = ds.split(name).sort_values("frame")
     if rows.empty:
         raise DataError(f"{ds.root}: the {name!r} split is empty")
-    return rows, images[rows["frame"].to_numpy()], rows[["x", "y", "theta"]].to_numpy(np.float64)
+    return rows
+
+
+def _split(ds: LandmarkDataset, images: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Frames (in memory) and poses (N, 3) of one split, in frame order."""
+    rows = _rows(ds, name)
+    return images[rows["frame"].to_numpy()], rows[["x", "y", "theta"]].to_numpy(np.float64)
+
+
+def train_variant(cfg: LocalizerConfig, variant: str, dataset: Path, out: Path,
+                  saliency_rows: np.ndarray) -> dict[str, Any]:
+    """Train, save and evaluate one variant (runs in-process or in a worker process).
+
+    Writes ``out/<variant>.npz|json`` and ``out/curves_<variant>.csv``; returns the test
+    poses (N, 3), the saliency maps of test rows ``saliency_rows`` and the timings.
+    """
+    torch.set_num_threads(cfg.threads)
+    ds = LandmarkDataset.open(dataset, verify=False)   # run() verified it
+    images = ds.images()
+    (tr_img, tr_pose), (va_img, va_pose), (te_img, _) = (_split(ds, images, s)
+                                                         for s in ("train", "val", "test"))
+    data = PoseDataModule((tr_img, tr_pose), (va_img, va_pose), cfg.batch_size, cfg.seed)
+    mean, scale = data.xy_stats()
+    settings = TrainSettings(loss_init=(cfg.loss_init.alpha, cfg.loss_init.beta, cfg.loss_init.gamma),
+                             learning_rate=cfg.learning_rate, lr_schedule=cfg.lr_schedule,
+                             weight_decay=cfg.weight_decay, batch_size=cfg.batch_size,
+                             max_epochs=cfg.max_epochs, patience=cfg.patience,
+                             heading_length_m=cfg.heading_length_m, seed=cfg.seed)
+    spec = LocalizerSpec(attention=VARIANTS[variant][0], widths=tuple(cfg.model.widths),
+                         blocks=cfg.model.blocks, feat_dim=cfg.model.feat_dim, pool_grid=cfg.model.pool_grid,
+                         dropout=cfg.model.dropout, xy_mean=mean, xy_scale=scale)
+    fit = fit_localizer(spec, data, settings, out / "lightning_logs", variant)
+    save_localizer(fit.model, out / variant)
+    fit.history.to_csv(out / f"curves_{variant}.csv", index=False)
+    t0 = time.perf_counter()
+    poses = predict_poses(fit.model, te_img, cfg.eval_batch_size)
+    infer_s = time.perf_counter() - t0
+    return {"poses": poses, "saliency": saliency(fit.model, te_img[saliency_rows]),
+            "timing": {"train_s": fit.train_s, "epochs": len(fit.history), "best_epoch": fit.best_epoch,
+                       "train_images_per_s": fit.train_images_per_s,
+                       "inference_frames_per_s": len(te_img) / max(infer_s, 1e-9)}}
+
+
+def _train_all(cfg: LocalizerConfig, ctx: StageContext, saliency_rows: np.ndarray) -> dict[str, dict]:
+    """Every variant, in ``cfg.workers`` spawned processes (one torch pool each) or in-process."""
+    args = [(cfg, v, ctx.inputs["landmarks"], ctx.out, saliency_rows) for v in cfg.variants]
+    workers = min(cfg.workers, len(args))
+    ctx.log.info("training %s (%d process(es) x %d thread(s))", ", ".join(cfg.variants), workers, cfg.threads)
+    if workers == 1:
+        return {a[1]: train_variant(*a) for a in args}
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        futures = {a[1]: pool.submit(train_variant, *a) for a in args}
+        return {v: f.result() for v, f in futures.items()}
 
 
 def run(cfg: LocalizerConfig, ctx: StageContext) -> dict[str, float]:
@@ -122,40 +178,21 @@ def run(cfg: LocalizerConfig, ctx: StageContext) -> dict[str, float]:
     t_start = time.perf_counter()
     ds = LandmarkDataset.open(ctx.inputs["landmarks"])
     images = ds.images()
-    (_, tr_img, tr_pose), (_, va_img, va_pose) = (_split(ds, images, s)[:3] for s in ("train", "val"))
-    test_rows, te_img, te_pose = _split(ds, images, "test")
-    data = PoseDataModule((tr_img, tr_pose), (va_img, va_pose), cfg.batch_size, cfg.seed)
-    mean, scale = data.xy_stats()
-    settings = TrainSettings(loss_init=(cfg.loss_init.alpha, cfg.loss_init.beta, cfg.loss_init.gamma),
-                             learning_rate=cfg.learning_rate, lr_schedule=cfg.lr_schedule,
-                             weight_decay=cfg.weight_decay,
-                             batch_size=cfg.batch_size, max_epochs=cfg.max_epochs, patience=cfg.patience,
-                             heading_length_m=cfg.heading_length_m, seed=cfg.seed)
-    pred = test_rows.reset_index(drop=True)
+    n_split = {s: len(_rows(ds, s)) for s in ("train", "val", "test")}
+    pred = _rows(ds, "test").reset_index(drop=True)
     chosen = np.concatenate([np.flatnonzero(pred["landmark"].to_numpy() == j)[:cfg.saliency_per_landmark]
                              for j in sorted(pred["landmark"].unique())])
-    sal: dict[str, np.ndarray] = {"frames": pred["frame"].to_numpy()[chosen], "images": te_img[chosen]}
-    timing: dict[str, Any] = {"train_frames": len(tr_img), "val_frames": len(va_img),
-                              "test_frames": len(te_img)}
+    results = _train_all(cfg, ctx, chosen)
+    frames = pred["frame"].to_numpy()[chosen]
+    sal: dict[str, np.ndarray] = {"frames": frames, "images": images[frames]}
+    timing: dict[str, Any] = {f"{s}_frames": n for s, n in n_split.items()}
     metrics: dict[str, float] = {}
-    for v in cfg.variants:
-        spec = LocalizerSpec(attention=VARIANTS[v][0], widths=tuple(cfg.model.widths),
-                             blocks=cfg.model.blocks, feat_dim=cfg.model.feat_dim,
-                             pool_grid=cfg.model.pool_grid,
-                             dropout=cfg.model.dropout, xy_mean=mean, xy_scale=scale)
-        ctx.log.info("training %s (%d train / %d val frames)", v, len(tr_img), len(va_img))
-        fit = fit_localizer(spec, data, settings, ctx.out / "lightning_logs", v)
-        save_localizer(fit.model, ctx.out / v)
-        fit.history.to_csv(ctx.out / f"curves_{v}.csv", index=False)
-        t0 = time.perf_counter()
-        poses = predict_poses(fit.model, te_img, cfg.eval_batch_size)
-        infer_s = time.perf_counter() - t0
-        pred[[f"{v}_x", f"{v}_y", f"{v}_theta"]] = poses
-        sal[v] = saliency(fit.model, te_img[chosen])
-        timing[v] = {"train_s": fit.train_s, "epochs": len(fit.history), "best_epoch": fit.best_epoch,
-                     "train_images_per_s": fit.train_images_per_s,
-                     "inference_frames_per_s": len(te_img) / max(infer_s, 1e-9)}
-        metrics.update({f"{v}_train_s": fit.train_s, f"{v}_epochs": float(len(fit.history))})
+    for v, res in results.items():
+        pred[[f"{v}_x", f"{v}_y", f"{v}_theta"]] = res["poses"]
+        sal[v] = res["saliency"]
+        timing[v] = res["timing"]
+        metrics.update({f"{v}_train_s": res["timing"]["train_s"],
+                        f"{v}_epochs": float(res["timing"]["epochs"])})
     pred.to_parquet(ctx.out / "predictions.parquet", index=False)
     pd.DataFrame({"landmark": np.arange(1, len(ds.landmarks) + 1), "x": ds.landmarks[:, 0],
                   "y": ds.landmarks[:, 1]}).to_csv(ctx.out / "landmarks.csv", index=False)
@@ -169,6 +206,7 @@ def run(cfg: LocalizerConfig, ctx: StageContext) -> dict[str, float]:
                         f"{r.variant}_median_orientation_deg": r.median_orientation_deg,
                         f"{r.variant}_mean_position_m": r.mean_position_m,
                         f"{r.variant}_mean_orientation_deg": r.mean_orientation_deg})
+    metrics["stage_s"] = timing["stage_s"]
     return metrics
 
 
@@ -246,13 +284,15 @@ def _train_figure(curves: dict[str, pd.DataFrame]):
     for i, (v, c) in enumerate(curves.items()):
         ax_l.plot(c["epoch"] + 1, c["train_loss"], "-", color=f"C{i}", label=f"{VARIANTS[v][1]}: train")
         ax_l.plot(c["epoch"] + 1, c["val_loss"], "--", color=f"C{i}", label=f"{VARIANTS[v][1]}: val")
-        for w, ls in (("alpha", "-"), ("beta", "--"), ("gamma", ":")):
-            ax_w.plot(c["epoch"] + 1, c[w], ls, color=f"C{i}", label=f"{w} ({v})")
+        for w, sym, ls in (("alpha", "α", "-"), ("beta", "β", "--"), ("gamma", "γ", ":")):
+            ax_w.plot(c["epoch"] + 1, c[w], ls, color=f"C{i}", label=f"{sym} ({v})")
     ax_l.set_xlabel("epoch")
     ax_l.set_ylabel("loss L (Sec. 3.4) [-]")
     ax_l.legend(fontsize=7)
     ax_w.set_xlabel("epoch")
-    ax_w.set_ylabel("learned weight [-]")
+    ax_w.set_ylabel("learned loss weight [-]")
+    for ax in (ax_l, ax_w):
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax_w.legend(fontsize=7, ncol=2)
     return fig
 

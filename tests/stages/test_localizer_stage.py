@@ -113,6 +113,18 @@ def test_report_rows_and_figures(artifact: Path) -> None:
     assert isinstance(sec.summary["attention_beats_baseline_position"], bool)
 
 
+def test_parallel_workers_give_the_same_models(artifact: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    ctx = StageContext(out=out, inputs={"landmarks": artifact.parent / "landmarks"},
+                       log=logging.getLogger("test"), progress=lambda it=None, **kw: it)
+    stage.run(smoke_config(workers=2), ctx)
+    a, b = (pd.read_parquet(d / "predictions.parquet") for d in (artifact, out))
+    pd.testing.assert_frame_equal(a, b, check_exact=True)
+    tables = [pd.read_csv(d / "metrics.csv") for d in (artifact, out)]
+    pd.testing.assert_frame_equal(*tables, check_exact=True)
+
+
 @pytest.mark.parametrize("over, key", [({"variants": ["atloc", "vit"]}, "localizer.variants"),
                                        ({"variants": []}, "localizer.variants"),
                                        ({"learning_rate": 0.0}, "localizer.learning_rate"),
