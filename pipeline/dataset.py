@@ -66,7 +66,7 @@ def _check_index(index: pd.DataFrame, n: int, n_landmarks: int, where: str) -> N
         raise DataError(f"{where}: missing columns {missing}")
     if len(index) != n or not np.array_equal(index["frame"].to_numpy(), np.arange(n)):
         raise DataError(f"{where}: column 'frame' must be 0..{n - 1} in order (got {len(index)} rows)")
-    bad_split = sorted(set(index["split"]) - set(SPLITS))
+    bad_split = sorted(map(str, set(index["split"]) - set(SPLITS)))
     if bad_split:
         raise DataError(f"{where}: unknown split values {bad_split}")
     lm = index["landmark"].to_numpy()
