@@ -36,8 +36,7 @@ def paper_config() -> stage.NonholonomicConfig:
 
 
 def one_draw(dist: SinusoidDisturbance, n: int) -> SinusoidDisturbance:
-    return SinusoidDisturbance(dist.amplitude[n:n + 1], dist.freq_hz[n:n + 1], dist.phase[n:n + 1],
-                               dist.direction[n:n + 1])
+    return dist.take(slice(n, n + 1))
 
 
 def timed(fn, repeat: int) -> float:

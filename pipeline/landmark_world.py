@@ -235,8 +235,7 @@ def simulate_circles(centres: np.ndarray, radii: np.ndarray, phases: np.ndarray,
     draws = [sinusoid_disturbance(g, 1, 3, np.asarray(spec.disturbance_bound, float)) for g in rngs]
     for radius in np.unique(radii):  # (3-80)'s reference velocities depend on r: batch per radius
         idx = np.flatnonzero(radii == radius)
-        dist = SinusoidDisturbance(*(np.concatenate([getattr(d, k) for d in (draws[i] for i in idx)])
-                                     for k in ("amplitude", "freq_hz", "phase", "direction")))
+        dist = SinusoidDisturbance.concat([draws[i] for i in idx])
         c, ph = centres[idx], phases[idx]
 
         def rhs(tk: float, qk: np.ndarray, c=c, ph=ph, radius=radius, dist=dist) -> np.ndarray:

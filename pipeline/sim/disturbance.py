@@ -9,6 +9,7 @@ draw axis so Monte Carlo runs are one numpy evaluation per time step.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,10 +44,21 @@ class SinusoidDisturbance:
         t = np.asarray(t, dtype=float)
         if t.ndim == 0:
             s = self.amplitude * np.sin(2 * np.pi * self.freq_hz * t + self.phase)
-            return np.einsum("nk,nkd->nd", s, self.direction)
+            return (s[:, None, :] @ self.direction)[:, 0]
         s = self.amplitude[:, None, :] * np.sin(
             2 * np.pi * self.freq_hz[:, None, :] * t[None, :, None] + self.phase[:, None, :])
-        return np.einsum("ntk,nkd->ntd", s, self.direction)
+        return s @ self.direction  # batched matmul over draws: (n, T, k) @ (n, k, dim)
+
+    def take(self, rows: slice | np.ndarray) -> SinusoidDisturbance:
+        """The sub-batch of draws ``rows``."""
+        return SinusoidDisturbance(self.amplitude[rows], self.freq_hz[rows], self.phase[rows],
+                                   self.direction[rows])
+
+    @staticmethod
+    def concat(parts: Sequence[SinusoidDisturbance]) -> SinusoidDisturbance:
+        """Stack batches of draws along the draw axis."""
+        return SinusoidDisturbance(*(np.concatenate([getattr(p, f) for p in parts])
+                                     for f in ("amplitude", "freq_hz", "phase", "direction")))
 
 
 def sinusoid_disturbance(rng: np.random.Generator, draws: int, dim: int, bound: float | np.ndarray,
@@ -78,3 +90,11 @@ def sinusoid_disturbance(rng: np.random.Generator, draws: int, dim: int, bound: 
         direction *= bound_arr
         amplitude = fill * weights
     return SinusoidDisturbance(amplitude, freq, phase, direction)
+
+
+def spawned_disturbance(seeds: Sequence[np.random.SeedSequence | int], dim: int,
+                        bound: float | np.ndarray, **kwargs) -> SinusoidDisturbance:
+    """One draw per seed, each from its own generator, so draw n does not depend on how
+    many draws are simulated together (kwargs as in :func:`sinusoid_disturbance`)."""
+    return SinusoidDisturbance.concat([
+        sinusoid_disturbance(np.random.default_rng(s), 1, dim, bound, **kwargs) for s in seeds])

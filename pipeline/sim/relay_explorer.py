@@ -269,11 +269,8 @@ class AgentDisturbance:
     agents: int
 
     def __call__(self, t: np.ndarray) -> np.ndarray:
-        """The source's sum of sinusoids, as one batched matmul over the terms (not einsum)."""
-        src, t = self.source, np.atleast_1d(np.asarray(t, float))
-        s = src.amplitude[:, None, :] * np.sin(2 * np.pi * src.freq_hz[:, None, :] * t[None, :, None]
-                                               + src.phase[:, None, :])
-        d = s @ src.direction  # (B * A, T, terms) @ (B * A, terms, 2)
+        t = np.atleast_1d(np.asarray(t, float))
+        d = self.source(t)  # (B * A, T, 2)
         return d.reshape(-1, self.agents, t.size, 2).transpose(2, 0, 1, 3)
 
 

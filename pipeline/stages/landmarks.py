@@ -383,6 +383,6 @@ def report(cfg: LandmarksConfig, artifact_dir: Path, paper: dict) -> Section:
         deviations=("ch3_experiment.md",))
 
 
-STAGE = register(Stage(name="landmarks", schema=LandmarksConfig, run=run, version="2", report=report,
+STAGE = register(Stage(name="landmarks", schema=LandmarksConfig, run=run, version="3", report=report,
                        report_version="3",
                        description="PyBullet landmark world and rendered pose dataset (Section 3.4)"))

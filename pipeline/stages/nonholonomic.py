@@ -26,7 +26,7 @@ from pipeline import plotting
 from pipeline.config import param
 from pipeline.sim import bounds_ch3 as bnd
 from pipeline.sim import nonholonomic as nh
-from pipeline.sim.disturbance import SinusoidDisturbance, sinusoid_disturbance
+from pipeline.sim.disturbance import SinusoidDisturbance, spawned_disturbance
 from pipeline.sim.unicycle import circle_errors, circle_reference, simulate_circle_tracking
 from pipeline.stage import Section, Stage, StageContext, register
 
@@ -193,25 +193,8 @@ def reference(cfg: NonholonomicConfig, dt: float | None = None) -> nh.Reference:
 def disturbances(cfg: NonholonomicConfig, draws: int) -> SinusoidDisturbance:
     """Draw n gets its own seed (``seed`` spawned), so draw 0 is the same for any batch size."""
     d = cfg.disturbance
-    seeds = np.random.SeedSequence(cfg.seed).spawn(draws)
-    parts = [
-        sinusoid_disturbance(
-            np.random.default_rng(s),
-            1,
-            3,
-            np.asarray(d.dbar, float),
-            terms=d.terms,
-            freq_hz=tuple(d.freq_hz),
-            fill=d.fill,
-        )
-        for s in seeds
-    ]
-    return SinusoidDisturbance(
-        *(
-            np.concatenate([getattr(p, f) for p in parts])
-            for f in ("amplitude", "freq_hz", "phase", "direction")
-        )
-    )
+    return spawned_disturbance(np.random.SeedSequence(cfg.seed).spawn(draws), 3, np.asarray(d.dbar, float),
+                               terms=d.terms, freq_hz=tuple(d.freq_hz), fill=d.fill)
 
 
 def simulate(
@@ -838,7 +821,7 @@ STAGE = register(
         name="nonholonomic",
         schema=NonholonomicConfig,
         run=run,
-        version="4",
+        version="5",
         report=report,
         report_version="10",
         description="ch. 3 switched controller with dwell-time conditions, Monte Carlo bounds",

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from pipeline.sim.disturbance import sinusoid_disturbance
+from pipeline.sim.disturbance import SinusoidDisturbance, sinusoid_disturbance, spawned_disturbance
 
 
 @pytest.mark.parametrize("bound", [0.3, np.array([0.1, 0.2, 0.05])])
@@ -22,3 +22,13 @@ def test_disturbance_respects_bound_and_is_seeded(bound):
     assert rate <= d.rate_bound.max() * 1.01
     again = sinusoid_disturbance(np.random.default_rng(1), draws=50, dim=3, bound=bound, terms=4)
     np.testing.assert_array_equal(again(t[:10]), values[:, :10])
+
+
+def test_take_concat_and_spawned_draws_are_independent_of_batch_size():
+    seeds = np.random.SeedSequence(3).spawn(4)
+    four = spawned_disturbance(seeds, 2, 0.1, terms=2)
+    two = spawned_disturbance(seeds[:2], 2, 0.1, terms=2)
+    t = np.linspace(0, 10, 7)
+    np.testing.assert_array_equal(four.take(slice(0, 2))(t), two(t))
+    joined = SinusoidDisturbance.concat([two, four.take(slice(2, 4))])
+    np.testing.assert_array_equal(joined(t), four(t))

@@ -145,10 +145,7 @@ def test_batch_equals_draws_one_by_one():
     dist = _dist(prm, 3, seed=5)
     batch, _ = rx.simulate(prm, dist, 3)
     for i in range(3):
-        rows = slice(4 * i, 4 * i + 4)
-        src = dist.source
-        one = rx.AgentDisturbance(type(src)(src.amplitude[rows], src.freq_hz[rows], src.phase[rows],
-                                            src.direction[rows]), 4)
+        one = rx.AgentDisturbance(dist.source.take(slice(4 * i, 4 * i + 4)), 4)
         single, _ = rx.simulate(prm, one, 1)
         assert single.draw(0) == pytest.approx(batch.draw(i), nan_ok=True)
 
