@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 from omegaconf import DictConfig, OmegaConf
@@ -98,3 +99,23 @@ def to_plain(node: Any) -> Any:
     if isinstance(node, DictConfig) or OmegaConf.is_config(node):
         return OmegaConf.to_container(node, resolve=True, enum_to_str=True)
     return node
+
+
+@dataclass
+class SinusoidConfig:
+    """The sum-of-sinusoids disturbance model of :mod:`pipeline.sim.disturbance`."""
+
+    terms: int = param(3, ge=1, doc="sinusoids per component")
+    freq_hz: list[float] = param([0.05, 0.5], gt=0, doc="frequency range [low, high], Hz")
+    fill: float = param(1.0, ge=0, le=1, doc="fraction of the bound the disturbance may use (0: none)")
+
+    def problems(self):
+        if len(self.freq_hz) != 2 or self.freq_hz[0] > self.freq_hz[1]:
+            yield "freq_hz", "must be [low, high] with low <= high"
+
+
+@dataclass
+class MonteCarloConfig:
+    """Monte Carlo bound tightness: seeded disturbance draws run as one vectorised batch."""
+
+    draws: int = param(1000, ge=1, doc="number of draws; draw 0 is the recorded run")

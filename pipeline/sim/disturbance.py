@@ -68,7 +68,7 @@ def sinusoid_disturbance(rng: np.random.Generator, draws: int, dim: int, bound: 
 
     ``bound`` may be a scalar or a per-dimension vector; with a vector, each component
     ``|d_i| <= fill * bound_i`` holds (directions are axis-scaled, amplitudes split over
-    terms). ``fill`` in (0, 1] sets how much of the bound the disturbance may use.
+    terms). ``fill`` in [0, 1] sets how much of the bound the disturbance may use.
     """
     if draws < 1 or dim < 1 or terms < 1:
         raise ValueError("draws, dim and terms must be >= 1")

@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline import plotting
-from pipeline.config import param
+from pipeline.config import MonteCarloConfig, SinusoidConfig, param
 from pipeline.sim import bounds_ch3 as bnd
 from pipeline.sim import nonholonomic as nh
 from pipeline.sim.disturbance import SinusoidDisturbance, spawned_disturbance
@@ -57,18 +57,14 @@ class ControllerConfig:
 
 
 @dataclass
-class DisturbanceConfig:
+class DisturbanceConfig(SinusoidConfig):
     dbar: list[float] = param([0.01, 0.01, 0.01], gt=0, doc="d-bar_1..3, Assumption 3.1")
     dbar4: float = param(0.025, gt=0, doc="Assumption 3.1 / (3-48): > d-bar_1 + d-bar_2")
-    terms: int = param(3, ge=1, doc="sinusoids per draw")
-    freq_hz: list[float] = param([0.05, 0.5], gt=0, doc="frequency range of the sinusoids")
-    fill: float = param(1.0, ge=0, le=1, doc="fraction of the bound the disturbance uses")
 
     def problems(self):
         if len(self.dbar) != 3:
             yield "dbar", "needs 3 entries (d-bar_1, d-bar_2, d-bar_3)"
-        if len(self.freq_hz) != 2 or self.freq_hz[0] > self.freq_hz[1]:
-            yield "freq_hz", "must be [low, high] with low <= high"
+        yield from super().problems()
 
 
 @dataclass
@@ -89,11 +85,6 @@ class ProjectionConfig:
             yield "lo", "lo and hi need 3 entries (x, y, theta)"
         elif any(a >= b for a, b in zip(self.lo, self.hi)):
             yield "hi", "must exceed lo in every coordinate"
-
-
-@dataclass
-class MonteCarloConfig:
-    draws: int = param(1000, ge=1, doc="disturbance draws in one vectorised batch (draw 0 is recorded)")
 
 
 @dataclass

@@ -26,7 +26,7 @@ from matplotlib.ticker import NullFormatter
 
 from pipeline import plotting
 from pipeline import render as pbr
-from pipeline.config import param
+from pipeline.config import MonteCarloConfig, SinusoidConfig, param
 from pipeline.sim import bounds_ch2 as bnd
 from pipeline.sim import relay_explorer as rx
 from pipeline.stage import AUDIT_COLUMNS, Section, Stage, StageContext, register
@@ -36,22 +36,6 @@ from pipeline.stage import AUDIT_COLUMNS, Section, Stage, StageContext, register
 class RegionConfig:
     center: list[float] = param([5.5, -5.5], doc="m, feedback region centre = x_goal of (2-57)")
     radius: float = param(1.5, gt=0, doc="m, Section 2.4.1")
-
-
-@dataclass
-class DisturbanceConfig:
-    terms: int = param(3, ge=1, doc="sinusoids per component (Assumption 2.2)")
-    freq_hz: list[float] = param([0.005, 0.05], gt=0, doc="frequency range, Hz")
-    fill: float = param(1.0, gt=0, le=1, doc="fraction of d_bar the disturbance may use")
-
-    def problems(self):
-        if len(self.freq_hz) != 2 or self.freq_hz[0] > self.freq_hz[1]:
-            yield "freq_hz", "must be [low, high] with low <= high"
-
-
-@dataclass
-class MonteCarloConfig:
-    draws: int = param(1000, ge=1, doc="seeded disturbance draws, one vectorised batch")
 
 
 @dataclass
@@ -89,7 +73,7 @@ class RelayExplorerConfig:
     d_f_bar: float = param(0.002, gt=0, doc="m/s, follower disturbance bound, omitted")
     c_e: float = param(2.2, ge=0, doc="Lipschitz constant of f_e, (2-42)")
     c_1: float = param(0.0, ge=0, doc="MVT constant of N~, (2-50)")
-    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    disturbance: SinusoidConfig = field(default_factory=SinusoidConfig)  # Assumption 2.2
     montecarlo: MonteCarloConfig = field(default_factory=MonteCarloConfig)
 
     def problems(self):
