@@ -18,6 +18,8 @@ gains:
   Gamma_theta: ${paper.ch4.gains.Gamma_theta}   # (4-10): diag(0.1, 0.05)
 retraining:
   period_s: ${paper.ch4.retraining_period_s}    # section 4.5: 25 s of data between retrainings
+  max_error: 0.2                        # ours: data rows inside transients are dropped:
+  max_error_rate: 5.0                   #   ||e|| > 0.2 or ||de/dt|| > 5 1/s
   count: 2                              # section 4.5: DNN2 and DNN3
   latency: paper                        # paper: its durations (12.4 s, 5.9 s); measured: our LM wall time
   reference: ${paper.ch4.retraining}    # section 4.5: 25 -> 37.4 s and 62.4 -> 68.3 s

@@ -155,6 +155,21 @@ class Log:
         """Retraining targets: measured rate minus ``Y(x, u) theta_hat`` (current estimate)."""
         return self.x_rate[:rows, case] - self.u[:rows, case] * theta_hat
 
+    def steady(self, rows: int, case: int, max_error: float, max_error_rate: float) -> np.ndarray:
+        """Rows (of the first ``rows``) with ``||e|| <= max_error`` and ``||e'|| <= max_error_rate``.
+
+        Inside transients (the start, a deployment) the data are unreliable: the
+        finite-difference rate is off by O(dt e''), and the target's
+        ``Y(x,u) theta_tilde`` term carries the transient's large ``u``, so it disagrees
+        with the steady data at nearby states. ``e'`` is measured from the logged errors
+        of consecutive rows; the last row has no successor and is left out.
+        """
+        if rows < 2:
+            return np.zeros(0, dtype=int)
+        e = self.e[:rows, case]
+        rate = np.linalg.norm(np.diff(e, axis=0), axis=1) / (self.t[1] - self.t[0])
+        return np.flatnonzero((rate <= max_error_rate) & (np.linalg.norm(e[:-1], axis=1) <= max_error))
+
 
 def run_segment(
     state: LoopState,
@@ -288,12 +303,15 @@ def closed_loop(
     retrainings: int,
     retrain: RetrainFn,
     latency: LatencyFn,
+    max_error: float = np.inf,
+    max_error_rate: float = np.inf,
     progress: Callable = lambda it, **kw: it,
 ) -> tuple[Log, list[Retraining]]:
     """Run the batched loop over the whole step grid of ``xd`` with the retraining schedule.
 
     Retraining ``j`` of a case starts ``period_rows`` sample rows after its previous
-    deployment (or after t = 0), trains on every row measured so far, and deploys
+    deployment (or after t = 0), trains on every steady row measured so far
+    (:meth:`Log.steady`), and deploys
     ``latency(j, wall_s)`` seconds later (rounded up to the sample grid, at least one
     row); until then the old network keeps running. Deployments at a row happen before
     starts at that row.
@@ -325,15 +343,11 @@ def closed_loop(
             if next_start[case] != row or row >= rows:
                 continue
             iteration = sum(r.case == case for r in done) + 1
-            net, info = retrain(
-                case,
-                iteration,
-                current[case],
-                log.x[:row, case],
-                log.measured_drift(row, case, state.theta_hat[case]),
-            )
+            use = log.steady(row, case, max_error, max_error_rate)
+            target = log.measured_drift(row, case, state.theta_hat[case])[use]
+            net, info = retrain(case, iteration, current[case], log.x[use, case], target)
             lag = max(1, int(np.ceil(latency(iteration, info["wall_s"]) / sample_dt - 1e-9)))
             pending[case] = (row + lag, net)
             next_start[case] = rows
-            done.append(Retraining(case, iteration, row, row + lag, row, info))
+            done.append(Retraining(case, iteration, row, row + lag, use.size, info))
     return log, done

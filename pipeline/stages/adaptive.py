@@ -56,6 +56,8 @@ class RetrainTime:
 @dataclass
 class RetrainingConfig:
     period_s: float = param(25.0, gt=0, doc="section 4.5: 25 s of new data between retrainings")
+    max_error: float = param(0.2, gt=0, doc="ours: drop data rows where ||e|| exceeds this")
+    max_error_rate: float = param(5.0, gt=0, doc="ours: drop data rows where ||e'|| exceeds this (1/s)")
     count: int = param(2, ge=0, doc="section 4.5: two retrainings (DNN2, DNN3)")
     latency: str = "paper"  # paper: the paper's training durations; measured: our wall time
     reference: list[RetrainTime] = field(
@@ -257,6 +259,8 @@ def run(cfg: AdaptiveConfig, ctx: StageContext) -> dict[str, float]:
         cfg.retraining.count,
         retrain,
         latency,
+        cfg.retraining.max_error,
+        cfg.retraining.max_error_rate,
         ctx.progress,
     )
     loop_wall = time.perf_counter() - started

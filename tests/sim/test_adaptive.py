@@ -131,7 +131,7 @@ def test_latency_paper_swaps_at_paper_times():
     )
     times = [(r.case, r.iteration, round(r.start_row * 0.01, 6), round(r.deploy_row * 0.01, 6)) for r in done]
     assert sorted(times) == [(0, 1, 25.0, 37.4), (0, 2, 62.4, 68.3), (1, 1, 25.0, 37.4), (1, 2, 62.4, 68.3)]
-    assert sorted(calls) == [(0, 1, 2500), (0, 2, 6240), (1, 1, 2500), (1, 2, 6240)]
+    assert sorted(calls) == [(0, 1, 2499), (0, 2, 6239), (1, 1, 2499), (1, 2, 6239)]
     row = done[0].deploy_row  # the swap: at deployment W_hat is the new network's output layer
     assert np.allclose(log.w_hat[row, 0], output_weights(new))
     assert not np.allclose(log.w_hat[row - 1, 0], output_weights(new))
@@ -195,3 +195,12 @@ def test_step_convergence(case_seed):
         rmse.append(np.sqrt(log.e2_mean[:, 0].sum(axis=1).mean()))
     d1, d2 = abs(rmse[0] - rmse[1]), abs(rmse[1] - rmse[2])
     assert d2 < 0.7 * d1 and d2 < 0.01 * rmse[2]
+
+
+def test_steady_rows_drop_fast_transients():
+    log = sim.Log.empty(6, 1, 2, 3)
+    log.t[:] = np.arange(6) * 0.01
+    log.e[:, 0, 0] = [5.0, 1.0, 0.5, 0.5, 0.51, 0.52]  # |de/dt| = 400, 50, 0, 1, 1 per second
+    assert log.steady(6, 0, np.inf, 5.0).tolist() == [2, 3, 4]
+    assert log.steady(6, 0, np.inf, np.inf).tolist() == [0, 1, 2, 3, 4]
+    assert log.steady(6, 0, 0.505, np.inf).tolist() == [2, 3]
