@@ -631,7 +631,7 @@ STAGE = register(
         schema=AdaptiveConfig,
         run=run,
         inputs=("drift_pretrain",),
-        version="1",
+        version="2",
         report=report,
         description="ch. 4 closed loop, cases A/B/C, with retraining",
     )
