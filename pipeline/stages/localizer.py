@@ -30,6 +30,7 @@ import numpy as np
 import pandas as pd
 import torch
 from matplotlib.ticker import MaxNLocator
+from scipy.ndimage import gaussian_filter
 
 from models.localizer import LocalizerSpec, predict_poses, saliency, save_localizer
 from models.pose_loss import orientation_error_deg, position_error
@@ -226,36 +227,40 @@ def table_3_1(metrics: pd.DataFrame, paper: dict[str, Any]) -> pd.DataFrame:
     return pd.DataFrame(rows).reindex(columns=cols)
 
 
-def _unwrapped(true: np.ndarray, est: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """True heading unwrapped along time and the estimate placed beside it (wrap-safe)."""
-    t = np.unwrap(true)
-    return t, t + np.arctan2(np.sin(est - true), np.cos(est - true))
+def _broken(values: np.ndarray, breaks: np.ndarray) -> np.ndarray:
+    """``values`` with NaN where ``breaks`` is true (so a plotted line is not drawn there)."""
+    return np.where(breaks, np.nan, values)
 
 
 def _landmark_figure(pred: pd.DataFrame, landmark: int, variants: list[str]):
+    """x, y (m) and heading (deg, wrapped) vs time, every test sequence of one landmark."""
     rows = pred[pred["landmark"] == landmark].sort_values(["sequence", "t"])
     fig, axes = plotting.figure(3, 1, size=(6.4, 6.4), sharex=True)
     offset, starts, time_axis = 0.0, [], np.zeros(len(rows))
-    for seq in rows["sequence"].unique():
-        m = (rows["sequence"] == seq).to_numpy()
+    seq = rows["sequence"].to_numpy()
+    for k in np.unique(seq):
+        m = seq == k
         ts = rows["t"].to_numpy()[m]
         time_axis[m] = ts - ts[0] + offset
         starts.append(offset)
         offset = time_axis[m][-1] + (ts[1] - ts[0] if len(ts) > 1 else 1.0)
+    new_seq = np.r_[False, seq[1:] != seq[:-1]]
     styles = {"atloc": dict(color="tab:red", ls="", marker=".", ms=3),
               "posenet": dict(color="tab:blue", ls="", marker="x", ms=3)}
-    for ax, q, unit in zip(axes, ("x", "y", "theta"), ("m", "m", "rad")):
+    for ax, q in zip(axes, ("x", "y", "theta")):
         true = rows[q].to_numpy()
-        if q == "theta":
-            ests = {v: _unwrapped(true, rows[f"{v}_theta"].to_numpy())[1] for v in variants}
-            true = np.unwrap(true)
-        else:
-            ests = {v: rows[f"{v}_{q}"].to_numpy() for v in variants}
-        ax.plot(time_axis, true, "k-", lw=1.2, label="true (ground truth)")
+        ests = {v: rows[f"{v}_{q}"].to_numpy() for v in variants}
+        breaks = new_seq
+        if q == "theta":   # wrapped heading in degrees; the true line breaks at the +-180 cut
+            true, ests = np.degrees(true), {v: np.degrees(e) for v, e in ests.items()}
+            breaks = new_seq | (np.abs(np.r_[0.0, np.diff(true)]) > 180.0)
+        ax.plot(time_axis, _broken(true, breaks), "k-", lw=1.2, label="true (ground truth)")
         for v in variants:
             ax.plot(time_axis, ests[v], label=VARIANTS[v][1], **styles[v])
         plotting.event_lines(ax, starts[1:], label="new test sequence" if len(starts) > 1 else None)
-        ax.set_ylabel({"theta": "heading (unwrapped)"}.get(q, q) + f" [{unit}]")
+        ax.set_ylabel({"x": "x [m]", "y": "y [m]", "theta": "heading θ [deg]"}[q])
+    axes[2].set_ylim(-185, 185)
+    axes[2].set_yticks([-180, -90, 0, 90, 180])
     axes[0].legend(fontsize=7, loc="best")
     axes[-1].set_xlabel("time along the landmark's test sequences [s]")
     axes[0].set_title(f"Landmark {landmark + 1}: estimated vs true pose (test split)")
@@ -298,17 +303,21 @@ def _train_figure(curves: dict[str, pd.DataFrame]):
 
 
 def _saliency_figure(sal: dict[str, np.ndarray], variants: list[str], frames_landmark: list[int]):
-    n = len(sal["frames"])
-    cols = 1 + len(variants)
+    """Each test frame, then each variant's gradient saliency (Gaussian-smoothed) over it."""
+    n, cols = len(sal["frames"]), 1 + len(variants)
     fig, axes = plotting.figure(n, cols, size=(2.0 * cols, 2.0 * n), squeeze=False)
     for i in range(n):
-        axes[i, 0].imshow(sal["images"][i])
+        image = sal["images"][i]
+        axes[i, 0].imshow(image)
         axes[i, 0].set_ylabel(f"landmark {frames_landmark[i] + 1}\nframe {int(sal['frames'][i])}", fontsize=7)
+        grey = image.mean(axis=2) / 255.0
         for k, v in enumerate(variants):
-            m = sal[v][i]
-            axes[i, k + 1].imshow(m / max(float(m.max()), 1e-12), cmap="inferno", vmin=0, vmax=1)
+            m = gaussian_filter(sal[v][i].astype(float), sigma=2.0)
+            axes[i, k + 1].imshow(grey, cmap="gray", vmin=0, vmax=1)
+            axes[i, k + 1].imshow(m / max(float(np.percentile(m, 99.5)), 1e-12), cmap="inferno", vmin=0,
+                                  vmax=1, alpha=0.7)
             if i == 0:
-                axes[i, k + 1].set_title(f"{VARIANTS[v][1]}\nsaliency |dL1/dI|", fontsize=7)
+                axes[i, k + 1].set_title(f"{VARIANTS[v][1]}\ngradient saliency", fontsize=7)
         if i == 0:
             axes[i, 0].set_title("test frame", fontsize=7)
     for ax in axes.flat:
@@ -373,7 +382,8 @@ def report(cfg: LocalizerConfig, artifact: Path, paper: dict[str, Any]) -> Secti
                     "(cf. Fig. 3-2a).",
         "fig_3_train": "Training: the Sec. 3.4 loss (train and validation) and the learned alpha, beta, "
                        "gamma.",
-        "fig_3_attention": "Gradient saliency of the pose outputs on one test frame per landmark.",
+        "fig_3_attention": "Gradient saliency |d ||head outputs||_1 / d pixel| (max over colour, Gaussian "
+                           "smoothed, sigma 2 px) on one test frame per landmark, over the grey frame.",
     }
     for name, j in zip(FIGURES, lm_ids):
         captions[name] = (f"Landmark {j + 1}: x, y, heading estimated vs true over time "
@@ -387,5 +397,5 @@ def report(cfg: LocalizerConfig, artifact: Path, paper: dict[str, Any]) -> Secti
 
 
 STAGE = register(Stage(name="localizer", schema=LocalizerConfig, run=run, inputs=("landmarks",),
-                       version="1", report=report,
+                       version="1", report=report, report_version="3",
                        description="AtLoc-style localizer vs PoseNet-style baseline (Table 3-1)"))
