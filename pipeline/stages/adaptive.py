@@ -222,7 +222,7 @@ def run(cfg: AdaptiveConfig, ctx: StageContext) -> dict[str, float]:
     options, split = cfg.retraining.lm.options(), tuple(cfg.retraining.lm.split)
 
     def retrain(case: int, iteration: int, net: DriftNet, x: np.ndarray, f: np.ndarray):
-        rng = np.random.default_rng([cfg.seed, case, iteration])
+        rng = np.random.default_rng([cfg.seed, CASES.index(cfg.cases[case]), iteration])  # per case letter
         start = time.perf_counter()
         with threadpool_limits(1, user_api="blas"):  # one core, as the timing goal asks
             new, res = train_drift_net(net, x, f, rng, options, split)

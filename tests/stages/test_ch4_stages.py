@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -152,3 +153,11 @@ def test_missing_network_file_is_a_data_error(smoke, tmp_path):
     (tmp_path / "pre").mkdir()
     with pytest.raises(DataError, match="net_A.npz"):
         adaptive.run(cfg, ctx(tmp_path / "ad", drift_pretrain=tmp_path / "pre"))
+
+
+def test_a_case_alone_gives_the_same_numbers(smoke, tmp_path):
+    """Cases are independent in the batch (the README sweep runs case A alone)."""
+    root, cfg, _, metrics, _ = smoke
+    alone = adaptive.run(replace(cfg, cases=["C"]), ctx(tmp_path / "ad", drift_pretrain=root / "pre"))
+    for dnn in ("DNN1", "DNN2", "DNN3"):
+        assert alone[f"C_{dnn}_rmse_e"] == metrics[f"C_{dnn}_rmse_e"]
