@@ -354,10 +354,14 @@ def report(cfg: LocalizerConfig, artifact: Path, paper: dict[str, Any]) -> Secti
     figures["fig_3_attention"] = _saliency_figure(sal, variants, frame_lm)
     summary: dict[str, Any] = {f"{v}_{q}": float(overall.loc[v, q]) for v in variants
                                for q in ("median_position_m", "median_orientation_deg")}
+    schedule = ", cosine decay" if cfg.lr_schedule == "cosine" else ""
     lines = [f"Both localizers are trained on {timing['train_frames']} rendered frames "
              f"(validation {timing['val_frames']}, test {timing['test_frames']}, held-out sequences) with "
              f"the Section 3.4 loss (alpha, beta, gamma learned from {cfg.loss_init.alpha:g}, "
-             f"{cfg.loss_init.beta:g}, {cfg.loss_init.gamma:g}; Adam, learning rate {cfg.learning_rate:g})."]
+             f"{cfg.loss_init.beta:g}, {cfg.loss_init.gamma:g}; Adam, learning rate {cfg.learning_rate:g}"
+             f"{schedule}). The dissertation's rows come from real images of its lab and AtLoc's from "
+             "its own benchmark; ours from the rendered world, so Table 3-1 compares methods on different "
+             "data, not a re-measurement of the dissertation's model.", ""]
     for v in variants:
         tv = timing[v]
         lines.append(f"- {VARIANTS[v][1]}: median error {overall.loc[v, 'median_position_m']:.3f} m / "
@@ -374,7 +378,7 @@ def report(cfg: LocalizerConfig, artifact: Path, paper: dict[str, Any]) -> Secti
                    (False, False): "does not beat the baseline in either position or orientation",
                    (True, False): "beats the baseline in position but not in orientation",
                    (False, True): "beats the baseline in orientation but not in position"}[better]
-        lines.append(f"On this data the attention block {verdict}.")
+        lines += ["", f"On this data, with one training seed per variant, the attention block {verdict}."]
     captions = {
         "table_3_1": "Median test errors: the dissertation's two rows (as printed) beside ours.",
         "localizer_per_landmark": "Test errors per landmark (1-5) and overall, both variants.",
@@ -397,5 +401,5 @@ def report(cfg: LocalizerConfig, artifact: Path, paper: dict[str, Any]) -> Secti
 
 
 STAGE = register(Stage(name="localizer", schema=LocalizerConfig, run=run, inputs=("landmarks",),
-                       version="1", report=report, report_version="3",
+                       version="1", report=report, report_version="4",
                        description="AtLoc-style localizer vs PoseNet-style baseline (Table 3-1)"))
