@@ -24,11 +24,23 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pybullet as pb
 
 Vec3 = Sequence[float]
 RGBA = tuple[float, float, float, float]
-_SHAPES = {"box": pb.GEOM_BOX, "cylinder": pb.GEOM_CYLINDER, "sphere": pb.GEOM_SPHERE}
+_SHAPES = {"box": "GEOM_BOX", "cylinder": "GEOM_CYLINDER", "sphere": "GEOM_SPHERE"}
+
+
+class _LazyPyBullet:
+    """``pybullet``, imported on first use: importing it prints a build banner to stderr and
+    costs start-up time, which runs that render nothing (cached reruns, config errors) skip."""
+
+    def __getattr__(self, name: str):
+        import pybullet
+
+        return getattr(pybullet, name)
+
+
+pb = _LazyPyBullet()
 
 
 def connect() -> int:
@@ -90,7 +102,7 @@ class Part:
 
 
 def _visual(cid: int, part: Part) -> int:
-    kind = _SHAPES[part.shape]
+    kind = getattr(pb, _SHAPES[part.shape])
     kw: dict = {"rgbaColor": list(part.rgba), "physicsClientId": cid}
     if part.shape == "box":
         kw["halfExtents"] = list(part.size)
