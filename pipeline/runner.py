@@ -146,7 +146,7 @@ def run(cfg: DictConfig, experiment: str) -> dict[str, Result]:
                     log: logging.Logger = stage_log) -> Mapping[str, Any]:
             log.info("computing %s (key %s)", name, key)
             ctx = StageContext(out=tmp, inputs={d: results[d].path for d in p.inputs[name]},
-                               log=log, progress=_progress(name))
+                               log=log, progress=_progress(name), store=store)
             return stage.run(p.configs[name], ctx)
 
         res = store.get_or_compute(name, key, record, compute, force=_forced(cfg, name))

@@ -31,12 +31,15 @@ class StageContext:
     ``out`` is an empty temporary directory that becomes the stage's artifact directory
     when ``run`` returns; ``inputs`` maps each consumed stage's name to its artifact
     directory; ``progress`` wraps an iterable (or ``total=``) in a progress bar.
+    ``store`` (a :class:`pipeline.store.Store`, None outside the runner) lets a stage
+    cache sub-artifacts of its own, as the report does for each chapter's section.
     """
 
     out: Path
     inputs: Mapping[str, Path]
     log: logging.Logger
     progress: Callable[..., Any]
+    store: Any = None
 
 
 @dataclass

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,7 @@ from pipeline.stage import (
     register,
     registry,
 )
-from pipeline.store import MANIFEST
+from pipeline.store import MANIFEST, stage_key
 
 
 @dataclass
@@ -74,44 +75,71 @@ def _check_columns(df: pd.DataFrame, columns: tuple[str, ...], what: str, stage:
     return df
 
 
-def write_report(sections: list[tuple[str, Section]], out: Path, experiment_note: str = "") -> dict:
-    """Write the whole report tree into ``out``; return the summary dict."""
+SECTIONS = "report_sections"  # store namespace of the rendered sections
+SECTION_FORMAT = "1"          # bump when render_section's output layout changes
+
+
+def render_section(stage: str, sec: Section, out: Path) -> None:
+    """Write one Section: ``tables/``, ``figures/``, ``audit.csv``, ``paper_vs_ours.csv``
+    and ``section.json`` (everything :func:`assemble` needs, no Python objects)."""
+    (out / "tables").mkdir(parents=True, exist_ok=True)
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    names = list(sec.tables) + list(sec.figures)
+    if len(set(names)) != len(names):
+        raise ValueError(f"{stage}: a table/figure name is used twice in its section")
+    for name, df in sec.tables.items():
+        df.to_csv(out / "tables" / f"{name}.csv", index=False)
+        (out / "tables" / f"{name}.md").write_text(_markdown_table(df) + "\n")
+    for name, fig in sec.figures.items():
+        plotting.save(fig, out / "figures" / name)
+    if sec.audit is not None and len(sec.audit):
+        _check_columns(sec.audit, AUDIT_COLUMNS, "audit", stage).to_csv(out / "audit.csv", index=False)
+    if sec.paper_vs_ours is not None and len(sec.paper_vs_ours):
+        _check_columns(sec.paper_vs_ours, PAPER_VS_OURS_COLUMNS, "paper_vs_ours", stage).to_csv(
+            out / "paper_vs_ours.csv", index=False)
+    meta = {"stage": stage, "chapter": sec.chapter, "title": sec.title, "markdown": sec.markdown,
+            "tables": list(sec.tables), "figures": list(sec.figures), "captions": sec.captions,
+            "summary": sec.summary, "deviations": list(sec.deviations)}
+    (out / "section.json").write_text(json.dumps(meta, indent=2, sort_keys=True, default=float))
+
+
+def assemble(section_dirs: list[Path], out: Path) -> dict:
+    """Combine rendered sections into the report tree in ``out``; return the summary."""
     tables_dir, figures_dir = out / "tables", out / "figures"
     tables_dir.mkdir(parents=True, exist_ok=True)
     figures_dir.mkdir(parents=True, exist_ok=True)
+    metas = sorted(((json.loads((d / "section.json").read_text()), d) for d in section_dirs),
+                   key=lambda m: m[0]["chapter"])
     seen: set[str] = set()
     audits, pvo, summary = [], [], {}
     md = ["# Dwell: reproduction report", "",
           "Each table shows the dissertation's value beside ours. Tables are in `tables/`, "
           "figures in `figures/`; `theory_audit.csv` evaluates every theorem precondition on "
           "the parameters actually used, `paper_vs_ours.csv` lists every reported number.", ""]
-    if experiment_note:
-        md += [experiment_note, ""]
-    for stage, sec in sorted(sections, key=lambda s: s[1].chapter):
-        md += [f"## Chapter {sec.chapter}: {sec.title}", "", sec.markdown.strip(), ""]
-        for name, df in sec.tables.items():
+    for meta, d in metas:
+        stage = meta["stage"]
+        md += [f"## Chapter {meta['chapter']}: {meta['title']}", "", meta["markdown"].strip(), ""]
+        for name in meta["tables"] + meta["figures"]:
             if name in seen:
                 raise ValueError(f"{stage}: table/figure name {name!r} used twice")
             seen.add(name)
-            df.to_csv(tables_dir / f"{name}.csv", index=False)
-            table_md = _markdown_table(df)
-            (tables_dir / f"{name}.md").write_text(table_md + "\n")
-            md += [f"### `{name}`", "", sec.captions.get(name, ""), "", table_md, ""]
-        for name, fig in sec.figures.items():
-            if name in seen:
-                raise ValueError(f"{stage}: table/figure name {name!r} used twice")
-            seen.add(name)
-            plotting.save(fig, figures_dir / name)
-            md += [f"### `{name}`", "", sec.captions.get(name, ""), "", f"![{name}](figures/{name}.png)", ""]
-        if sec.deviations:
-            links = ", ".join(f"[{d}](../../../docs/deviations/{d})" for d in sec.deviations)
+        for name in meta["tables"]:
+            for ext in (".csv", ".md"):
+                shutil.copyfile(d / "tables" / f"{name}{ext}", tables_dir / f"{name}{ext}")
+            md += [f"### `{name}`", "", meta["captions"].get(name, ""), "",
+                   (d / "tables" / f"{name}.md").read_text().rstrip(), ""]
+        for name in meta["figures"]:
+            for ext in (".png", ".pdf"):
+                shutil.copyfile(d / "figures" / f"{name}{ext}", figures_dir / f"{name}{ext}")
+            md += [f"### `{name}`", "", meta["captions"].get(name, ""), "",
+                   f"![{name}](figures/{name}.png)", ""]
+        if meta["deviations"]:
+            links = ", ".join(f"[{x}](../../../docs/deviations/{x})" for x in meta["deviations"])
             md += [f"Deviations from the dissertation that apply: {links}.", ""]
-        if sec.audit is not None and len(sec.audit):
-            audits.append(_check_columns(sec.audit, AUDIT_COLUMNS, "audit", stage).assign(stage=stage))
-        if sec.paper_vs_ours is not None and len(sec.paper_vs_ours):
-            pvo.append(_check_columns(sec.paper_vs_ours, PAPER_VS_OURS_COLUMNS, "paper_vs_ours",
-                                      stage).assign(stage=stage))
-        summary[stage] = sec.summary
+        for name, rows in (("audit.csv", audits), ("paper_vs_ours.csv", pvo)):
+            if (d / name).exists():
+                rows.append(pd.read_csv(d / name).assign(stage=stage))
+        summary[stage] = meta["summary"]
     audit = pd.concat(audits, ignore_index=True) if audits else pd.DataFrame(columns=AUDIT_COLUMNS)
     audit.to_csv(out / "theory_audit.csv", index=False)
     comparison = paper_vs_ours(pvo)
@@ -120,23 +148,36 @@ def write_report(sections: list[tuple[str, Section]], out: Path, experiment_note
            "parameters used (`holds = False` is reported, never patched).", "",
            _markdown_table(audit) if len(audit) else "(no checks)", "",
            "## Paper vs ours", "", _markdown_table(comparison) if len(comparison) else "(none)", ""]
-    summary["theory_audit"] = {"checks": int(len(audit)),
-                               "failing": [str(c) for c, h in zip(audit["check"], audit["holds"]) if not h]}
+    failing = [str(c) for c, h in zip(audit["check"], audit["holds"]) if not _truthy(h)]
+    summary["theory_audit"] = {"checks": int(len(audit)), "failing": failing}
     (out / "report.md").write_text("\n".join(md))
     (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True, default=float))
     return summary
 
 
+def _truthy(value: object) -> bool:
+    return value is True or str(value).strip().lower() in ("true", "1", "1.0")
+
+
 def run(cfg: ReportConfig, ctx: StageContext) -> dict[str, float]:
+    """Render each input's section (cached in the store by stage key and report_version,
+    so a change to one chapter re-renders only that chapter), then assemble."""
     stages = registry()
-    sections = []
+    section_dirs = []
     for name in ctx.progress(list(ctx.inputs), desc="report"):
         stage, path = stages[name], ctx.inputs[name]
-        manifest = json.loads((path / MANIFEST).read_text())
-        stage_cfg = validate(stage.schema, manifest["config"], name)
-        sections.append((name, stage.report(stage_cfg, path, cfg.paper)))
-    summary = write_report(sections, ctx.out)
-    return {"sections": float(len(sections)), "audit_checks": float(summary["theory_audit"]["checks"]),
+
+        def render(tmp: Path, stage: Stage = stage, path: Path = path, name: str = name) -> dict:
+            manifest = json.loads((path / MANIFEST).read_text())
+            stage_cfg = validate(stage.schema, manifest["config"], name)
+            render_section(name, stage.report(stage_cfg, path, cfg.paper), tmp)
+            return {}
+
+        ns = f"{SECTIONS}/{name}"
+        key = stage_key(ns, {"report_version": stage.report_version}, {name: path.name}, SECTION_FORMAT)
+        section_dirs.append(ctx.store.get_or_compute(ns, key, {"input": path.name}, render).path)
+    summary = assemble(section_dirs, ctx.out)
+    return {"sections": float(len(section_dirs)), "audit_checks": float(summary["theory_audit"]["checks"]),
             "audit_failing": float(len(summary["theory_audit"]["failing"]))}
 
 

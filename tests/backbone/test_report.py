@@ -6,7 +6,7 @@ import pytest
 
 from pipeline import plotting
 from pipeline.stage import Section
-from pipeline.stages.report import relative_diff, write_report
+from pipeline.stages.report import assemble, relative_diff, render_section
 
 
 def _section(chapter, table="t", figure="f", holds=True):
@@ -21,18 +21,27 @@ def _section(chapter, table="t", figure="f", holds=True):
         summary={"x": chapter}, deviations=(f"ch{chapter}.md",))
 
 
+def write_report(sections, out):
+    dirs = []
+    for stage, sec in sections:
+        render_section(stage, sec, out.parent / f"{out.name}-{stage}")
+        dirs.append(out.parent / f"{out.name}-{stage}")
+    return assemble(dirs, out)
+
+
 def test_report_tree_and_comparisons(tmp_path):
-    summary = write_report([("s4", _section(4, "t4", "f4", holds=False)), ("s2", _section(2))], tmp_path)
+    out = tmp_path / "report"
+    summary = write_report([("s4", _section(4, "t4", "f4", holds=False)), ("s2", _section(2))], out)
     for rel in ("report.md", "summary.json", "theory_audit.csv", "paper_vs_ours.csv", "tables/t.csv",
                 "tables/t.md", "tables/t4.csv", "figures/f.png", "figures/f.pdf", "figures/f4.png"):
-        assert (tmp_path / rel).is_file(), rel
-    md = (tmp_path / "report.md").read_text()
+        assert (out / rel).is_file(), rel
+    md = (out / "report.md").read_text()
     assert md.index("Chapter 2") < md.index("Chapter 4")  # sections ordered by chapter
     assert "docs/deviations/ch2.md" in md
-    pvo = pd.read_csv(tmp_path / "paper_vs_ours.csv")
+    pvo = pd.read_csv(out / "paper_vs_ours.csv")
     assert pvo["abs_diff"].tolist() == [0.5, 0.5] and pvo["rel_diff"].tolist() == [0.25, 0.25]
     assert summary["theory_audit"] == {"checks": 2, "failing": ["c4"]}
-    assert json.loads((tmp_path / "summary.json").read_text())["s2"] == {"x": 2}
+    assert json.loads((out / "summary.json").read_text())["s2"] == {"x": 2}
 
 
 def test_duplicate_names_and_missing_columns_are_rejected(tmp_path):
