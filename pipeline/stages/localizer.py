@@ -38,7 +38,6 @@ from pipeline import plotting
 from pipeline.config import param
 from pipeline.dataset import LandmarkDataset
 from pipeline.errors import DataError
-from pipeline.localizer_training import PoseDataModule, TrainSettings, fit_localizer
 from pipeline.stage import Section, Stage, StageContext, register
 
 # variant name -> (uses the attention block, label in Table 3-1)
@@ -135,6 +134,9 @@ def train_variant(cfg: LocalizerConfig, variant: str, dataset: Path, out: Path,
     Writes ``out/<variant>.npz|json`` and ``out/curves_<variant>.csv``; returns the test
     poses (N, 3), the saliency maps of test rows ``saliency_rows`` and the timings.
     """
+    # Lightning is imported only to train: it adds seconds to every run's start-up otherwise
+    from pipeline.localizer_training import PoseDataModule, TrainSettings, fit_localizer
+
     torch.set_num_threads(cfg.threads)
     ds = LandmarkDataset.open(dataset, verify=False)   # run() verified it
     images = ds.images()
