@@ -32,6 +32,9 @@ from pipeline.stage import Section, Stage, StageContext, register
 from pipeline.stages.drift_pretrain import LMConfig
 
 CASES = ("A", "B", "C")
+# ch4_retraining.csv (DESIGN.md columns first, then the LM run's details)
+RETRAIN_COLUMNS = ["case", "iteration", "start_s", "end_s", "samples", "final_mse", "wall_s",
+                   "epochs", "stop", "val_mse", "test_mse"]
 CASE_TITLES = {
     "A": "pre-trained on mu = 10 data",
     "B": "transfer: pre-trained on mu = 1 data",
@@ -517,21 +520,7 @@ def report(cfg: AdaptiveConfig, artifact: Path, paper: dict[str, Any]) -> Sectio
     rmse = json.loads((artifact / "rmse.json").read_text())
     retrain = pd.DataFrame(json.loads((artifact / "retraining.json").read_text()))
     if retrain.empty:
-        retrain = pd.DataFrame(
-            columns=[
-                "case",
-                "iteration",
-                "start_s",
-                "end_s",
-                "samples",
-                "final_mse",
-                "wall_s",
-                "epochs",
-                "stop",
-                "val_mse",
-                "test_mse",
-            ]
-        )
+        retrain = pd.DataFrame(columns=RETRAIN_COLUMNS)
     theory = json.loads((artifact / "theory.json").read_text())
     table = _table_4_1(rmse, paper)
     pre = _pretrain_curve(artifact)
@@ -572,21 +561,7 @@ def report(cfg: AdaptiveConfig, artifact: Path, paper: dict[str, Any]) -> Sectio
             captions["fig_4_6"] = "Figure 4-6: the control input (4-8), case A."
         figures[phase_name] = _fig_phase(loop["x"][:, c], loop["xd"], bounds, f"Phase plot, case {case}")
         captions[phase_name] = f"Phase plot, case {case}: one trace per DNN in use, desired circle dashed."
-    retrain_table = retrain[
-        [
-            "case",
-            "iteration",
-            "start_s",
-            "end_s",
-            "samples",
-            "final_mse",
-            "wall_s",
-            "epochs",
-            "stop",
-            "val_mse",
-            "test_mse",
-        ]
-    ]
+    retrain_table = retrain[RETRAIN_COLUMNS]
     ordered = {case: bool((g["rmse_e"].diff().dropna() < 0).all()) for case, g in table.groupby("case")}
     beats = int((table["rmse_e"] <= table["paper_rmse_e"]).sum())
     summary = {
