@@ -62,15 +62,16 @@ def plot(df: pd.DataFrame, metrics: Sequence[str], x: str | None, path: Path) ->
     others = [k for k in keys if k != x]
     fig, ax = plotting.figure(size=(6.4, 4.2))
     groups = df.groupby(others, dropna=False) if others else [((), df)]
-    for label, group in groups:
+    styles = ["-", "--", ":", "-."]
+    for g, (label, group) in enumerate(groups):
         group = group.sort_values(x)
         values = label if isinstance(label, tuple) else (label,)
         suffix = ", ".join(f"{k}={v}" for k, v in zip(others, values))
-        for metric in metrics:
-            ax.plot(group[x], group[metric], marker="o",
+        for m, metric in enumerate(metrics):  # colour: group of other keys; line style: metric
+            ax.plot(group[x], group[metric], marker="o", color=f"C{g % 10}", ls=styles[m % len(styles)],
                     label=metric + (f" ({suffix})" if suffix else ""))
     ax.set_xlabel(x)
-    ax.set_ylabel(", ".join(metrics) if len(metrics) < 3 else "metric")
+    ax.set_ylabel(metrics[0] if len(metrics) == 1 else "metric value (see legend)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     return plotting.save(fig, path)[0]
