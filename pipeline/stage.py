@@ -52,11 +52,13 @@ class Section:
     use :data:`PAPER_VS_OURS_COLUMNS` (the report adds abs_diff and rel_diff).
     ``markdown`` is the narrative placed before the tables; ``captions`` maps a table or
     figure name to a one-line caption. ``deviations`` names the docs/deviations/*.md
-    files that apply.
+    files that apply. ``order`` places a section among others of the same chapter
+    (ascending).
     """
 
     chapter: int
     title: str
+    order: int = 0
     markdown: str = ""
     tables: dict[str, pd.DataFrame] = field(default_factory=dict)
     figures: dict[str, Any] = field(default_factory=dict)

@@ -369,7 +369,7 @@ def report(cfg: LandmarksConfig, artifact_dir: Path, paper: dict) -> Section:
           f"({cfg.workers} workers). Splits are by sequence; the motion-capture ground truth of the paper "
           f"is the simulator's true pose.")
     return Section(
-        chapter=3, title="Landmark world and pose dataset (Section 3.4)", markdown=md,
+        chapter=3, order=1, title="Landmark world and pose dataset (Section 3.4)", markdown=md,
         tables={"landmarks_summary": summary},
         figures={"fig_3_1": _fig_overview(cfg, data), "fig_3_1_frames": _fig_frames(data)},
         captions={"landmarks_summary": "Frames per split and landmark (1-based here; 0-based in the dataset "

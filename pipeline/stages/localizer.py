@@ -394,7 +394,7 @@ def report(cfg: LocalizerConfig, artifact: Path, paper: dict[str, Any]) -> Secti
     for name, j in zip(FIGURES, lm_ids):
         captions[name] = (f"Landmark {j + 1}: x, y, heading estimated vs true over time "
                           "(cf. Figs. 3-2b to 3-4b).")
-    return Section(chapter=3, title="Camera localization (Section 3.4, Table 3-1)",
+    return Section(chapter=3, order=2, title="Camera localization (Section 3.4, Table 3-1)",
                    markdown="\n".join(lines),
                    tables={"table_3_1": t31, "localizer_per_landmark": metrics.drop(columns=["method"])},
                    figures=figures, captions=captions,

@@ -76,7 +76,7 @@ def _check_columns(df: pd.DataFrame, columns: tuple[str, ...], what: str, stage:
 
 
 SECTIONS = "report_sections"  # store namespace of the rendered sections
-SECTION_FORMAT = "1"          # bump when render_section's output layout changes
+SECTION_FORMAT = "2"          # bump when render_section's output layout changes
 
 
 def render_section(stage: str, sec: Section, out: Path) -> None:
@@ -97,7 +97,8 @@ def render_section(stage: str, sec: Section, out: Path) -> None:
     if sec.paper_vs_ours is not None and len(sec.paper_vs_ours):
         _check_columns(sec.paper_vs_ours, PAPER_VS_OURS_COLUMNS, "paper_vs_ours", stage).to_csv(
             out / "paper_vs_ours.csv", index=False)
-    meta = {"stage": stage, "chapter": sec.chapter, "title": sec.title, "markdown": sec.markdown,
+    meta = {"stage": stage, "chapter": sec.chapter, "order": sec.order, "title": sec.title,
+            "markdown": sec.markdown,
             "tables": list(sec.tables), "figures": list(sec.figures), "captions": sec.captions,
             "summary": sec.summary, "deviations": list(sec.deviations)}
     (out / "section.json").write_text(json.dumps(meta, indent=2, sort_keys=True, default=float))
@@ -109,7 +110,7 @@ def assemble(section_dirs: list[Path], out: Path) -> dict:
     tables_dir.mkdir(parents=True, exist_ok=True)
     figures_dir.mkdir(parents=True, exist_ok=True)
     metas = sorted(((json.loads((d / "section.json").read_text()), d) for d in section_dirs),
-                   key=lambda m: m[0]["chapter"])
+                   key=lambda m: (m[0]["chapter"], m[0]["order"]))
     seen: set[str] = set()
     audits, pvo, summary = [], [], {}
     md = ["# Dwell: reproduction report", "",
