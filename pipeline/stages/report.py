@@ -76,7 +76,7 @@ def _check_columns(df: pd.DataFrame, columns: tuple[str, ...], what: str, stage:
 
 
 SECTIONS = "report_sections"  # store namespace of the rendered sections
-SECTION_FORMAT = "2"          # bump when render_section's output layout changes
+VERSION = "2"  # of this module's output: keys both the rendered sections and the report
 
 
 def render_section(stage: str, sec: Section, out: Path) -> None:
@@ -175,13 +175,13 @@ def run(cfg: ReportConfig, ctx: StageContext) -> dict[str, float]:
             return {}
 
         ns = f"{SECTIONS}/{name}"
-        key = stage_key(ns, {"report_version": stage.report_version}, {name: path.name}, SECTION_FORMAT)
+        key = stage_key(ns, {"report_version": stage.report_version}, {name: path.name}, VERSION)
         section_dirs.append(ctx.store.get_or_compute(ns, key, {"input": path.name}, render).path)
     summary = assemble(section_dirs, ctx.out)
     return {"sections": float(len(section_dirs)), "audit_checks": float(summary["theory_audit"]["checks"]),
             "audit_failing": float(len(summary["theory_audit"]["failing"]))}
 
 
-STAGE = register(Stage(name="report", schema=ReportConfig, run=run, inputs=_inputs, version="1",
+STAGE = register(Stage(name="report", schema=ReportConfig, run=run, inputs=_inputs, version=VERSION,
                        consumes_reports=True, publish_to="reports",
                        description="tables, figures and paper-vs-ours for every chapter"))
