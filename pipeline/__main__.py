@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import sys
 from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.errors import HydraException
 from omegaconf import DictConfig
 
 from pipeline import runner
@@ -42,5 +44,31 @@ def _remove_run_dir(path: Path, outputs: Path) -> None:
         parent.rmdir()
 
 
+def composition_error(err: HydraException) -> str:
+    """One line for a Hydra composition error (unknown key, bad option, syntax)."""
+    cause = err.__cause__
+    key = getattr(cause, "full_key", None)
+    if key:
+        rule = str(getattr(cause, "msg", cause)).strip().splitlines()[0]
+        return f"{key}: {rule} (a new key needs a leading +, e.g. +{key}=...)"
+    message = " ".join(str(err).split("Config search path")[0].split())
+    override = getattr(err, "override", None)  # OverrideParseException: the offending override
+    return f"{override}: {message}" if override else message
+
+
+def cli() -> None:
+    """Run :func:`main`, turning Hydra's multi-line composition errors into one line
+    (unless the user asked for full traces with HYDRA_FULL_ERROR=1)."""
+    traces = os.environ.get("HYDRA_FULL_ERROR") == "1"
+    os.environ["HYDRA_FULL_ERROR"] = "1"  # let composition errors reach us, unformatted
+    try:
+        main()
+    except HydraException as err:
+        if traces:
+            raise
+        print(f"config error: {composition_error(err)}", file=sys.stderr)
+        sys.exit(2)
+
+
 if __name__ == "__main__":
-    main()
+    cli()

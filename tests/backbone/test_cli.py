@@ -69,6 +69,8 @@ def test_identical_rerun_is_all_cached_and_a_parameter_change_recomputes_its_con
 @pytest.mark.parametrize("override, key", [
     ("target=nope", "target"),
     ("+report.typo=1", "report.typo"),
+    ("report.typo=1", "report.typo"),           # rejected by Hydra at composition
+    ("report.sections=[", "report.sections=["),  # override syntax
     ("report.sections=[nope]", "report.sections"),
     ("force=[nope]", "force"),
 ])
