@@ -153,7 +153,8 @@ def run(cfg: DictConfig, experiment: str) -> dict[str, Result]:
         stage_log.info("%s %s (key %s, %.2f s)", name, "cached" if res.cached else "computed",
                        key, res.wall_s)
         if not res.cached:
-            tracker.log_stage(name, key, config, res.manifest.get("metrics", {}), res.wall_s)
+            tracker.log_stage(name, key, config, res.manifest.get("metrics", {}), res.wall_s,
+                              stage.description)
         if stage.publish_to:
             publish(res.path, Path(cfg.paths.outputs) / stage.publish_to / experiment)
         results[name] = res

@@ -14,14 +14,14 @@ log = logging.getLogger("dwell.tracking")
 
 class Tracker(Protocol):
     def log_stage(self, stage: str, key: str, params: Mapping[str, Any],
-                  metrics: Mapping[str, Any], wall_s: float) -> None: ...
+                  metrics: Mapping[str, Any], wall_s: float, description: str = "") -> None: ...
 
 
 class NullTracker:
     """``tracking=none``: log nothing."""
 
     def log_stage(self, stage: str, key: str, params: Mapping[str, Any],
-                  metrics: Mapping[str, Any], wall_s: float) -> None:
+                  metrics: Mapping[str, Any], wall_s: float, description: str = "") -> None:
         return None
 
 
@@ -59,14 +59,15 @@ class MlflowTracker:
         self.uri, self.experiment = uri, experiment
 
     def log_stage(self, stage: str, key: str, params: Mapping[str, Any],
-                  metrics: Mapping[str, Any], wall_s: float) -> None:
+                  metrics: Mapping[str, Any], wall_s: float, description: str = "") -> None:
         import mlflow
 
         ensure_store(self.uri, self.experiment)
         mlflow.set_experiment(self.experiment)
         numeric = {k: float(v) for k, v in flatten(metrics).items()
                    if isinstance(v, (int, float)) and not isinstance(v, bool)}
-        with mlflow.start_run(run_name=f"{stage}-{key}", tags={"stage": stage, "key": key}):
+        with mlflow.start_run(run_name=f"{stage}-{key}", tags={"stage": stage, "key": key,
+                                                                   "mlflow.note.content": description}):
             mlflow.log_params({k: str(v)[:500] for k, v in flatten(params).items()})
             mlflow.log_metrics({**numeric, "wall_s": wall_s})
 

@@ -6,6 +6,7 @@ change to one stage's parameter must recompute exactly that stage and its depend
 """
 
 import json
+import sqlite3
 import subprocess
 import sys
 from pathlib import Path
@@ -47,7 +48,11 @@ def test_smoke_run_computes_every_stage_and_writes_the_report(smoke):
     report = tmp / "outputs" / "reports" / "smoke"
     for name in ("report.md", "summary.json", "theory_audit.csv", "paper_vs_ours.csv"):
         assert (report / name).is_file(), name
-    assert (tmp / "outputs" / "mlflow.db").is_file()
+    with sqlite3.connect(tmp / "outputs" / "mlflow.db") as db:  # one tracked run per computed stage
+        runs = dict(db.execute("select name, run_uuid from runs").fetchall())
+        notes = dict(db.execute("select run_uuid, value from tags where key = 'mlflow.note.content'"))
+    assert sorted(name.rsplit("-", 1)[0] for name in runs) == sorted(record)
+    assert all(notes[uuid] == registry()[name.rsplit("-", 1)[0]].description for name, uuid in runs.items())
     assert "report" in first.stdout and "computed" in first.stdout  # the timing table
 
 
