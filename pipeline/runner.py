@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from filelock import FileLock
 from omegaconf import DictConfig, ListConfig
 from tqdm.auto import tqdm
 
@@ -88,20 +89,22 @@ def _versions() -> dict[str, str]:
 
 
 def publish(src: Path, dest: Path) -> None:
-    """Replace ``dest`` by a copy of ``src``; readers never see a half-written tree."""
+    """Replace ``dest`` by a copy of ``src``; readers never see a half-written tree, and
+    parallel jobs publishing to one place take turns (the last one wins)."""
     dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}-", dir=dest.parent))
-    try:
-        shutil.copytree(src, tmp, dirs_exist_ok=True)
-        old = dest.with_name(f".{dest.name}.old")
-        shutil.rmtree(old, ignore_errors=True)
-        if dest.exists():
-            dest.rename(old)
-        tmp.rename(dest)
-        shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    with FileLock(str(dest.parent / f".{dest.name}.lock")):
+        tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}-", dir=dest.parent))
+        try:
+            shutil.copytree(src, tmp, dirs_exist_ok=True)
+            old = dest.with_name(f".{dest.name}.old")
+            shutil.rmtree(old, ignore_errors=True)
+            if dest.exists():
+                dest.rename(old)
+            tmp.rename(dest)
+            shutil.rmtree(old, ignore_errors=True)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
 
 
 RUN_RECORD = "stages.json"
