@@ -161,8 +161,9 @@ def _truthy(value: object) -> bool:
 
 
 def run(cfg: ReportConfig, ctx: StageContext) -> dict[str, float]:
-    """Render each input's section (cached in the store by stage key and report_version,
-    so a change to one chapter re-renders only that chapter), then assemble."""
+    """Render each input's section (cached in the store by stage key, report_version and
+    the paper values it prints, so a change to one chapter re-renders only that chapter),
+    then assemble."""
     stages = registry()
     section_dirs = []
     for name in ctx.progress(list(ctx.inputs), desc="report"):
@@ -175,7 +176,8 @@ def run(cfg: ReportConfig, ctx: StageContext) -> dict[str, float]:
             return {}
 
         ns = f"{SECTIONS}/{name}"
-        key = stage_key(ns, {"report_version": stage.report_version}, {name: path.name}, VERSION)
+        key = stage_key(ns, {"report_version": stage.report_version, "paper": cfg.paper},
+                        {name: path.name}, VERSION)
         section_dirs.append(ctx.store.get_or_compute(ns, key, {"input": path.name}, render).path)
     summary = assemble(section_dirs, ctx.out)
     return {"sections": float(len(section_dirs)), "audit_checks": float(summary["theory_audit"]["checks"]),
