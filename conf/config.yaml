@@ -21,6 +21,11 @@ target: report        # a stage name or a list of them
 force: false          # true, or a list of stage names to recompute
 seed: 0               # every stage's seed interpolates this
 tracking: mlflow      # mlflow | none
+runtime:              # how a run uses the machine; never part of a cache key (pipeline/runtime.py)
+  workers: 0          # parallel worker processes (rendering, training); 0: one per available CPU
+  threads: 0          # torch threads per process; 0: available CPUs / workers
+  device: auto        # auto (cuda where a GPU is visible) | cpu | cuda
+  inference_batch: 256  # frames per localizer forward pass
 sweep:                # what the multirun summary plots (pipeline.callbacks.SweepSummary)
   metrics: []         # e.g. [relay_explorer/dwell_bound_relay_s]; empty: the first metric
   x: null             # swept key on the x axis; null: the first swept key

@@ -18,6 +18,7 @@ from omegaconf import DictConfig, ListConfig
 from tqdm.auto import tqdm
 
 from pipeline.config import to_plain, validate
+from pipeline import runtime as rt
 from pipeline.errors import ConfigError
 from pipeline.stage import Stage, StageContext, registry
 from pipeline.store import Result, Store, stage_key
@@ -33,6 +34,7 @@ class Plan:
     order: list[str]
     configs: dict[str, Any]
     inputs: dict[str, tuple[str, ...]]
+    runtime: rt.Runtime
 
 
 def stage_inputs(stage: Stage, cfg: Any) -> tuple[str, ...]:
@@ -75,7 +77,8 @@ def plan(cfg: DictConfig, stages: Mapping[str, Stage]) -> Plan:
         for name in _as_list(force):
             if name not in stages:
                 raise ConfigError(f"force: unknown stage {name!r} (known: {', '.join(sorted(stages))})")
-    return Plan(order, configs, inputs)
+    runtime = rt.resolve(validate(rt.RuntimeConfig, cfg.get("runtime", {}), "runtime"))
+    return Plan(order, configs, inputs, runtime)
 
 
 def _forced(cfg: DictConfig, name: str) -> bool:
@@ -149,8 +152,8 @@ def run(cfg: DictConfig, experiment: str) -> dict[str, Result]:
                     log: logging.Logger = stage_log) -> Mapping[str, Any]:
             log.info("computing %s (key %s)", name, key)
             ctx = StageContext(out=tmp, inputs={d: results[d].path for d in p.inputs[name]},
-                               log=log, progress=_progress(name), store=store)
-            return stage.run(p.configs[name], ctx)
+                               log=log, progress=_progress(name), store=store, runtime=p.runtime)
+            return stage.compute(p.configs[name], ctx)
 
         res = store.get_or_compute(name, key, record, compute, force=_forced(cfg, name))
         stage_log.info("%s %s (key %s, %.2f s)", name, "cached" if res.cached else "computed",

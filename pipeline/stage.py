@@ -8,17 +8,29 @@ is part of its cache key (bump it whenever the stage's output would change).
 A stage may also contribute a :class:`Section` to the report through ``report``.
 Everything here is free of Hydra and of the store; the shell (``pipeline.runner``)
 wires the pieces together.
+
+Layout of a stage (so that planning a run, and a fully cached run, import no heavy
+library): ``pipeline/stages/<name>/__init__.py`` registers the :class:`Stage` and imports
+only its ``schema`` module (dataclasses, stdlib, :mod:`pipeline.config`); ``run`` and
+``report`` are given as ``"module:function"`` references to ``compute.py`` (schema +
+run, returning artifacts) and ``present.py`` (tables, figures, prose), imported only when
+the runner calls them. A small stage may be one module whose heavy imports live inside
+its functions.
 """
 
 from __future__ import annotations
 
+import importlib
 import logging
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import pandas as pd
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from pipeline.runtime import Runtime
 
 AUDIT_COLUMNS = ("check", "equation", "value", "requirement", "holds", "note")
 PAPER_VS_OURS_COLUMNS = ("quantity", "paper", "ours")
@@ -33,6 +45,9 @@ class StageContext:
     directory; ``progress`` wraps an iterable (or ``total=``) in a progress bar.
     ``store`` (a :class:`pipeline.store.Store`, None outside the runner) lets a stage
     cache sub-artifacts of its own, as the report does for each chapter's section.
+    ``runtime`` holds the execution settings (workers, threads, device, inference
+    batch): they may change how fast a stage runs, never what it writes, so they are
+    outside every cache key (:mod:`pipeline.runtime`).
     """
 
     out: Path
@@ -40,6 +55,7 @@ class StageContext:
     log: logging.Logger
     progress: Callable[..., Any]
     store: Any = None
+    runtime: Runtime | None = None
 
 
 @dataclass
@@ -74,17 +90,28 @@ RunFn = Callable[[Any, StageContext], Mapping[str, float]]
 ReportFn = Callable[[Any, Path, Mapping[str, Any]], Section]
 
 
+def resolve(ref: Callable[..., Any] | str) -> Callable[..., Any]:
+    """A callable, or the function a ``"package.module:function"`` reference names
+    (imported on first use)."""
+    if callable(ref):
+        return ref
+    module, _, attr = ref.partition(":")
+    if not attr:
+        raise ValueError(f"stage function reference {ref!r} is not of the form 'module:function'")
+    return getattr(importlib.import_module(module), attr)
+
+
 @dataclass(frozen=True)
 class Stage:
     """A declared stage. ``schema`` is the dataclass its config node must satisfy."""
 
     name: str
     schema: type
-    run: RunFn
+    run: RunFn | str
     # the consumed stages; a callable gets the validated config (the report uses this)
     inputs: tuple[str, ...] | Callable[[Any], Iterable[str]] = ()
     version: str = "1"
-    report: ReportFn | None = None
+    report: ReportFn | str | None = None
     # bump when the report function's output changes (re-runs the report, not the stage)
     report_version: str = "1"
     # the report stage: its key also covers the report_version of each input
@@ -92,6 +119,16 @@ class Stage:
     # copy the artifact to outputs/<publish_to>/<experiment>/ after every run (hit or not)
     publish_to: str | None = None
     description: str = ""
+
+    def compute(self, cfg: Any, ctx: StageContext) -> Mapping[str, float]:
+        """Run the stage (importing its compute module on first use)."""
+        return resolve(self.run)(cfg, ctx)
+
+    def section(self, cfg: Any, artifact: Path, paper: Mapping[str, Any]) -> Section:
+        """The stage's report section (importing its presentation module on first use)."""
+        if self.report is None:
+            raise ValueError(f"stage {self.name!r} has no report section")
+        return resolve(self.report)(cfg, artifact, paper)
 
 
 _REGISTRY: dict[str, Stage] = {}
@@ -107,7 +144,6 @@ def register(stage: Stage) -> Stage:
 
 def registry() -> Mapping[str, Stage]:
     """All registered stages, importing every module of ``pipeline.stages`` first."""
-    import importlib
     import pkgutil
 
     import pipeline.stages as pkg

@@ -4,7 +4,7 @@ A camera robot drives circles about each of the five landmarks with the (3-80)
 controller on the unicycle (3-1), perturbed by bounded disturbances; its monocular
 camera looks perpendicular to the heading, at the circle's centre. Every frame is
 stored with the true world-frame pose, the landmark id and the time
-(:mod:`pipeline.dataset` format), split into train / val / test by sequence.
+(:mod:`pipeline.vision.dataset` format), split into train / val / test by sequence.
 
 Frames are rendered in blocks by ``workers`` processes, each holding an identical world;
 a block's pixels depend only on its poses and per-frame augmentation draws, which the
@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipeline import dataset as ds
-from pipeline import landmark_world as lw
+from pipeline.vision import dataset as ds
+from pipeline.vision import world as lw
 from pipeline import plotting
-from pipeline import render as r
+from pipeline.vision import render as r
 from pipeline.config import param
 from pipeline.stage import Section, Stage, StageContext, register
 
@@ -167,7 +167,7 @@ def sequence_table(cfg: LandmarksConfig) -> pd.DataFrame:
 
 
 def trajectories(cfg: LandmarksConfig, seqs: pd.DataFrame) -> pd.DataFrame:
-    """The frame index (:data:`pipeline.dataset.INDEX_COLUMNS`) of every sequence."""
+    """The frame index (:data:`pipeline.vision.dataset.INDEX_COLUMNS`) of every sequence."""
     tr = cfg.trajectory
     centres = np.asarray(cfg.landmarks, float)
     parts = []

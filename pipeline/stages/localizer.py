@@ -36,7 +36,7 @@ from models.localizer import LocalizerSpec, predict_poses, saliency, save_locali
 from models.pose_loss import orientation_error_deg, position_error
 from pipeline import plotting
 from pipeline.config import param
-from pipeline.dataset import LandmarkDataset
+from pipeline.vision.dataset import LandmarkDataset
 from pipeline.errors import DataError
 from pipeline.stage import Section, Stage, StageContext, register
 
@@ -135,7 +135,7 @@ def train_variant(cfg: LocalizerConfig, variant: str, dataset: Path, out: Path,
     poses (N, 3), the saliency maps of test rows ``saliency_rows`` and the timings.
     """
     # Lightning is imported only to train: it adds seconds to every run's start-up otherwise
-    from pipeline.localizer_training import PoseDataModule, TrainSettings, fit_localizer
+    from pipeline.vision.training import PoseDataModule, TrainSettings, fit_localizer
 
     torch.set_num_threads(cfg.threads)
     ds = LandmarkDataset.open(dataset, verify=False)   # run() verified it

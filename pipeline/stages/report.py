@@ -172,7 +172,7 @@ def run(cfg: ReportConfig, ctx: StageContext) -> dict[str, float]:
         def render(tmp: Path, stage: Stage = stage, path: Path = path, name: str = name) -> dict:
             manifest = json.loads((path / MANIFEST).read_text())
             stage_cfg = validate(stage.schema, manifest["config"], name)
-            render_section(name, stage.report(stage_cfg, path, cfg.paper), tmp)
+            render_section(name, stage.section(stage_cfg, path, cfg.paper), tmp)
             return {}
 
         ns = f"{SECTIONS}/{name}"

@@ -10,11 +10,11 @@ import pytest
 from hydra import compose, initialize_config_dir
 from tqdm import tqdm
 
-from pipeline import render as r
+from pipeline.vision import render as r
 from pipeline.config import validate
-from pipeline.dataset import IMAGES, LandmarkDataset
+from pipeline.vision.dataset import IMAGES, LandmarkDataset
 from pipeline.errors import ConfigError, DataError
-from pipeline.landmark_world import Renderer, camera_pose, in_image, landmark_centre_pixels, sensor_noise
+from pipeline.vision.world import Renderer, camera_pose, in_image, landmark_centre_pixels, sensor_noise
 from pipeline.stage import StageContext
 from pipeline.stages import landmarks as stage
 

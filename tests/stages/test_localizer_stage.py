@@ -12,7 +12,7 @@ import pytest
 
 from models.localizer import load_localizer, predict_poses
 from pipeline.config import validate
-from pipeline.dataset import write_dataset
+from pipeline.vision.dataset import write_dataset
 from pipeline.errors import ConfigError
 from pipeline.stage import StageContext
 from pipeline.stages import localizer as stage

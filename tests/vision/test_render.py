@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline import render as r
+from pipeline.vision import render as r
 
 
 @pytest.fixture

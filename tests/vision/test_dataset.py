@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline.dataset import IMAGES, INDEX, INTRINSICS, META, LandmarkDataset, write_dataset
+from pipeline.vision.dataset import IMAGES, INDEX, INTRINSICS, META, LandmarkDataset, write_dataset
 from pipeline.errors import DataError
 
 INTRINSICS_FAKE = {"width": 8, "height": 6, "fov_deg": 60.0, "fx": 5.2, "fy": 5.2, "cx": 4.0,

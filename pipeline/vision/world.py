@@ -4,7 +4,7 @@ Pure pieces (numpy in, numpy out): procedural landmark textures, the camera pose
 robot pose (camera perpendicular to the heading, Section 3.4), the closed-loop circle
 trajectories of (3-1) + (3-80) with bounded disturbances (Assumption 3.1), per-frame
 augmentation draws. :func:`build_world` populates a PyBullet client with
-:mod:`pipeline.render`; :func:`render_frames` renders a block of frames in it.
+:mod:`pipeline.vision.render`; :func:`render_frames` renders a block of frames in it.
 
 Landmark ``j`` is a square pillar whose four faces carry four different patterns of the
 same family (stripes, checks, rings, diagonals, dots), so both the landmark and the side
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import render as r
+from pipeline.vision import render as r
 from pipeline.sim.disturbance import SinusoidDisturbance, sinusoid_disturbance
 from pipeline.sim.unicycle import (
     circle_reference,

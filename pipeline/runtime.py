@@ -1,0 +1,79 @@
+"""Execution settings: how a run uses the machine, never what it computes.
+
+The ``runtime`` config node (``conf/config.yaml``) holds the worker-process count, the
+torch threads per process, the device and the inference batch size. Stages must give
+identical artifacts for any value of these, so the node is outside every cache key
+(DESIGN.md, "The stage store"). ``0`` / ``auto`` mean "what this process may use": the
+CPUs of its affinity mask, or SLURM's ``SLURM_CPUS_PER_TASK`` where that is smaller.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+from pipeline.config import param
+
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on (affinity mask, capped by SLURM's grant)."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cpus = os.cpu_count() or 1
+    slurm = os.environ.get("SLURM_CPUS_PER_TASK", "")
+    if slurm.isdigit() and int(slurm) > 0:
+        cpus = min(cpus, int(slurm))
+    return max(cpus, 1)
+
+
+@dataclass
+class RuntimeConfig:
+    """Schema of the ``runtime`` node (0 = automatic)."""
+
+    workers: int = param(0, ge=0, le=1024, doc="parallel worker processes; 0: one per available CPU")
+    threads: int = param(0, ge=0, le=1024, doc="torch threads per process; 0: CPUs / workers")
+    device: str = "auto"
+    inference_batch: int = param(256, ge=1, le=65536, doc="frames per localizer forward pass")
+
+    def problems(self):
+        if self.device not in DEVICES:
+            yield "device", f"must be one of {', '.join(DEVICES)} (got {self.device!r})"
+
+
+@dataclass(frozen=True)
+class Runtime:
+    """Resolved execution settings handed to stages (:attr:`StageContext.runtime`)."""
+
+    workers: int
+    threads: int
+    device: str
+    inference_batch: int
+
+    def workers_for(self, tasks: int) -> int:
+        """Worker processes for ``tasks`` independent tasks (at least 1)."""
+        return max(1, min(self.workers, tasks))
+
+
+def resolve(cfg: RuntimeConfig, cpus: int | None = None) -> Runtime:
+    """Fill the automatic values of ``cfg`` for a process that may use ``cpus`` CPUs."""
+    cpus = cpus or available_cpus()
+    workers = cfg.workers or cpus
+    threads = cfg.threads or max(1, cpus // workers)
+    return Runtime(workers=workers, threads=threads, device=cfg.device,
+                   inference_batch=cfg.inference_batch)
+
+
+def torch_device(runtime: Runtime) -> str:
+    """The torch device for ``runtime``: ``auto`` becomes cuda where a GPU is visible.
+
+    Resolved here, not in :func:`resolve`, because only a stage that trains or infers
+    may import torch (a fully cached run never does).
+    """
+    import torch
+
+    if runtime.device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return runtime.device
