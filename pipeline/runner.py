@@ -17,8 +17,8 @@ from filelock import FileLock
 from omegaconf import DictConfig, ListConfig
 from tqdm.auto import tqdm
 
-from pipeline.config import to_plain, validate
 from pipeline import runtime as rt
+from pipeline.config import to_plain, validate
 from pipeline.errors import ConfigError
 from pipeline.stage import Stage, StageContext, registry
 from pipeline.store import Result, Store, stage_key

@@ -33,7 +33,14 @@ if TYPE_CHECKING:
     from pipeline.runtime import Runtime
 
 AUDIT_COLUMNS = ("check", "equation", "value", "requirement", "holds", "note")
+# optional audit column and its default: True where a row cannot fail (a value taken from
+# the run itself, a sign fixed by the schema); such rows do not count as failing checks
+AUDIT_DEFAULTS = {"by_construction": False}
 PAPER_VS_OURS_COLUMNS = ("quantity", "paper", "ours")
+# how "ours" was obtained: measured (the run produced it), input (a value we imposed,
+# echoed back) or calibrated (free parameters were fitted to make it match the paper)
+PAPER_VS_OURS_DEFAULTS = {"kind": "measured"}
+PAPER_VS_OURS_KINDS = ("measured", "input", "calibrated")
 
 
 @dataclass(frozen=True)

@@ -22,12 +22,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipeline.vision import dataset as ds
-from pipeline.vision import world as lw
 from pipeline import plotting
-from pipeline.vision import render as r
 from pipeline.config import param
 from pipeline.stage import Section, Stage, StageContext, register
+from pipeline.vision import dataset as ds
+from pipeline.vision import render as r
+from pipeline.vision import world as lw
 
 SPLIT_IDS = {name: i for i, name in enumerate(ds.SPLITS)}
 SEQUENCES = "sequences.parquet"

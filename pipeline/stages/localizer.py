@@ -36,9 +36,9 @@ from models.localizer import LocalizerSpec, predict_poses, saliency, save_locali
 from models.pose_loss import orientation_error_deg, position_error
 from pipeline import plotting
 from pipeline.config import param
-from pipeline.vision.dataset import LandmarkDataset
 from pipeline.errors import DataError
 from pipeline.stage import Section, Stage, StageContext, register
+from pipeline.vision.dataset import LandmarkDataset
 
 # variant name -> (uses the attention block, label in Table 3-1)
 VARIANTS = {"atloc": (True, "Dwell AtLoc-style"), "posenet": (False, "Dwell PoseNet-style baseline")}

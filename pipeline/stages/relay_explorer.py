@@ -25,11 +25,11 @@ import pandas as pd
 from matplotlib.ticker import NullFormatter
 
 from pipeline import plotting
-from pipeline.vision import render as pbr
 from pipeline.config import MonteCarloConfig, SinusoidConfig, param
 from pipeline.sim import bounds_ch2 as bnd
 from pipeline.sim import relay_explorer as rx
 from pipeline.stage import AUDIT_COLUMNS, Section, Stage, StageContext, register
+from pipeline.vision import render as pbr
 
 
 @dataclass

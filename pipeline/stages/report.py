@@ -20,7 +20,10 @@ from pipeline import plotting
 from pipeline.config import validate
 from pipeline.stage import (
     AUDIT_COLUMNS,
+    AUDIT_DEFAULTS,
     PAPER_VS_OURS_COLUMNS,
+    PAPER_VS_OURS_DEFAULTS,
+    PAPER_VS_OURS_KINDS,
     Section,
     Stage,
     StageContext,
@@ -61,18 +64,21 @@ def relative_diff(paper: float, ours: float) -> float:
 
 
 def paper_vs_ours(rows: list[pd.DataFrame]) -> pd.DataFrame:
-    df = pd.concat(rows, ignore_index=True) if rows else pd.DataFrame(columns=PAPER_VS_OURS_COLUMNS)
+    df = (pd.concat(rows, ignore_index=True) if rows
+          else pd.DataFrame(columns=[*PAPER_VS_OURS_COLUMNS, *PAPER_VS_OURS_DEFAULTS]))
     df = df.astype({"paper": float, "ours": float})
     df["abs_diff"] = (df["ours"] - df["paper"]).abs()
     df["rel_diff"] = [relative_diff(p, o) for p, o in zip(df["paper"], df["ours"])]
     return df
 
 
-def _check_columns(df: pd.DataFrame, columns: tuple[str, ...], what: str, stage: str) -> pd.DataFrame:
+def _check_columns(df: pd.DataFrame, columns: tuple[str, ...], defaults: dict[str, Any], what: str,
+                   stage: str) -> pd.DataFrame:
+    """``df`` with its required ``columns`` checked and optional ones filled with defaults."""
     missing = [c for c in columns if c not in df.columns]
     if missing:
         raise ValueError(f"{stage}: {what} lacks columns {missing}")
-    return df
+    return df.assign(**{c: v for c, v in defaults.items() if c not in df.columns})
 
 
 SECTIONS = "report_sections"  # store namespace of the rendered sections
@@ -93,10 +99,15 @@ def render_section(stage: str, sec: Section, out: Path) -> None:
     for name, fig in sec.figures.items():
         plotting.save(fig, out / "figures" / name)
     if sec.audit is not None and len(sec.audit):
-        _check_columns(sec.audit, AUDIT_COLUMNS, "audit", stage).to_csv(out / "audit.csv", index=False)
+        _check_columns(sec.audit, AUDIT_COLUMNS, AUDIT_DEFAULTS, "audit", stage).to_csv(
+            out / "audit.csv", index=False)
     if sec.paper_vs_ours is not None and len(sec.paper_vs_ours):
-        _check_columns(sec.paper_vs_ours, PAPER_VS_OURS_COLUMNS, "paper_vs_ours", stage).to_csv(
-            out / "paper_vs_ours.csv", index=False)
+        pvo = _check_columns(sec.paper_vs_ours, PAPER_VS_OURS_COLUMNS, PAPER_VS_OURS_DEFAULTS,
+                             "paper_vs_ours", stage)
+        unknown = sorted(set(pvo["kind"]) - set(PAPER_VS_OURS_KINDS))
+        if unknown:
+            raise ValueError(f"{stage}: paper_vs_ours kind {unknown} not in {PAPER_VS_OURS_KINDS}")
+        pvo.to_csv(out / "paper_vs_ours.csv", index=False)
     meta = {"stage": stage, "chapter": sec.chapter, "order": sec.order, "title": sec.title,
             "markdown": sec.markdown,
             "tables": list(sec.tables), "figures": list(sec.figures), "captions": sec.captions,
@@ -141,7 +152,8 @@ def assemble(section_dirs: list[Path], out: Path) -> dict:
             if (d / name).exists():
                 rows.append(pd.read_csv(d / name).assign(stage=stage))
         summary[stage] = meta["summary"]
-    audit = pd.concat(audits, ignore_index=True) if audits else pd.DataFrame(columns=AUDIT_COLUMNS)
+    audit = (pd.concat(audits, ignore_index=True) if audits
+             else pd.DataFrame(columns=[*AUDIT_COLUMNS, *AUDIT_DEFAULTS]))
     audit.to_csv(out / "theory_audit.csv", index=False)
     comparison = paper_vs_ours(pvo)
     comparison.to_csv(out / "paper_vs_ours.csv", index=False)
@@ -149,7 +161,8 @@ def assemble(section_dirs: list[Path], out: Path) -> dict:
            "parameters used (`holds = False` is reported, never patched).", "",
            _markdown_table(audit) if len(audit) else "(no checks)", "",
            "## Paper vs ours", "", _markdown_table(comparison) if len(comparison) else "(none)", ""]
-    failing = [str(c) for c, h in zip(audit["check"], audit["holds"]) if not _truthy(h)]
+    failing = [str(c) for c, h, fixed in zip(audit["check"], audit["holds"], audit["by_construction"])
+               if not _truthy(h) and not _truthy(fixed)]
     summary["theory_audit"] = {"checks": int(len(audit)), "failing": failing}
     (out / "report.md").write_text("\n".join(md))
     (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True, default=float))

@@ -21,7 +21,6 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.vision import render as r
 from pipeline.sim.disturbance import SinusoidDisturbance, sinusoid_disturbance
 from pipeline.sim.unicycle import (
     circle_reference,
@@ -30,6 +29,7 @@ from pipeline.sim.unicycle import (
     unicycle_rhs,
     wrap_angle,
 )
+from pipeline.vision import render as r
 
 TEXTURE_PX = 64
 FAMILIES = ("stripes", "checks", "rings", "diagonals", "dots")

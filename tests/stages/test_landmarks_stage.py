@@ -10,13 +10,13 @@ import pytest
 from hydra import compose, initialize_config_dir
 from tqdm import tqdm
 
-from pipeline.vision import render as r
 from pipeline.config import validate
-from pipeline.vision.dataset import IMAGES, LandmarkDataset
 from pipeline.errors import ConfigError, DataError
-from pipeline.vision.world import Renderer, camera_pose, in_image, landmark_centre_pixels, sensor_noise
 from pipeline.stage import StageContext
 from pipeline.stages import landmarks as stage
+from pipeline.vision import render as r
+from pipeline.vision.dataset import IMAGES, LandmarkDataset
+from pipeline.vision.world import Renderer, camera_pose, in_image, landmark_centre_pixels, sensor_noise
 
 CONF = Path(__file__).resolve().parents[2] / "conf"
 

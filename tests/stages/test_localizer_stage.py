@@ -12,10 +12,10 @@ import pytest
 
 from models.localizer import load_localizer, predict_poses
 from pipeline.config import validate
-from pipeline.vision.dataset import write_dataset
 from pipeline.errors import ConfigError
 from pipeline.stage import StageContext
 from pipeline.stages import localizer as stage
+from pipeline.vision.dataset import write_dataset
 
 LANDMARKS = np.array([[0.0, 0.0], [3.0, 0.0], [6.0, 0.0], [4.5, 2.6], [1.5, 2.6]])
 INTRINSICS = {"width": 32, "height": 32, "fov_deg": 60.0, "fx": 27.7, "fy": 27.7, "cx": 16.0, "cy": 16.0,

@@ -6,8 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline.vision.dataset import IMAGES, INDEX, INTRINSICS, META, LandmarkDataset, write_dataset
 from pipeline.errors import DataError
+from pipeline.vision.dataset import IMAGES, INDEX, INTRINSICS, META, LandmarkDataset, write_dataset
 
 INTRINSICS_FAKE = {"width": 8, "height": 6, "fov_deg": 60.0, "fx": 5.2, "fy": 5.2, "cx": 4.0,
                    "cy": 3.0, "near": 0.05, "far": 10.0, "mount_height": 0.25,
