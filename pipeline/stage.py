@@ -44,6 +44,24 @@ PAPER_VS_OURS_KINDS = ("measured", "input", "calibrated")
 
 
 @dataclass(frozen=True)
+class NoTracking:
+    """The stage's handle on its tracking run when tracking is off.
+
+    The tracker hands a running stage an object of this shape: ``uri`` and ``run_id``
+    name the MLflow run opened for the stage (both None when tracking is off), so that a
+    training loop, also one in a worker process, can log into it (e.g. Lightning's
+    ``MLFlowLogger(tracking_uri=uri, run_id=run_id)``); ``log_metrics`` logs step
+    metrics (training curves) from the stage's own process.
+    """
+
+    uri: str | None = None
+    run_id: str | None = None
+
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
+        return None
+
+
+@dataclass(frozen=True)
 class StageContext:
     """What a running stage may touch.
 
@@ -54,7 +72,8 @@ class StageContext:
     cache sub-artifacts of its own, as the report does for each chapter's section.
     ``runtime`` holds the execution settings (workers, threads, device, inference
     batch): they may change how fast a stage runs, never what it writes, so they are
-    outside every cache key (:mod:`pipeline.runtime`).
+    outside every cache key (:mod:`pipeline.runtime`). ``tracking`` is the stage's
+    tracking run (:class:`NoTracking` describes the interface).
     """
 
     out: Path
@@ -63,6 +82,7 @@ class StageContext:
     progress: Callable[..., Any]
     store: Any = None
     runtime: Runtime | None = None
+    tracking: Any = NoTracking()
 
 
 @dataclass

@@ -1,0 +1,74 @@
+"""Readers of stage artifacts that fail with one line naming the file.
+
+A stage reads its inputs' artifacts (and the report reads every stage's) through these
+functions. A missing, truncated or undecodable file becomes a
+:class:`~pipeline.errors.DataError` that names the file and the stage to recompute
+(``force=[<stage>]``), instead of a library traceback (``ArrowInvalid``,
+``BadZipFile``, ``JSONDecodeError``...). Heavy libraries are imported on use.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TypeVar
+
+from pipeline.errors import DataError
+
+T = TypeVar("T")
+
+
+def owner_stage(path: Path) -> str | None:
+    """The stage whose store entry holds ``path`` (``<root>/<stage>/<key>/...``), if any."""
+    for parent in [path, *path.parents]:
+        if (parent / "manifest.json").is_file():
+            return parent.parent.name
+    return None
+
+
+def _read(path: Path | str, what: str, reader: Callable[[Path], T]) -> T:
+    path = Path(path)
+    try:
+        return reader(path)
+    except FileNotFoundError:
+        problem = "missing"
+    except Exception as err:  # noqa: BLE001 - every decoder has its own error types
+        detail = (str(err).splitlines() or [""])[0]
+        problem = f"cannot be read as {what} ({type(err).__name__}: {detail})"
+    stage = owner_stage(path)
+    hint = f"; recompute it with force=[{stage}]" if stage else ""
+    raise DataError(f"{path}: {problem}{hint}") from None
+
+
+def read_json(path: Path | str) -> Any:
+    return _read(path, "JSON", lambda p: json.loads(p.read_text()))
+
+
+def read_csv(path: Path | str, **kwargs: Any):
+    import pandas as pd
+
+    return _read(path, "CSV", lambda p: pd.read_csv(p, **kwargs))
+
+
+def read_parquet(path: Path | str, **kwargs: Any):
+    import pandas as pd
+
+    return _read(path, "Parquet", lambda p: pd.read_parquet(p, **kwargs))
+
+
+def load_npz(path: Path | str) -> dict[str, Any]:
+    """Every array of an ``.npz`` file, loaded eagerly (a lazy NpzFile would fail later)."""
+    import numpy as np
+
+    def load(p: Path) -> dict[str, Any]:
+        with np.load(p, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+
+    return _read(path, "an .npz archive", load)
+
+
+def load_npy(path: Path | str, mmap_mode: str | None = None):
+    import numpy as np
+
+    return _read(path, "an .npy array", lambda p: np.load(p, mmap_mode=mmap_mode, allow_pickle=False))
