@@ -8,8 +8,11 @@ dt: 0.02                  # s, fixed RK4 step (halving it changes the tables < t
 initial_error: [0.05, -0.05, 0.05]     # q(t_0) - q_d(t_0) (m, m, rad); q(t_0) in F_1 (Assumption 3.3)
 reference:                # exploration tour (3-6)-(3-9), Remark 3.1
   order: [0, 1, 2, 3, 4]  # landmark visiting order; a closed tour, one lap = 5 arrivals
-  speed: 0.5              # m/s, v_d1 (constant)
+  pass_offset_m: 0.5      # m, closest approach to each landmark, landmark on the left (the camera
+                          # side, mount yaw +90 deg): the tour never drives through a pillar
+  speed: 0.6              # m/s, v_d1 (constant); the offset lengthens the gaps, 0.6 keeps (3-72)
   omega_peak: 1.5         # rad/s, peak v_d2 of the C^1 raised-cosine turns (Assumption 3.5)
+  alpha_peak: 4.0         # rad/s^2, peak v_d2' of a turn: a slight bend lasts long enough to stay below
   laps: 1.04              # one tour, then ~2 s back in F_1 (past its (3-78) minimum)
 controller:
   k_s: 1.0                # (3-46)/(3-47); lambda_e = 2 k_s (3-56)

@@ -37,8 +37,11 @@ HOLD_TOL = 1e-4  # observed/bound may exceed 1 by this much (RK4 error where a b
 @dataclass
 class ReferenceConfig:
     order: list[int] = param([0, 1, 2, 3, 4], ge=0, doc="landmark visiting order of the tour (Remark 3.1)")
+    pass_offset_m: float = param(0.0, ge=0, doc="m, closest approach to each landmark, on the left (camera) "
+                                                "side; 0: the tour's corners are the landmarks")
     speed: float = param(0.5, gt=0, doc="m/s, v_d1 (3-9)")
     omega_peak: float = param(1.5, gt=0, doc="rad/s, peak v_d2 of each turn (Assumption 3.5)")
+    alpha_peak: float = param(4.0, gt=0, doc="rad/s^2, peak v_d2' of each turn (Assumption 3.5)")
     laps: float = param(1.0, gt=0, doc="tours of the landmarks")
 
 
@@ -177,8 +180,9 @@ def plant(cfg: NonholonomicConfig) -> nh.Plant:
 
 def reference(cfg: NonholonomicConfig, dt: float | None = None) -> nh.Reference:
     r = cfg.reference
-    waypoints = np.asarray(cfg.landmarks, float)[r.order]
-    return nh.exploration_reference(waypoints, r.speed, r.omega_peak, r.laps, (dt or cfg.dt) / 2)
+    return nh.tour_reference(np.asarray(cfg.landmarks, float), order=r.order, pass_offset_m=r.pass_offset_m,
+                             speed=r.speed, omega_peak=r.omega_peak, alpha_peak=r.alpha_peak, laps=r.laps,
+                             h=(dt or cfg.dt) / 2)
 
 
 def disturbances(cfg: NonholonomicConfig, draws: int) -> SinusoidDisturbance:

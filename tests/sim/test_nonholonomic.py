@@ -170,3 +170,25 @@ def test_projection_keeps_the_estimate_in_the_known_set(ref):
 def test_a_u_turn_in_the_tour_is_rejected():
     with pytest.raises(ValueError, match="U-turn"):
         nh.tour_schedule(np.array([[0.0, 0.0], [3.0, 0.0], [6.0, 0.0]])[[0, 1, 2, 1]], 0.5, 1.5)
+
+
+@pytest.mark.parametrize("landmarks, order", [
+    (WP, [0, 1, 2, 3, 4]),  # the paper layout: left turns and a straight pass (landmark 2)
+    (np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [2.0, 1.5], [0.0, 4.0]]), [0, 1, 2, 3, 4]),  # a right turn
+])
+def test_the_tour_passes_each_landmark_at_the_offset_on_its_left(landmarks, order):
+    ref = nh.tour_reference(landmarks, order=order, pass_offset_m=0.5, speed=0.6, omega_peak=1.5,
+                            alpha_peak=4.0, laps=1.0, h=0.005)
+    xy, heading = ref.q_d[:, :2], ref.q_d[:, 2]
+    # Assumption 3.5 with the stated peaks, also across the slight bend at the paper's landmark 2
+    assert np.abs(ref.v_d[:, 1]).max() <= 1.5 + 1e-12 and np.abs(ref.dv_d[:, 1]).max() <= 4.0 + 1e-9
+    for j in order:
+        dist = np.hypot(*(landmarks[j] - xy).T)
+        k = dist.argmin()
+        assert dist[k] == pytest.approx(0.5, abs=1e-4)
+        rel = landmarks[j] - xy[k]  # at the closest point the landmark is straight to the left
+        assert np.cos(heading[k]) * rel[1] - np.sin(heading[k]) * rel[0] == pytest.approx(0.5, abs=1e-3)
+
+
+def test_a_zero_pass_offset_keeps_the_landmarks_as_corners():
+    np.testing.assert_array_equal(nh.tour_waypoints(WP, [0, 2, 3], 0.0, 0.5, 1.5), WP[[0, 2, 3]])
