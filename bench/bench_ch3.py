@@ -24,15 +24,16 @@ from hydra import compose, initialize_config_dir  # noqa: E402
 from pipeline.config import validate  # noqa: E402
 from pipeline.sim import nonholonomic as nh  # noqa: E402
 from pipeline.sim.disturbance import SinusoidDisturbance  # noqa: E402
-from pipeline.stages import nonholonomic as stage  # noqa: E402
+from pipeline.stages.nonholonomic import compute as stage  # noqa: E402
+from pipeline.stages.nonholonomic.schema import NonholonomicConfig  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def paper_config() -> stage.NonholonomicConfig:
+def paper_config() -> NonholonomicConfig:
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base=None):
         cfg = compose("config", overrides=["experiment=paper"])
-    return validate(stage.NonholonomicConfig, cfg.nonholonomic, "nonholonomic")
+    return validate(NonholonomicConfig, cfg.nonholonomic, "nonholonomic")
 
 
 def one_draw(dist: SinusoidDisturbance, n: int) -> SinusoidDisturbance:
@@ -58,7 +59,7 @@ def main() -> None:
     cfg = paper_config()
     if args.dt:
         cfg = dataclasses.replace(cfg, dt=args.dt)
-    ref = stage.reference(cfg)
+    ref = stage.desired_reference(cfg)
     cp, bp, pl = stage.controller_params(cfg), stage.bound_params(cfg), stage.plant(cfg)
     dist = stage.disturbances(cfg, args.draws)
     q0 = np.tile(ref.q_d[0] + np.asarray(cfg.initial_error, float), (args.draws, 1))

@@ -7,6 +7,7 @@ region_radius: ${world.region_radius}  # m, Section 3.4 (0.8 m)
 dt: 0.02                  # s, fixed RK4 step (halving it changes the tables < tolerance: tests)
 initial_error: [0.05, -0.05, 0.05]     # q(t_0) - q_d(t_0) (m, m, rad); q(t_0) in F_1 (Assumption 3.3)
 reference:                # exploration tour (3-6)-(3-9), Remark 3.1
+  source: tour            # tour: the landmark tour below; planned: the planner stage's plan.npz
   order: [0, 1, 2, 3, 4]  # landmark visiting order; a closed tour, one lap = 5 arrivals
   pass_offset_m: 0.5      # m, closest approach to each landmark, landmark on the left (the camera
                           # side, mount yaw +90 deg): the tour never drives through a pillar

@@ -361,6 +361,23 @@ def tour_reference(landmarks: np.ndarray, *, order: Sequence[int], pass_offset_m
     return exploration_reference(wp, speed, omega_peak, laps, h, alpha_peak)
 
 
+def tour_intervals(landmarks: np.ndarray, order: Sequence[int], pass_offset_m: float, speed: float,
+                   omega_peak: float, alpha_peak: float, laps: float, radius: float, h: float = 0.01
+                   ) -> tuple[float, float]:
+    """The tour's horizon and the shortest stretch its desired path q_d spends inside or
+    outside the feedback discs (phi of Definition 3.1 along q_d), from one lap sampled at
+    ``h`` (the stretch cut by the horizon is left out). Raises ValueError for a tour that
+    cannot be built (a U-turn, turns too wide for the spacing)."""
+    centres = np.asarray(landmarks, dtype=float)
+    wp = tour_waypoints(centres, order, pass_offset_m, speed, omega_peak, alpha_peak)
+    lap = tour_schedule(wp, speed, omega_peak, alpha_peak)[2]
+    ref = exploration_reference(wp, speed, omega_peak, min(laps, 1.0), h, alpha_peak)
+    inside, _ = region_membership(ref.q_d[:, 0], ref.q_d[:, 1], centres, radius)
+    edges = np.flatnonzero(np.diff(inside.astype(np.int8))) + 1
+    closed = np.diff(np.concatenate([[0], edges])) * h
+    return laps * lap, float(closed.min()) if closed.size else laps * lap
+
+
 @dataclass(frozen=True)
 class ControllerParams:
     """Gains of Section 3.2: k_s, k_n2 (3-46)/(3-47); constant k_1e^, k_2e^ while phi = u;

@@ -1,267 +1,29 @@
-"""Stage ``nonholonomic``: the chapter-3 switched controller in simulation.
-
-A unicycle (3-1) with bounded disturbances (Assumption 3.1) follows an exploration tour
-(3-6) through the five feedback regions of ``conf/world`` under the Section 3.2
-controller, dead-reckoning with the predictor (3-11) between regions and reset by psi
-on arrival. Every bound of Theorems 3.1-3.4 is evaluated along the run, for one recorded
-draw and for a Monte Carlo batch of disturbance draws (one vectorised simulation).
-A second mode runs the (3-80) circle tracking about one landmark (Section 3.4).
-
-Artifacts: ``trace.npz`` (draw 0's signals), ``events.parquet`` (every switch of every
-draw, with its dwell-time bound), ``draws.parquet`` (per-draw worst observed/bound and
-audit extremes), ``circle.npz``, ``metrics.json``.
-"""
+"""Stage ``nonholonomic``, presentation side: the chapter-3 simulation's report section
+(dwell-time and error-bound tables, Monte Carlo, theory audit, figures)."""
 
 from __future__ import annotations
 
-import json
-import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from pipeline import plotting
-from pipeline.config import MonteCarloConfig, SinusoidConfig, param
+from pipeline.artifacts import load_npz, read_json, read_parquet
 from pipeline.sim import bounds_ch3 as bnd
 from pipeline.sim import nonholonomic as nh
-from pipeline.sim.disturbance import SinusoidDisturbance, spawned_disturbance
-from pipeline.sim.unicycle import circle_errors, circle_reference, simulate_circle_tracking
-from pipeline.stage import Section, Stage, StageContext, register
-
-NOT_CERTIFIABLE = "not certifiable"
-HOLD_TOL = 1e-4  # observed/bound may exceed 1 by this much (RK4 error where a bound is an equality)
-
-
-@dataclass
-class ReferenceConfig:
-    order: list[int] = param([0, 1, 2, 3, 4], ge=0, doc="landmark visiting order of the tour (Remark 3.1)")
-    pass_offset_m: float = param(0.0, ge=0, doc="m, closest approach to each landmark, on the left (camera) "
-                                                "side; 0: the tour's corners are the landmarks")
-    speed: float = param(0.5, gt=0, doc="m/s, v_d1 (3-9)")
-    omega_peak: float = param(1.5, gt=0, doc="rad/s, peak v_d2 of each turn (Assumption 3.5)")
-    alpha_peak: float = param(4.0, gt=0, doc="rad/s^2, peak v_d2' of each turn (Assumption 3.5)")
-    laps: float = param(1.0, gt=0, doc="tours of the landmarks")
-
-
-@dataclass
-class ControllerConfig:
-    k_s: float = param(1.0, gt=0, doc="(3-46)/(3-47); lambda_e = 2 k_s (3-56)")
-    k_n2: float = param(20.0, gt=0, doc="(3-46)/(3-47)")
-    k1_hat: float = param(1.0, gt=0, doc="(3-35), phi = u")
-    k2_hat: float = param(1.0, gt=0, doc="(3-35), phi = u")
-    alpha0: float = param(0.2, gt=0, doc="(3-44)")
-    alpha1: float = param(1.0, gt=0, doc="(3-44)")
-    eps1: float = param(0.05, gt=0, doc="(3-44)")
-    alpha2: float = param(0.2, gt=0, doc="(3-45)")
-    alpha3: float = param(1.0, gt=0, doc="(3-45)")
-    eps2: float = param(0.05, gt=0, doc="(3-45)")
-
-
-@dataclass
-class DisturbanceConfig(SinusoidConfig):
-    dbar: list[float] = param([0.01, 0.01, 0.01], gt=0, doc="d-bar_1..3, Assumption 3.1")
-    dbar4: float = param(0.025, gt=0, doc="Assumption 3.1 / (3-48): > d-bar_1 + d-bar_2")
-
-    def problems(self):
-        if len(self.dbar) != 3:
-            yield "dbar", "needs 3 entries (d-bar_1, d-bar_2, d-bar_3)"
-        yield from super().problems()
-
-
-@dataclass
-class BoundsConfig:
-    c: float = param(0.8, gt=0, doc="(3-74): bound on |v_1| while phi = u; lambda_u = 2c + 1")
-    e_M: float = param(2.0, gt=0, doc="(3-72): user bound on ||e|| at each arrival")
-    e_T: float = param(1.0, gt=0, doc="(3-78): user target for ||e|| at each departure")
-
-
-@dataclass
-class ProjectionConfig:
-    lo: list[float] = param([-2.0, -2.0, -6.3], doc="(3-11): lower corner of the known set (m, m, rad)")
-    hi: list[float] = param([8.0, 5.0, 12.6], doc="(3-11): upper corner of the known set")
-    layer: float = param(0.2, gt=0, doc="boundary layer of the continuous projection")
-
-    def problems(self):
-        if len(self.lo) != 3 or len(self.hi) != 3:
-            yield "lo", "lo and hi need 3 entries (x, y, theta)"
-        elif any(a >= b for a, b in zip(self.lo, self.hi)):
-            yield "hi", "must exceed lo in every coordinate"
-
-
-@dataclass
-class CircleConfig:
-    enabled: bool = True
-    landmark: int = param(0, ge=0, doc="index into landmarks")
-    r: float = param(0.8, gt=0, doc="m, Section 3.4")
-    f: float = param(0.05, gt=0, doc="Hz, Section 3.4")
-    k1: float = param(0.5, gt=0, doc="(3-80)")
-    k2: float = param(3.0, gt=0, doc="(3-80)")
-    duration_s: float = param(60.0, gt=0)
-    dt: float = param(0.05, gt=0, doc="s, RK4 step")
-    initial_error: list[float] = param([0.2, -0.2, 0.3], doc="q(0) - q_d(0) (m, m, rad)")
-    settle_s: float = param(30.0, ge=0, doc="steady state is judged after this time")
-    tolerance_m: float = param(0.03, gt=0, doc="steady-state position error tolerance")
-
-
-@dataclass
-class NonholonomicConfig:
-    seed: int = 0
-    landmarks: list[list[float]] = param([[0.0, 0.0]], doc="feedback-region centres, conf/world")
-    region_radius: float = param(0.8, gt=0, doc="m, Section 3.4")
-    dt: float = param(0.02, gt=0, doc="s, RK4 step of the switched loop")
-    initial_error: list[float] = param([0.05, -0.05, 0.05], doc="q(t_0) - q_d(t_0) (m, m, rad)")
-    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
-    controller: ControllerConfig = field(default_factory=ControllerConfig)
-    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
-    bounds: BoundsConfig = field(default_factory=BoundsConfig)
-    projection: ProjectionConfig = field(default_factory=ProjectionConfig)
-    montecarlo: MonteCarloConfig = field(default_factory=MonteCarloConfig)
-    circle: CircleConfig = field(default_factory=CircleConfig)
-
-    def problems(self):
-        if not self.landmarks or any(len(p) != 2 for p in self.landmarks):
-            yield "landmarks", "must be a non-empty list of [x, y]"
-        elif any(not 0 <= j < len(self.landmarks) for j in self.reference.order):
-            yield "reference.order", f"indices must lie in [0, {len(self.landmarks)})"
-        elif self.circle.landmark >= len(self.landmarks):
-            yield "circle.landmark", f"must be < {len(self.landmarks)}"
-        if len(self.reference.order) < 2:
-            yield "reference.order", "a tour needs at least 2 landmarks"
-        if len(self.initial_error) != 3:
-            yield "initial_error", "needs 3 entries"
-        if len(self.circle.initial_error) != 3:
-            yield "circle.initial_error", "needs 3 entries"
-
-
-# ----------------------------------------------------------------------------- build
-def controller_params(cfg: NonholonomicConfig) -> nh.ControllerParams:
-    c, d = cfg.controller, cfg.disturbance
-    return nh.ControllerParams(
-        k_s=c.k_s,
-        k_n2=c.k_n2,
-        k1_hat=c.k1_hat,
-        k2_hat=c.k2_hat,
-        alpha0=c.alpha0,
-        alpha1=c.alpha1,
-        eps1=c.eps1,
-        alpha2=c.alpha2,
-        alpha3=c.alpha3,
-        eps2=c.eps2,
-        dbar3=d.dbar[2],
-        dbar4=d.dbar4,
-    )
-
-
-def bound_params(cfg: NonholonomicConfig) -> bnd.BoundParams:
-    c, b = cfg.controller, cfg.bounds
-    return bnd.BoundParams(
-        k_s=c.k_s,
-        k_n2=c.k_n2,
-        k1_hat=c.k1_hat,
-        k2_hat=c.k2_hat,
-        alpha0=c.alpha0,
-        eps1=c.eps1,
-        alpha2=c.alpha2,
-        eps2=c.eps2,
-        dbar=float(np.linalg.norm(cfg.disturbance.dbar)),
-        c=b.c,
-        e_M=b.e_M,
-        e_T=b.e_T,
-    )
-
-
-def plant(cfg: NonholonomicConfig) -> nh.Plant:
-    p = cfg.projection
-    box = nh.ProjectionBox(lo=np.asarray(p.lo, float), hi=np.asarray(p.hi, float), layer=p.layer)
-    return nh.Plant(centers=np.asarray(cfg.landmarks, float), radius=cfg.region_radius, box=box)
-
-
-def reference(cfg: NonholonomicConfig, dt: float | None = None) -> nh.Reference:
-    r = cfg.reference
-    return nh.tour_reference(np.asarray(cfg.landmarks, float), order=r.order, pass_offset_m=r.pass_offset_m,
-                             speed=r.speed, omega_peak=r.omega_peak, alpha_peak=r.alpha_peak, laps=r.laps,
-                             h=(dt or cfg.dt) / 2)
-
-
-def disturbances(cfg: NonholonomicConfig, draws: int) -> SinusoidDisturbance:
-    """Draw n gets its own seed (``seed`` spawned), so draw 0 is the same for any batch size."""
-    d = cfg.disturbance
-    return spawned_disturbance(np.random.SeedSequence(cfg.seed).spawn(draws), 3, np.asarray(d.dbar, float),
-                               terms=d.terms, freq_hz=tuple(d.freq_hz), fill=d.fill)
-
-
-def simulate(
-    cfg: NonholonomicConfig,
-    draws: int,
-    dt: float | None = None,
-    record: int | None = 0,
-    progress=lambda it: it,
-) -> tuple[nh.Reference, nh.LoopResult, SinusoidDisturbance]:
-    """The switched loop for ``draws`` disturbance draws (all starting from the same q(t_0))."""
-    ref = reference(cfg, dt)
-    dist = disturbances(cfg, draws)
-    q0 = np.tile(ref.q_d[0] + np.asarray(cfg.initial_error, float), (draws, 1))
-    res = nh.simulate(
-        ref, q0, controller_params(cfg), bound_params(cfg), plant(cfg), dist, record=record, progress=progress
-    )
-    return ref, res, dist
-
-
-def circle_run(cfg: NonholonomicConfig) -> dict[str, np.ndarray]:
-    c = cfg.circle
-    center = np.asarray(cfg.landmarks[c.landmark], float)
-    t = np.arange(int(round(c.duration_s / c.dt)) + 1) * c.dt
-    dist = disturbances(cfg, 1)
-    q0 = circle_reference(0.0, center, c.r, c.f)[0] + np.asarray(c.initial_error, float)
-    q, q_d, v = simulate_circle_tracking(
-        q0, t, center, c.r, c.f, c.k1, c.k2, disturbance=lambda tk: dist(tk)[0]
-    )
-    return {"t": t, "q": q, "q_d": q_d, "v": v, "center": center}
-
-
-# ----------------------------------------------------------------------------- tables
-def dwell_table(events: pd.DataFrame, t_end: float) -> pd.DataFrame:
-    """One row per feedback interval (its (3-78) minimum) and per loss-of-feedback interval
-    (its (3-72) maximum) of one draw. ``holds`` is judged on closed intervals; an interval
-    still open at the end holds if it already satisfies its condition, else it is open."""
-    ev = events.sort_values("t").reset_index(drop=True)
-    rows, n_a, n_u = [], 0, 0
-    for i, e in ev.iterrows():
-        end = float(ev["t"].iloc[i + 1]) if i + 1 < len(ev) else t_end
-        closed = i + 1 < len(ev)
-        observed = end - float(e["t"])
-        if e["arrival"]:
-            n_a += 1
-            name, eq, ok = (
-                f"feedback {n_a} (region {int(e['region']) + 1})",
-                "(3-78) min",
-                observed > e["bound"],
-            )
-        else:
-            n_u += 1
-            name, eq, ok = f"loss of feedback {n_u}", "(3-72) max", observed <= e["bound"]
-        cert = bool(e["certifiable"])
-        if not cert:
-            status = NOT_CERTIFIABLE
-        elif closed or (ok if e["arrival"] else not ok):
-            status = "holds" if ok else "violated"
-        else:
-            status = "open at end"
-        rows.append(
-            {
-                "interval": name,
-                "equation": eq,
-                "start_s": float(e["t"]),
-                "end_s": end,
-                "bound_s": float(e["bound"]) if cert else NOT_CERTIFIABLE,
-                "observed_s": observed,
-                "holds": status == "holds" if status != "open at end" else True,
-                "status": status,
-            }
-        )
-    return pd.DataFrame(rows)
+from pipeline.sim.unicycle import circle_errors
+from pipeline.stage import Section
+from pipeline.stages.nonholonomic.compute import (
+    HOLD_TOL,
+    MC_LABELS,
+    NOT_CERTIFIABLE,
+    bound_params,
+    draw_ratios,
+    dwell_table,
+    montecarlo_table,
+)
+from pipeline.stages.nonholonomic.schema import NonholonomicConfig, SwitchedLoopConfig
 
 
 def error_rows(
@@ -325,134 +87,6 @@ def error_rows(
                 }
             )
     return pd.DataFrame(rows)
-
-
-def draw_ratios(
-    events: pd.DataFrame, worst: pd.DataFrame, draws: int, t_end: float, bp: bnd.BoundParams
-) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Per-draw worst observed/bound for every bound, with a per-draw certifiable mask.
-
-    Dwell times: (3-72) uses observed/maximum over closed loss-of-feedback intervals;
-    (3-78) uses minimum/observed over closed feedback intervals (so <= 1 means it holds).
-    A draw is certifiable for a dwell condition when all its intervals' bounds exist.
-    """
-    out = {name: (worst[name].to_numpy(), np.ones(draws, dtype=bool)) for name in nh.WORST_FIELDS}
-    ev = events.sort_values(["draw", "t"]).reset_index(drop=True)
-    nxt_t = ev.groupby("draw")["t"].shift(-1)
-    closed = nxt_t.notna().to_numpy()
-    dur = (nxt_t.fillna(t_end) - ev["t"]).to_numpy()
-    arrival = ev["arrival"].to_numpy(bool)
-    cert = ev["certifiable"].to_numpy(bool)
-    bound = ev["bound"].to_numpy(float)
-    draw = ev["draw"].to_numpy(int)
-    for name, sel, ratio in (
-        ("dwell_3_72", ~arrival, dur / np.where(cert, bound, 1.0)),
-        ("dwell_3_78", arrival, np.where(cert, bound, 0.0) / np.maximum(dur, 1e-12)),
-    ):
-        r = np.zeros(draws)
-        ok = np.ones(draws, dtype=bool)
-        use = sel & closed & cert
-        np.maximum.at(r, draw[use], ratio[use])
-        np.logical_and.at(ok, draw[sel & ~cert], False)
-        out[name] = (r, ok)
-    for name, sel, lim in (
-        ("e_at_arrival", arrival & (ev["t"].to_numpy() > 0), bp.e_M),
-        ("e_at_departure", ~arrival, bp.e_T),
-    ):
-        r = np.zeros(draws)
-        np.maximum.at(r, draw[sel], ev["e_norm"].to_numpy()[sel] / lim)
-        out[name] = (r, np.ones(draws, dtype=bool))
-    return out
-
-
-MC_LABELS = {
-    "rho_3_59": ("||rho_e||/bound while phi = a", "(3-59)"),
-    "rhohat_3_68": ("||rho_e^||/bound while phi = u", "(3-68)"),
-    "e_3_54": ("||e||/bound while phi = a", "(3-54)"),
-    "ehat_3_63": ("||e^||/bound while phi = u", "(3-63)"),
-    "etilde_3_76": ("||e~||/bound while phi = u", "(3-76)"),
-    "e_3_77": ("||e||/bound while phi = u", "(3-77)"),
-    "e_at_arrival": ("||e(t_i^a)||/e_M", "(3-72)/(3-77)"),
-    "e_at_departure": ("||e(t_i^u)||/e_T", "(3-78)/(3-79)"),
-    "dwell_3_72": ("observed/maximum loss-of-feedback time", "(3-72)"),
-    "dwell_3_78": ("minimum/observed feedback time", "(3-78)"),
-}
-
-
-def montecarlo_table(ratios: dict[str, tuple[np.ndarray, np.ndarray]]) -> pd.DataFrame:
-    rows = []
-    for name, (quantity, eq) in MC_LABELS.items():
-        r, ok = ratios[name]
-        v = r[ok]
-        stats = (
-            {
-                "ratio_min": float(v.min()),
-                "ratio_median": float(np.median(v)),
-                "ratio_p99": float(np.percentile(v, 99)),
-                "ratio_max": float(v.max()),
-            }
-            if v.size
-            else dict.fromkeys(("ratio_min", "ratio_median", "ratio_p99", "ratio_max"), NOT_CERTIFIABLE)
-        )
-        rows.append(
-            {
-                "quantity": quantity,
-                "equation": eq,
-                "draws": int(r.size),
-                "certifiable_draws": int(ok.sum()),
-                **stats,
-                "violating_draws": int((v > 1.0 + HOLD_TOL).sum()),
-            }
-        )
-    return pd.DataFrame(rows)
-
-
-# ----------------------------------------------------------------------------- run
-def run(cfg: NonholonomicConfig, ctx: StageContext) -> dict[str, float]:
-    draws = cfg.montecarlo.draws
-    ctx.log.info("switched loop: %d draws, dt = %g s", draws, cfg.dt)
-    t0 = time.perf_counter()
-    ref, res, dist = simulate(cfg, draws, progress=lambda it: ctx.progress(it, desc="nonholonomic"))
-    wall = time.perf_counter() - t0
-    np.savez(
-        ctx.out / "trace.npz",
-        t=res.t,
-        q_d=ref.q_d[::2],
-        v_d=ref.v_d[::2],
-        dv_d=ref.dv_d[::2],
-        d_bound=dist.bound,
-        **res.trace,
-    )
-    events = pd.DataFrame({f: res.events[f] for f in nh.EVENT_FIELDS}).astype(
-        {"draw": int, "step": int, "arrival": bool, "region": int, "certifiable": bool}
-    )
-    events.to_parquet(ctx.out / "events.parquet", index=False)
-    per_draw = pd.DataFrame({**res.worst, **res.stats})
-    per_draw.to_parquet(ctx.out / "draws.parquet", index=False)
-    if cfg.circle.enabled:
-        np.savez(ctx.out / "circle.npz", **circle_run(cfg))
-    bp = bound_params(cfg)
-    t_end = float(res.t[-1])
-    dwell = dwell_table(events[events["draw"] == 0], t_end)
-    ratios = draw_ratios(events, per_draw, draws, t_end, bp)
-    closed = dwell[dwell["status"] != "open at end"]
-    metrics = {
-        "wall_s": wall,
-        "realtime_factor_batch": t_end / wall,
-        "draws": float(draws),
-        "visits": float((events[events["draw"] == 0]["arrival"]).sum() - 1),
-        "intervals": float(len(closed)),
-        "certifiable_intervals": float((closed["status"] != NOT_CERTIFIABLE).sum()),
-        "dwell_violations": float((closed["status"] == "violated").sum()),
-        # theorems' error and dwell-time bounds; the Lyapunov-level (3-59)/(3-68) are reported apart
-        "worst_ratio": float(
-            max(r[ok].max(initial=0.0) for n, (r, ok) in ratios.items() if not n.startswith("rho"))
-        ),
-        "worst_ratio_rho": float(max(ratios[n][0].max() for n in ("rho_3_59", "rhohat_3_68"))),
-        "mc_violations": float(sum(int((r[ok] > 1 + HOLD_TOL).sum()) for r, ok in ratios.values())),
-    }
-    (ctx.out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
-    return metrics
 
 
 # ----------------------------------------------------------------------------- report
@@ -586,7 +220,7 @@ def audit_rows(
     )
 
 
-def _regions(ax, cfg: NonholonomicConfig) -> None:
+def _regions(ax, cfg: SwitchedLoopConfig) -> None:
     th = np.linspace(0, 2 * np.pi, 200)
     for j, (x, y) in enumerate(cfg.landmarks):
         ax.fill(
@@ -600,7 +234,7 @@ def _regions(ax, cfg: NonholonomicConfig) -> None:
         ax.annotate(f"{j + 1}", (x, y), xytext=(5, 5), textcoords="offset points", fontsize=8)
 
 
-def fig_traj(cfg: NonholonomicConfig, tr: dict[str, np.ndarray]):
+def fig_traj(cfg: SwitchedLoopConfig, tr: dict[str, np.ndarray]):
     fig, ax = plotting.figure(size=(7.0, 4.2))
     _regions(ax, cfg)
     ax.plot(tr["q_d"][:, 0], tr["q_d"][:, 1], "k--", lw=1.0, label="desired $q_d$")
@@ -716,11 +350,10 @@ def fig_circle(cfg: NonholonomicConfig, c: dict[str, np.ndarray]):
 
 
 def report(cfg: NonholonomicConfig, artifact_dir: Path, paper: dict) -> Section:
-    with np.load(artifact_dir / "trace.npz") as z:
-        tr = {k: z[k] for k in z.files}
-    events = pd.read_parquet(artifact_dir / "events.parquet")
-    per_draw = pd.read_parquet(artifact_dir / "draws.parquet")
-    metrics = json.loads((artifact_dir / "metrics.json").read_text())
+    tr = load_npz(artifact_dir / "trace.npz")
+    events = read_parquet(artifact_dir / "events.parquet")
+    per_draw = read_parquet(artifact_dir / "draws.parquet")
+    metrics = read_json(artifact_dir / "metrics.json")
     bp = bound_params(cfg)
     t_end = float(tr["t"][-1])
     ev0 = events[events["draw"] == 0]
@@ -747,8 +380,7 @@ def report(cfg: NonholonomicConfig, artifact_dir: Path, paper: dict) -> Section:
     ch3 = paper.get("ch3", {})
     pvo = []
     if cfg.circle.enabled:
-        with np.load(artifact_dir / "circle.npz") as z:
-            circ = {k: z[k] for k in z.files}
+        circ = load_npz(artifact_dir / "circle.npz")
         sec.tables["ch3_circle_tracking"] = circle_table(cfg, circ)
         sec.figures["fig_3_circle"] = fig_circle(cfg, circ)
         circle_paper = ch3.get("circle", {})
@@ -811,14 +443,3 @@ def report(cfg: NonholonomicConfig, artifact_dir: Path, paper: dict) -> Section:
     return sec
 
 
-STAGE = register(
-    Stage(
-        name="nonholonomic",
-        schema=NonholonomicConfig,
-        run=run,
-        version="5",
-        report=report,
-        report_version="10",
-        description="ch. 3 switched controller with dwell-time conditions, Monte Carlo bounds",
-    )
-)
