@@ -1,8 +1,10 @@
 """Stage `landmarks`: rendering throughput with 1 and 2 worker processes, side by side.
 
-Renders the same block of paper-preset frames (default 96x96 camera, augmentation as in
-training) with 1 and then 2 workers, alternating, and prints frames/s for each, the
-2-worker speed-up and the parallel efficiency. Goals (issue 4): >= 1.8x, >= 800 frames/s.
+Renders the same frames of the paper preset (default 96x96 camera, every set's appearance
+model) through :class:`pipeline.vision.world.FramePool` with 1 and then 2 workers,
+alternating, and prints frames/s for each, the 2-worker speed-up, frames per CPU-second
+(the figure to trust on a shared machine) and what that implies for the paper preset's
+frame count. It also checks that the bytes do not depend on the worker count.
 
     .venv/bin/python bench/bench_landmarks.py [frames] [repeats]
 """
@@ -19,7 +21,10 @@ import numpy as np
 from hydra import compose, initialize_config_dir
 
 from pipeline.config import validate
-from pipeline.stages import landmarks as stage
+from pipeline.stages.landmarks import plan
+from pipeline.stages.landmarks.compute import frame_appearance
+from pipeline.stages.landmarks.schema import LandmarksConfig
+from pipeline.vision.world import FramePool
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 
@@ -30,39 +35,37 @@ def cpu_seconds() -> float:
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
-def main(frames: int = 2048, repeats: int = 2) -> None:
+def main(frames: int = 1024, repeats: int = 2) -> None:
     with initialize_config_dir(config_dir=str(CONF), version_base=None):
-        cfg = validate(stage.LandmarksConfig, compose("config").landmarks, "landmarks")
-    seqs = stage.sequence_table(cfg)
-    index = stage.trajectories(cfg, seqs)
-    rows = np.linspace(0, len(index) - 1, frames).round().astype(int)  # every landmark and split
-    index = index.iloc[rows].reset_index(drop=True)
-    aug = stage.frame_augmentation(cfg, index, seqs)
-    q = index[["x", "y", "theta"]].to_numpy()
-    spec, (cam, mount) = stage.world_spec(cfg), stage.camera(cfg)
-    images = np.empty((len(q), cam.height, cam.width, 3), np.uint8)
+        cfg = validate(LandmarksConfig, compose("config").landmarks, "landmarks")
+    world, planned = plan.world(cfg), plan.plan_frames(cfg)
+    draws = frame_appearance(cfg, world, planned)
+    rows = np.linspace(0, len(planned.t) - 1, frames).round().astype(int)  # every set and landmark
+    q, d = planned.q[rows], draws.take(rows)
+    images = np.empty((len(q), world.camera.height, world.camera.width, 3), np.uint8)
     rates: dict[int, list[float]] = {1: [], 2: []}
     cpu_rates: dict[int, list[float]] = {1: [], 2: []}
     reference = None
     for _ in range(repeats):
         for workers in (1, 2):
             c0, t0 = cpu_seconds(), time.perf_counter()
-            stage.render_into(images, q, aug, spec, cam, mount, workers, cfg.chunk_frames)
+            with FramePool(world, workers) as pool:
+                pool.render_into(images, q, d)
             rates[workers].append(len(q) / (time.perf_counter() - t0))
             cpu_rates[workers].append(len(q) / (cpu_seconds() - c0))
             reference = images.copy() if reference is None else reference
             assert np.array_equal(images, reference), "output depends on the worker count"
     best = {w: max(v) for w, v in rates.items()}
     per_cpu = {w: max(v) for w, v in cpu_rates.items()}
-    print(f"landmarks render, {len(q)} frames at {cam.width}x{cam.height}, chunk {cfg.chunk_frames}, "
-          f"best of {repeats} (worker start-up and world building included)")
+    total = len(planned.t)
+    print(f"landmarks render, {len(q)} of the paper preset's {total} frames at {world.camera.width}x"
+          f"{world.camera.height}, best of {repeats} (worker start-up and world building included)")
     for w in (1, 2):
         print(f"  workers={w}: {best[w]:7.1f} frames/s   (runs: {', '.join(f'{r:.0f}' for r in rates[w])})")
-    print(f"  speed-up 2 vs 1: {best[2] / best[1]:.2f}x (goal >= 1.8x); "
-          f"2 workers {best[2]:.0f} frames/s (goal >= 800)")
-    print(f"  frames per CPU-second (parent + workers): 1 worker {per_cpu[1]:.0f}, "
-          f"2 workers {per_cpu[2]:.0f} "
-          f"-> on 2 idle cores at most {2 * per_cpu[2]:.0f} frames/s; load average now "
+    print(f"  speed-up 2 vs 1: {best[2] / best[1]:.2f}x; frames per CPU-second: 1 worker {per_cpu[1]:.0f}, "
+          f"2 workers {per_cpu[2]:.0f}")
+    print(f"  paper preset: {total / best[2]:.0f} s wall at this rate, {total / per_cpu[2]:.0f} CPU-s "
+          f"(~{total / per_cpu[2] / 2:.0f} s on 2 idle cores); load average now "
           f"{' '.join(f'{x:.1f}' for x in os.getloadavg())} (other processes share the cores)")
 
 

@@ -6,10 +6,12 @@ non-local self-attention block with a residual connection, dropout, and linear p
 Ours is the same pipeline written in plain torch and sized for CPU training at the
 landmark dataset's resolution (96 x 96 by default):
 
-* encoder: a stride-2 3x3 stem and a 2x2 max-pool (ResNet's early downsampling: a 96 x 96
-  frame is 24 x 24 before the first residual block, which keeps CPU training fast), then one
+* encoder: a stem that downsamples by 4 like ResNet's (``stem="pool"``: a stride-2 3x3
+  convolution and a 2x2 max-pool; ``stem="stride4"``: one stride-4 5x5 convolution, half
+  the CPU time): a 96 x 96 frame is 24 x 24 before the first residual block; then one
   stride-2 stage of basic residual blocks per further width (3 x 3 after four widths);
-  global average pooling; a linear layer + ReLU to ``feat_dim`` (AtLoc's ``fc``);
+  average pooling (global, or a ``pool_grid`` x ``pool_grid`` grid); a linear layer + ReLU
+  to ``feat_dim`` (AtLoc's ``fc``);
 * attention: AtLoc's block over the *channels of the pooled vector*: three linear maps embed
   ``v`` into ``d/8`` scalars each; the ``d/8 x d/8`` softmax affinity between them re-weights
   the ``g`` embedding, which is mapped back to ``d`` and added to ``v`` (residual). This is
@@ -48,6 +50,7 @@ class LocalizerSpec:
     feat_dim: int = 256
     pool_grid: int = 1                      # 1: global average pooling (AtLoc); g: a g x g grid
     dropout: float = 0.5
+    stem: str = "pool"                      # "pool" (3x3 s2 conv + max-pool) or "stride4" (5x5 s4 conv)
     xy_mean: tuple[float, float] = (0.0, 0.0)   # training-set position statistics (m)
     xy_scale: tuple[float, float] = (1.0, 1.0)
 
@@ -69,13 +72,28 @@ class BasicBlock(nn.Module):
         return F.relu(self.bn2(self.conv2(out)) + self.shortcut(x))
 
 
-class Encoder(nn.Module):
-    """Stride-2 stem + max-pool, one downsampling stage per width after the first, pool, fc."""
+STEMS = ("pool", "stride4")
 
-    def __init__(self, widths: tuple[int, ...], blocks: int, feat_dim: int, pool_grid: int = 1) -> None:
+
+def min_input_size(spec: LocalizerSpec) -> int:
+    """The smallest image side the encoder maps to at least one feature cell."""
+    return 4 * 2 ** (len(spec.widths) - 1)
+
+
+class Encoder(nn.Module):
+    """Stride-4 stem, one downsampling stage per width after the first, pool, fc."""
+
+    def __init__(self, widths: tuple[int, ...], blocks: int, feat_dim: int, pool_grid: int = 1,
+                 stem: str = "pool") -> None:
         super().__init__()
-        self.stem = nn.Sequential(nn.Conv2d(3, widths[0], 3, 2, 1, bias=False),
-                                  nn.BatchNorm2d(widths[0]), nn.ReLU(), nn.MaxPool2d(2))
+        if stem == "pool":
+            self.stem = nn.Sequential(nn.Conv2d(3, widths[0], 3, 2, 1, bias=False),
+                                      nn.BatchNorm2d(widths[0]), nn.ReLU(), nn.MaxPool2d(2))
+        elif stem == "stride4":
+            self.stem = nn.Sequential(nn.Conv2d(3, widths[0], 5, 4, 2, bias=False), nn.BatchNorm2d(widths[0]),
+                                      nn.ReLU())
+        else:
+            raise ValueError(f"unknown stem {stem!r} (known: {', '.join(STEMS)})")
         layers: list[nn.Module] = []
         for c_in, c_out in zip(widths[:-1], widths[1:]):
             layers.append(BasicBlock(c_in, c_out, 2))
@@ -119,7 +137,7 @@ class Localizer(nn.Module):
     def __init__(self, spec: LocalizerSpec) -> None:
         super().__init__()
         self.spec = spec
-        self.encoder = Encoder(tuple(spec.widths), spec.blocks, spec.feat_dim, spec.pool_grid)
+        self.encoder = Encoder(tuple(spec.widths), spec.blocks, spec.feat_dim, spec.pool_grid, spec.stem)
         self.attention = VectorSelfAttention(spec.feat_dim) if spec.attention else nn.Identity()
         self.dropout = nn.Dropout(spec.dropout)
         self.head_xy = nn.Linear(spec.feat_dim, 2)
@@ -143,15 +161,17 @@ def to_input(images: Tensor) -> Tensor:
     return images.permute(0, 3, 1, 2).float().div_(255.0)
 
 
-def predict_poses(model: Localizer, images: np.ndarray, batch_size: int = 64) -> np.ndarray:
-    """Poses (N, 3) = x, y (m), heading (rad) for uint8 frames (N, H, W, 3), in eval mode."""
+def predict_poses(model: Localizer, images: np.ndarray, batch_size: int = 256) -> np.ndarray:
+    """Poses (N, 3) = x, y (m), heading (rad) for uint8 frames (N, H, W, 3), in eval mode,
+    on the model's device. ``batch_size`` changes speed and memory, not the result."""
     was_training = model.training
     model.eval()
+    device = next(model.parameters()).device
     out = []
     with torch.inference_mode():
         for i in range(0, len(images), batch_size):
-            batch = torch.from_numpy(np.ascontiguousarray(images[i:i + batch_size]))
-            out.append(model(to_input(batch)))
+            batch = torch.from_numpy(np.ascontiguousarray(images[i:i + batch_size])).to(device)
+            out.append(model(to_input(batch)).cpu())
     model.train(was_training)
     return torch.cat(out).numpy().astype(np.float64) if out else np.zeros((0, 3))
 

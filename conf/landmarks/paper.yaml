@@ -1,40 +1,79 @@
-# Stage `landmarks`: the Section 3.4 experiment rendered in PyBullet (TinyRenderer).
-# A camera robot circles each landmark under the (3-80) controller on the unicycle (3-1)
-# with bounded disturbances (Assumption 3.1); every frame is labelled with the true pose.
+# Stage `landmarks`: the Section 3.4 experiment rendered in PyBullet (TinyRenderer), with
+# trajectory families, appearance randomisation and held-out test conditions (issue 10;
+# docs/deviations/ch3_experiment.md). Execution settings (render workers) are in `runtime`.
 seed: ${seed}
-workers: 2                # parallel render processes (output identical for any count)
-chunk_frames: 128         # frames per render task (fixes nothing in the output)
 landmarks: ${world.landmarks}          # Section 3.4: five landmarks, one per feedback region
 region_radius: ${world.region_radius}  # m, Table 3-1 experiment (0.8 m)
-world_seed: 0             # textures and clutter layout
+world_seed: 0             # landmark patterns (the map) and clutter layout
 clutter: 12               # boxes / cylinders along the walls (background structure)
+wall_margin: 2.5          # m, walls beyond the outermost landmarks
+frame_rate_hz: 10.0       # camera frames per second (circles; the tour's sampling)
+in_view_fraction: 0.02    # a frame shows its landmark if >= 2 % of its pixels do (segmentation)
 camera:                   # monocular camera perpendicular to the heading (Section 3.4)
   width: 96
   height: 96
-  fov_deg: 60.0           # vertical field of view
+  fov_deg: 60.0           # vertical field of view (square image: 60 deg horizontal too)
   near: 0.05              # m
   far: 15.0               # m
   mount_height: 0.25      # m above the floor
   mount_yaw_deg: 90.0     # looks left: the centre of a counter-clockwise circle
-trajectory:
-  r: ${paper.ch3.circle.r}             # m, Section 3.4
-  f: ${paper.ch3.circle.f}             # Hz, Section 3.4 (v_1r = 2 pi f r, v_2r = 2 pi f)
+circle:                   # family `circle`: (3-1) + (3-80), Section 3.4
+  f: ${paper.ch3.circle.f}             # Hz (v_1r = 2 pi f r, v_2r = 2 pi f)
   k1: ${paper.ch3.controller_3_80.k1}  # (3-80)
   k2: ${paper.ch3.controller_3_80.k2}  # (3-80)
   dt: 0.05                # s, RK4 step of the closed loop
-  frame_rate_hz: 10.0     # camera frames per second
   disturbance_bound: [0.03, 0.03, 0.05]  # |d_x|, |d_y| (m/s), |d_theta| (rad/s), Assumption 3.1
   initial_error: [0.03, 0.03, 0.05]      # max |q(0) - q_d(0)| per component (m, m, rad)
-augment:                  # applied where a split has augment: true
-  light_jitter: 0.5       # light direction perturbation (per component)
-  ambient: [0.45, 0.75]   # ambient coefficient range (diffuse = 0.95 - ambient)
-  gain: [0.8, 1.2]        # brightness multiplier range
-  noise_std: 3.0          # grey levels: std of additive zero-mean (triangular) pixel noise
-# Splits are by sequence. A sequence k of a split uses radius r + radius_offsets_m[k mod n],
-# starting phase phase_offset_deg + 360 k / sequences, and its own disturbance seed.
-# Test (and val) radii and phases differ from training; all radii are <= r (inside the region).
-splits:
-# One sequence is one lap (1 / f = 20 s): 2000 frames per landmark, 10000 in all.
-  train: {sequences: 7, duration_s: 20.0, radius_offsets_m: [0.0, -0.1, -0.05], phase_offset_deg: 0.0, augment: true}
-  val:   {sequences: 1, duration_s: 20.0, radius_offsets_m: [-0.025], phase_offset_deg: 30.0, augment: false}
-  test:  {sequences: 2, duration_s: 20.0, radius_offsets_m: [-0.075, -0.0125], phase_offset_deg: 45.0, augment: false}
+tour:                     # family `tour`: the exploration reference the `nonholonomic` stage drives
+  order: ${nonholonomic.reference.order}
+  speed: ${nonholonomic.reference.speed}
+  omega_peak: ${nonholonomic.reference.omega_peak}
+  alpha_peak: ${nonholonomic.reference.alpha_peak}
+  pass_offset_m: ${nonholonomic.reference.pass_offset_m}
+appearance:               # per-frame draws, uniform in [low, high] (pipeline/vision/appearance.py)
+  reference: {}           # no randomisation: default light, decor 0 (what the closed loop may use)
+  train:                  # training (and val, iid, held-out-trajectory, tour) frames
+    light_jitter: 0.5     # light direction perturbation per component
+    ambient: [0.4, 0.75]
+    diffuse: [0.2, 0.5]
+    colour_shift: [0.0, 0.12]   # |c|: red gain e^c, blue gain e^-c (colour temperature), random sign
+    exposure: [0.8, 1.25]
+    noise_std: [0.0, 4.0]       # grey levels, zero-mean sensor noise
+    blur_prob: 0.25
+    blur_px: [2, 4]             # horizontal motion blur (px)
+    occluder_prob: 0.15
+    occluder_size: [0.05, 0.15]
+    decor_seeds: [0, 1, 2]      # wall/floor/clutter textures (the landmarks never change)
+  held_out:               # outside every training range, and an unseen decor
+    light_jitter: 0.9
+    ambient: [0.22, 0.35]       # dim
+    diffuse: [0.15, 0.3]
+    colour_shift: [0.18, 0.3]   # stronger white-balance error
+    exposure: [0.6, 0.75]
+    noise_std: [5.0, 8.0]
+    blur_prob: 0.25
+    blur_px: [2, 4]
+    occluder_prob: 0.15
+    occluder_size: [0.05, 0.15]
+    decor_seeds: [7]
+# Sets: per landmark, `sequences` x `frames` (schema.SetConfig). Splits by sequence and seed;
+# test conditions: iid (held-out sequences of the training families and appearance),
+# held_out_trajectory (families never trained on), held_out_appearance, tour.
+sets:
+  train_circle: {split: train, family: circle, sequences: 10, frames: 200, distance_m: [0.4, 1.0]}
+  train_free:   {split: train, family: free, sequences: 10, frames: 200, distance_m: [0.35, 0.9], bearing_deg: 25.0}
+  val_circle:   {split: val, family: circle, sequences: 1, frames: 200, distance_m: [0.4, 1.0]}
+  val_free:     {split: val, family: free, sequences: 1, frames: 200, distance_m: [0.35, 0.9], bearing_deg: 25.0}
+  iid_circle:   {split: test, condition: iid, family: circle, sequences: 2, frames: 200, distance_m: [0.4, 1.0]}
+  iid_free:     {split: test, condition: iid, family: free, sequences: 1, frames: 200, distance_m: [0.35, 0.9], bearing_deg: 25.0}
+  pass:         {split: test, condition: held_out_trajectory, family: pass, sequences: 20, frames: 40, distance_m: [0.35, 0.75], reach_m: 0.9, curvature: [-0.5, 0.5]}
+  approach:     {split: test, condition: held_out_trajectory, family: approach, sequences: 20, frames: 30, distance_m: [0.35, 0.75], reach_m: 1.3, curvature: [-0.5, 0.5]}
+  appearance_circle: {split: test, condition: held_out_appearance, appearance: held_out, family: circle, sequences: 1, frames: 200, distance_m: [0.4, 1.0]}
+  appearance_free:   {split: test, condition: held_out_appearance, appearance: held_out, family: free, sequences: 1, frames: 200, distance_m: [0.35, 0.9], bearing_deg: 25.0}
+  tour:                   # the tour's frames within the feedback regions, jittered by a tracking error
+    split: test
+    condition: tour
+    family: tour
+    sequences: 10
+    reach_m: ${world.region_radius}
+    jitter: [0.05, 0.05, 0.05]   # m, m, rad

@@ -1,10 +1,10 @@
 # Stage `localizer` (Section 3.4, Table 3-1): the AtLoc-style camera localizer [60] and a
-# PoseNet-style baseline (the same network without the attention block), both trained on
-# the rendered landmark dataset and evaluated on its held-out test sequences.
-# Sized so that both models train in about 10 minutes on 2 CPU cores (see the deviations).
-seed: ${seed}
-threads: 1                     # torch threads per process: never oversubscribes shared cores
-workers: 2                     # the two variants train in parallel processes (2 cores)
+# PoseNet-style baseline (the same network without the attention block), trained on the
+# rendered landmark dataset with several seeds each, and scored on every test condition
+# beside a pixel-kNN lookup and the pose-oracle floor (docs/deviations/ch3_localizer.md).
+# Execution settings (processes, device) are in `runtime`; they never change the results.
+seeds: [0, 1, 2]               # reported seeds: mean and spread over them
+tuning_seeds: [100, 101]       # the seeds the defaults below were tuned with, on `val` only
 variants: [atloc, posenet]     # atloc: with the self-attention block; posenet: without
 model:
   widths: [16, 32, 64, 128]    # ResNet-style stages (AtLoc: ResNet-34, 64..512; here CPU-sized)
@@ -12,6 +12,7 @@ model:
   feat_dim: 256                # pooled feature vector (AtLoc: 2048)
   pool_grid: 1                 # 1: global average pooling, as AtLoc
   dropout: 0.1                 # AtLoc uses 0.5 on 2048-d features; 0.1 on our 256-d (deviations)
+  stem: stride4                # one 5x5 stride-4 convolution (half the CPU time of pool)
 loss_init:                     # Sec. 3.4: alpha_0 = 0, beta_0 = 0, gamma_0 = -2
   alpha: ${paper.ch3.atloc_loss_init.alpha}
   beta: ${paper.ch3.atloc_loss_init.beta}
@@ -20,8 +21,20 @@ learning_rate: ${paper.ch3.learning_rate}   # Sec. 3.4: 0.001 (Adam, as AtLoc), 
 lr_schedule: cosine            # decays the Sec. 3.4 rate to 0 over max_epochs (deviations)
 weight_decay: 0.0              # AtLoc uses 5e-4; off here (deviations)
 batch_size: 32
-max_epochs: 15                 # both variants ~10 min on 2 idle cores
+max_epochs: 15
 patience: 5                    # early stopping on the validation error
 heading_length_m: ${paper.ch3.circle.r}     # 1 rad of heading error counts as 0.8 m (circle radius)
-eval_batch_size: 64
-saliency_per_landmark: 1       # test frames per landmark in fig_3_attention
+augment:                       # in the training loop, per batch (pipeline/vision/training.py)
+  brightness: 0.2
+  contrast: 0.2
+  colour: 0.1
+  shift_px: 3                  # horizontal shifts turn the heading label by atan(du / f)
+  noise_std: 4.0
+knn: 3                         # pixel-kNN baseline: neighbours
+knn_size: 24                   # ... in 24 x 24 downsampled, per-image normalised pixel space
+saliency_per_landmark: 1       # iid frames per landmark in fig_3_attention
+data:                          # what the models are trained for (checked, from `landmarks`)
+  width: ${landmarks.camera.width}
+  height: ${landmarks.camera.height}
+  landmarks: ${landmarks.landmarks}
+  sets: ${landmarks.sets}

@@ -3,17 +3,22 @@
 A dataset directory holds:
 
 - ``images.npy``: one uint8 array (N, H, W, 3), opened memory-mapped; row i is frame i.
-- ``index.parquet``: one row per frame, columns :data:`INDEX_COLUMNS` (``frame`` equals
-  the row number into ``images.npy``; poses are world-frame, ``theta`` wrapped to
-  (-pi, pi]).
+- ``index.parquet``: one row per frame, columns :data:`INDEX_COLUMNS`: ``frame`` (the row
+  number into ``images.npy``), ``split`` (train / val / test), ``condition`` (test frames:
+  the generalisation condition; train and val frames: their split), ``set`` and
+  ``family`` (the trajectory family), ``landmark`` (0-based, the nearest), ``sequence``,
+  ``t``, the world-frame pose ``x, y, theta`` (``theta`` wrapped to (-pi, pi]), ``decor``
+  (the wall/floor/clutter texture seed), ``visible`` (the fraction of the image showing
+  the landmark, from the segmentation mask) and ``in_view`` (``visible`` large enough:
+  only such frames are trained on and scored).
 - ``intrinsics.json``: the pinhole camera (width, height, fov_deg, fx, fy, cx, cy, near,
   far) and its mounting on the robot (``mount_height``, ``mount_yaw``).
 - ``dataset.json``: format version, frame count, image shape, the landmark centres
   (L, 2) and a SHA-256 of every other file, so truncation or corruption is caught at
   :meth:`LandmarkDataset.open` with a :class:`~pipeline.errors.DataError` naming the file.
 
-Writers fill ``images.npy`` in place through :func:`allocate_images` (parallel renderers
-write disjoint row ranges of the same memory map) and then call :func:`finalize`;
+Writers fill ``images.npy`` in place through :func:`allocate_images` (the renderer writes
+blocks of rows into the memory map) and then call :func:`finalize`;
 :func:`write_dataset` does both for arrays already in memory (tests, small fakes).
 """
 
@@ -29,11 +34,16 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from pipeline.artifacts import read_json, read_parquet
 from pipeline.errors import DataError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 IMAGES, INDEX, INTRINSICS, META = "images.npy", "index.parquet", "intrinsics.json", "dataset.json"
-INDEX_COLUMNS = ("frame", "split", "landmark", "sequence", "t", "x", "y", "theta")
+INDEX_COLUMNS = ("frame", "split", "condition", "set", "family", "landmark", "sequence", "t", "x", "y",
+                 "theta", "decor", "visible", "in_view")
+_DTYPES = {"frame": "int64", "split": "string", "condition": "string", "set": "string", "family": "string",
+           "landmark": "int64", "sequence": "int64", "t": "float64", "x": "float64", "y": "float64",
+           "theta": "float64", "decor": "int64", "visible": "float64", "in_view": "bool"}
 SPLITS = ("train", "val", "test")
 INTRINSICS_KEYS = ("width", "height", "fov_deg", "fx", "fy", "cx", "cy", "near", "far",
                    "mount_height", "mount_yaw")
@@ -53,11 +63,6 @@ def allocate_images(root: Path, n: int, height: int, width: int) -> np.memmap:
     root.mkdir(parents=True, exist_ok=True)
     return np.lib.format.open_memmap(root / IMAGES, mode="w+", dtype=np.uint8,
                                      shape=(n, height, width, 3))
-
-
-def open_images_for_writing(root: Path) -> np.memmap:
-    """Reopen an allocated ``images.npy`` read-write (a worker process writing its rows)."""
-    return np.load(root / IMAGES, mmap_mode="r+")
 
 
 def _check_index(index: pd.DataFrame, n: int, n_landmarks: int, where: str) -> None:
@@ -90,9 +95,7 @@ def finalize(root: Path, index: pd.DataFrame, intrinsics: Mapping[str, Any],
     if isinstance(images, np.memmap):
         images.flush()
     del images
-    index = index[list(INDEX_COLUMNS)].reset_index(drop=True).astype(
-        {"frame": "int64", "landmark": "int64", "sequence": "int64", "split": "string",
-         "t": "float64", "x": "float64", "y": "float64", "theta": "float64"})
+    index = index[list(INDEX_COLUMNS)].reset_index(drop=True).astype(_DTYPES)
     index.to_parquet(root / INDEX, index=False)
     (root / INTRINSICS).write_text(json.dumps(dict(intrinsics), indent=2, sort_keys=True))
     shape = list(np.load(root / IMAGES, mmap_mode="r").shape)
@@ -115,13 +118,8 @@ def write_dataset(root: Path, images: np.ndarray, index: pd.DataFrame,
     finalize(Path(root), index, intrinsics, landmarks)
 
 
-def _read_json(path: Path) -> dict:
-    if not path.is_file():
-        raise DataError(f"{path}: missing")
-    try:
-        value = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise DataError(f"{path}: not valid JSON ({err})") from None
+def _read_object(path: Path) -> dict:
+    value = read_json(path)
     if not isinstance(value, dict):
         raise DataError(f"{path}: expected a JSON object")
     return value
@@ -144,11 +142,13 @@ class LandmarkDataset:
         """All frames, uint8 (N, H, W, 3), memory-mapped read-only (row i = frame i)."""
         return np.load(self.root / IMAGES, mmap_mode="r")
 
-    def split(self, name: str) -> pd.DataFrame:
-        """The index rows of one split (``train``, ``val`` or ``test``)."""
+    def split(self, name: str, in_view: bool = False) -> pd.DataFrame:
+        """The index rows of one split (``train``, ``val`` or ``test``); ``in_view``: only
+        the frames that show their landmark."""
         if name not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {name!r}")
-        return self.index[self.index["split"] == name]
+        rows = self.index[self.index["split"] == name]
+        return rows[rows["in_view"]] if in_view else rows
 
     @classmethod
     def open(cls, root: Path, verify: bool = True) -> LandmarkDataset:
@@ -157,7 +157,7 @@ class LandmarkDataset:
         Raises :class:`DataError` naming the file that is missing, truncated or corrupt.
         """
         root = Path(root)
-        meta = _read_json(root / META)
+        meta = _read_object(root / META)
         try:
             sums = dict(meta["sha256"])
             frames = int(meta["frames"])
@@ -177,14 +177,12 @@ class LandmarkDataset:
             raise DataError(f"{root / IMAGES}: cannot map ({err})") from None
         if images.dtype != np.uint8 or images.shape != shape:
             raise DataError(f"{root / IMAGES}: expected uint8 {shape}, found {images.dtype} {images.shape}")
-        intrinsics = _read_json(root / INTRINSICS)
+        intrinsics = _read_object(root / INTRINSICS)
         missing = [k for k in INTRINSICS_KEYS if k not in intrinsics]
         if missing:
             raise DataError(f"{root / INTRINSICS}: missing keys {missing}")
-        try:
-            index = pd.read_parquet(root / INDEX)
-        except Exception as err:  # pyarrow raises several unrelated types for bad files
-            raise DataError(f"{root / INDEX}: unreadable ({err})") from None
+        index = read_parquet(root / INDEX)
         _check_index(index, frames, len(landmarks), str(root / INDEX))
-        index["split"] = index["split"].astype(str)
+        for col in ("split", "condition", "set", "family"):
+            index[col] = index[col].astype(str)
         return cls(root=root, index=index, intrinsics=intrinsics, landmarks=landmarks)

@@ -3,18 +3,24 @@
 The model and loss are pure torch (``models.localizer``, ``models.pose_loss``); this module
 adds what Lightning needs: a :class:`PoseDataModule` over in-memory uint8 frames and world
 poses, a :class:`LocalizerModule` that trains the network and the loss weights
-``alpha, beta, gamma`` jointly with Adam, and :func:`fit_localizer`, which runs a seeded,
-deterministic CPU ``Trainer`` with checkpointing on the validation error and early stopping,
-and returns the best model with its per-epoch history.
+``alpha, beta, gamma`` jointly with Adam on augmented batches (:func:`augment_batch`), and
+:func:`fit_localizer`, which runs a seeded, deterministic ``Trainer`` (``accelerator="auto"``)
+with checkpointing on the validation error and early stopping, and returns the best model
+with its per-epoch history. With a tracking URI, Lightning's ``MLFlowLogger`` writes the
+curves, loss weights and learning rate into the stage's MLflow run, and the best checkpoint
+as an artifact.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import shutil
+import sys
 import tempfile
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,17 +28,73 @@ import lightning as L
 import numpy as np
 import pandas as pd
 import torch
-from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
+from lightning.pytorch.callbacks import Callback, EarlyStopping, LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from torch.utils.data import BatchSampler, DataLoader, RandomSampler, SequentialSampler, TensorDataset
 
 from models.localizer import Localizer, LocalizerSpec, to_input
 from models.pose_loss import LearnedWeightPoseLoss, orientation_error_deg, position_error
+from pipeline.errors import DwellError
 
-# Lightning's hints that do not apply to a 2-core, in-memory, single-process run
+# Lightning's hints that do not apply to an in-memory, single-device run
 for _msg in (r".*does not have many workers.*", r".*GPU available but not used.*",
              r".*Trying to infer the `batch_size`.*", r".*LeafSpec.*", r".*TPU available.*"):
     warnings.filterwarnings("ignore", message=_msg)
+
+
+class TrainingDiverged(DwellError):
+    """The loss became NaN or infinite (one line naming the likely key)."""
+
+
+@dataclass(frozen=True)
+class Augmentation:
+    """In-loop augmentation of each training batch (seeded; identity when all are 0).
+
+    Per image: brightness gain ``e^u``, u in ``[-brightness, brightness]``; contrast about the
+    image mean by ``e^u``, u in ``[-contrast, contrast]``; per-channel gain ``e^u``, u in
+    ``[-colour, colour]``; a shift by up to ``shift_px`` pixels in each axis (edges
+    repeated): horizontally the heading label turns with it (a camera yaw of
+    ``atan(du / f)``), vertically it is a small pitch and the label stays; zero-mean
+    Gaussian noise of standard deviation up to ``noise_std`` grey levels.
+    """
+
+    brightness: float = 0.0
+    contrast: float = 0.0
+    colour: float = 0.0
+    shift_px: int = 0
+    noise_std: float = 0.0
+
+
+def augment_batch(images: torch.Tensor, poses: torch.Tensor, aug: Augmentation, focal_px: float,
+                  gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """An augmented batch: uint8 frames (B, H, W, 3) -> float input (B, 3, H, W) in [0, 1]
+    (:func:`models.localizer.to_input`) and poses (B, 3) with the heading turned by the
+    horizontal shifts."""
+    x = to_input(images)
+    b, dev = len(x), x.device
+
+    def u(*shape: int) -> torch.Tensor:
+        return torch.rand(*shape, generator=gen, device=dev) * 2 - 1
+
+    if aug.shift_px > 0:
+        s = aug.shift_px
+        du, dv = (torch.randint(-s, s + 1, (2, b), generator=gen, device=dev)).tolist()
+        padded = torch.nn.functional.pad(x, (s, s, s, s), mode="replicate")
+        h, w = x.shape[2:]
+        # content moves right by du: the camera turned left (counter-clockwise) by atan(du/f)
+        x = torch.stack([padded[i, :, s - dv[i]:s - dv[i] + h, s - du[i]:s - du[i] + w] for i in range(b)])
+        turn = torch.atan(torch.tensor(du, dtype=poses.dtype, device=dev) / focal_px)
+        poses = torch.cat([poses[:, :2], torch.atan2(torch.sin(poses[:, 2:] + turn[:, None]),
+                                                     torch.cos(poses[:, 2:] + turn[:, None]))], dim=1)
+    if aug.contrast > 0:
+        mean = x.mean(dim=(1, 2, 3), keepdim=True)
+        x = mean + (x - mean) * torch.exp(aug.contrast * u(b, 1, 1, 1))
+    if aug.brightness > 0 or aug.colour > 0:
+        x = x * torch.exp(aug.brightness * u(b, 1, 1, 1) + aug.colour * u(b, 3, 1, 1))
+    if aug.noise_std > 0:
+        std = aug.noise_std / 255.0 * (u(b, 1, 1, 1) + 1) / 2
+        x = x + std * torch.randn(x.shape, generator=gen, device=dev)
+    return x.clamp_(0.0, 1.0), poses
 
 
 @dataclass(frozen=True)
@@ -47,6 +109,8 @@ class TrainSettings:
     max_epochs: int = 30
     patience: int = 6
     heading_length_m: float = 0.8   # metres per radian of heading error in the validation error
+    augmentation: Augmentation = Augmentation()
+    focal_px: float = 83.1          # the camera's focal length (pixels): shifts -> heading
     seed: int = 0
 
 
@@ -86,24 +150,33 @@ class PoseDataModule(L.LightningDataModule):
 class LocalizerModule(L.LightningModule):
     """The localizer and the learned-weight loss, optimised together (Adam, Sec. 3.4)."""
 
-    def __init__(self, spec: LocalizerSpec, settings: TrainSettings) -> None:
+    def __init__(self, spec: LocalizerSpec, settings: TrainSettings, name: str) -> None:
         super().__init__()
         self.model = Localizer(spec)
         self.loss = LearnedWeightPoseLoss(*settings.loss_init)
-        self.settings = settings
+        self.settings, self.name = settings, name
         self.history: list[dict[str, float]] = []
         self._sums: dict[str, float] = {}
-        self._epoch_start = time.perf_counter()
+        self._gen: torch.Generator | None = None
 
     def _add(self, **values: float) -> None:
         for k, v in values.items():
             self._sums[k] = self._sums.get(k, 0.0) + float(v)
 
+    def on_fit_start(self) -> None:
+        self._gen = torch.Generator(device=self.device).manual_seed(self.settings.seed + 1)
+
     def training_step(self, batch, batch_idx):
         images, poses = batch
-        loss = self.loss(self.model(to_input(images)), poses)
+        x, poses = augment_batch(images, poses, self.settings.augmentation, self.settings.focal_px, self._gen)
+        loss = self.loss(self.model(x), poses)
+        if not torch.isfinite(loss):
+            raise TrainingDiverged(
+                f"localizer: training diverged ({self.name}, epoch {self.current_epoch + 1}, step "
+                f"{self.global_step}: loss {loss.item()}); lower localizer.learning_rate "
+                f"(now {self.settings.learning_rate:g})")
         self._add(train_loss_sum=loss.detach() * len(poses), train_n=len(poses))
-        self.log("loss", loss, prog_bar=True, batch_size=len(poses))
+        self.log("loss", loss, prog_bar=True, batch_size=len(poses), logger=False)
         return loss
 
     def validation_step(self, batch, batch_idx):
@@ -122,10 +195,9 @@ class LocalizerModule(L.LightningModule):
                "val_loss": s["val_loss_sum"] / s["val_n"], "val_position_m": pos,
                "val_orientation_deg": rot,
                "val_error": pos + self.settings.heading_length_m * math.radians(rot),
-               **self.loss.weights(), "epoch_s": time.perf_counter() - self._epoch_start}
+               **self.loss.weights()}
         self.history.append(row)
-        self.log_dict({k: v for k, v in row.items() if k != "epoch"}, prog_bar=False)
-        self._epoch_start = time.perf_counter()
+        self.log_dict({k: v for k, v in row.items() if k != "epoch"})
 
     def configure_optimizers(self):
         opt = torch.optim.Adam([
@@ -138,35 +210,91 @@ class LocalizerModule(L.LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
 
+class _EpochTicks(Callback):
+    """Calls ``tick(1)`` after every training epoch (progress of the stage)."""
+
+    def __init__(self, tick: Callable[[int], object]) -> None:
+        self.tick = tick
+
+    def on_train_epoch_end(self, trainer, pl_module) -> None:
+        self.tick(1)
+
+
+@dataclass(frozen=True)
+class Tracking:
+    """The stage's MLflow run to log into (Lightning's ``MLFlowLogger``); metric names
+    carry ``prefix`` (several models train into one run)."""
+
+    uri: str
+    run_id: str
+    prefix: str
+
+
+def _mlflow_logger(tracking: Tracking):
+    from lightning.pytorch.loggers import MLFlowLogger
+
+    class StageRunLogger(MLFlowLogger):
+        """Logs into a run the stage's tracker owns, so it never ends it."""
+
+        def finalize(self, status: str = "success") -> None:
+            return None
+
+    return StageRunLogger(tracking_uri=tracking.uri, run_id=tracking.run_id, prefix=tracking.prefix)
+
+
+def quiet_lightning() -> None:
+    """Lightning's INFO lines (device summary, tips) down to warnings, in this process."""
+    for name in ("lightning.pytorch", "lightning.fabric", "lightning"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+
+
 @dataclass(frozen=True)
 class FitResult:
-    model: Localizer             # the best checkpoint (lowest validation error), eval mode
+    model: Localizer             # the best checkpoint (lowest validation error), eval mode, CPU
     history: pd.DataFrame        # one row per epoch
     best_epoch: int
     train_s: float
     train_images_per_s: float
 
 
-def fit_localizer(spec: LocalizerSpec, data: PoseDataModule, settings: TrainSettings,
-                  log_dir: Path, name: str) -> FitResult:
-    """Train one localizer; CSV metrics go to ``log_dir/name``; returns the best epoch's model."""
+def fit_localizer(spec: LocalizerSpec, data: PoseDataModule, settings: TrainSettings, log_dir: Path,
+                  name: str, tick: Callable[[int], object] | None = None, tracking: Tracking | None = None,
+                  accelerator: str = "auto", progress_bar: bool | None = None) -> FitResult:
+    """Train one localizer; CSV metrics go to ``log_dir/name``; returns the best epoch's model.
+
+    ``tick(1)`` is called after each epoch; ``progress_bar`` (default: stderr is a TTY)
+    shows Lightning's own bar; ``accelerator`` is Lightning's (``auto``: a GPU where one
+    is visible). Raises :class:`TrainingDiverged` on a NaN/inf loss.
+    """
+    quiet_lightning()
     L.seed_everything(settings.seed, workers=True, verbose=False)
-    module = LocalizerModule(spec, settings)
+    module = LocalizerModule(spec, settings, name)
     ckpt_dir = Path(tempfile.mkdtemp(prefix=f"ckpt-{name}-"))
+    loggers: list = [CSVLogger(save_dir=log_dir, name=name, version="")]
+    if tracking is not None:
+        loggers.append(_mlflow_logger(tracking))
+    callbacks: list = [ModelCheckpoint(dirpath=ckpt_dir, monitor="val_error", mode="min", save_top_k=1,
+                                       filename="best"),
+                       EarlyStopping(monitor="val_error", mode="min", patience=settings.patience)]
+    if tracking is not None:
+        callbacks.append(LearningRateMonitor(logging_interval="epoch"))
+    if tick is not None:
+        callbacks.append(_EpochTicks(tick))
     try:
-        checkpoint = ModelCheckpoint(dirpath=ckpt_dir, monitor="val_error", mode="min", save_top_k=1,
-                                     filename="best")
         trainer = L.Trainer(
-            accelerator="auto", devices=1, max_epochs=settings.max_epochs, deterministic=True,
-            callbacks=[checkpoint,
-                       EarlyStopping(monitor="val_error", mode="min", patience=settings.patience)],
-            logger=CSVLogger(save_dir=log_dir, name=name, version=""), enable_progress_bar=True,
+            accelerator=accelerator, devices=1, max_epochs=settings.max_epochs, deterministic=True,
+            callbacks=callbacks, logger=loggers,
+            enable_progress_bar=sys.stderr.isatty() if progress_bar is None else progress_bar,
             enable_model_summary=False, num_sanity_val_steps=0,
             log_every_n_steps=max(1, min(50, len(data.train_set) // settings.batch_size)))
         t0 = time.perf_counter()
         trainer.fit(module, datamodule=data)
         train_s = time.perf_counter() - t0
-        state = torch.load(checkpoint.best_model_path, map_location="cpu", weights_only=False)["state_dict"]
+        best_path = callbacks[0].best_model_path
+        if tracking is not None:
+            loggers[1].experiment.log_artifact(tracking.run_id, best_path,
+                                               artifact_path=f"checkpoints/{tracking.prefix}")
+        state = torch.load(best_path, map_location="cpu", weights_only=False)["state_dict"]
     finally:
         shutil.rmtree(ckpt_dir, ignore_errors=True)
     best = Localizer(spec)

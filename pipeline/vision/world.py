@@ -1,35 +1,36 @@
 """The Section 3.4 experiment as a PyBullet world: five landmarks, a camera robot, walls.
 
 Pure pieces (numpy in, numpy out): procedural landmark textures, the camera pose of a
-robot pose (camera perpendicular to the heading, Section 3.4), the closed-loop circle
-trajectories of (3-1) + (3-80) with bounded disturbances (Assumption 3.1), per-frame
-augmentation draws. :func:`build_world` populates a PyBullet client with
-:mod:`pipeline.vision.render`; :func:`render_frames` renders a block of frames in it.
+robot pose (camera perpendicular to the heading, Section 3.4) and the projection of the
+landmarks into the image. :func:`build_world` populates a PyBullet client with
+:mod:`pipeline.vision.render`; a :class:`Renderer` renders frames of one decor in it, and
+a :class:`FramePool` renders batches of frames in parallel worker processes. A
+:class:`World` (written by the ``landmarks`` stage as ``world.json``, read back by
+:func:`load_world`) holds everything needed to render frames exactly as the dataset did.
 
 Landmark ``j`` is a square pillar whose four faces carry four different patterns of the
 same family (stripes, checks, rings, diagonals, dots), so both the landmark and the side
 it is seen from are visible in an image; the walls and clutter give the background
-structure a real room has.
+structure a real room has. The world seed fixes the landmark patterns (the map) and the
+clutter layout; the decor seed of each frame fixes the wall, floor and clutter textures.
 """
 
 from __future__ import annotations
 
+import json
+import math
+import multiprocessing as mp
 import tempfile
-from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from pipeline.sim.disturbance import SinusoidDisturbance, sinusoid_disturbance
-from pipeline.sim.unicycle import (
-    circle_reference,
-    circle_tracking_control,
-    integrate_rk4,
-    unicycle_rhs,
-    wrap_angle,
-)
+from pipeline.vision import PILLAR_HALF_WIDTH, ROBOT_RADIUS
 from pipeline.vision import render as r
+from pipeline.vision.appearance import AppearanceDraws, AppearanceModel, apply_appearance, draw_appearance
+from pipeline.vision.trajectories import nearest_landmark
 
 TEXTURE_PX = 64
 FAMILIES = ("stripes", "checks", "rings", "diagonals", "dots")
@@ -78,15 +79,15 @@ def wall_texture(rng: np.random.Generator, size: int = TEXTURE_PX) -> np.ndarray
 # ----------------------------------------------------------------------------- geometry
 @dataclass(frozen=True)
 class WorldSpec:
-    """Everything that fixes the world's appearance (identical in every worker)."""
+    """The world's geometry and landmark patterns (identical in every worker)."""
 
     landmarks: tuple[tuple[float, float], ...]
-    pillar_half_width: float = 0.15   # m
+    pillar_half_width: float = PILLAR_HALF_WIDTH   # m
     pillar_height: float = 0.5        # m
     wall_margin: float = 2.5          # m, walls this far beyond the outermost landmarks
     wall_height: float = 1.5          # m
     clutter: int = 12                 # boxes and cylinders along the walls
-    seed: int = 0                     # textures and clutter layout
+    seed: int = 0                     # landmark patterns (the map) and clutter layout
 
 
 @dataclass(frozen=True)
@@ -137,14 +138,17 @@ def _pillar(cid: int, centre: Sequence[float], w: float, height: float, textures
     return bodies
 
 
-def build_world(cid: int, spec: WorldSpec, texture_dir: Path) -> dict[str, list]:
+def build_world(cid: int, spec: WorldSpec, decor: int, texture_dir: Path) -> dict[str, list]:
     """Populate client ``cid``: floor, textured walls facing in, clutter, landmark pillars.
 
-    Returns body ids by role: ``floor``, ``walls``, ``clutter`` (one list each) and
-    ``landmarks`` (one list of bodies per landmark, in the order of ``spec.landmarks``).
-    Surfaces are one-sided quads (the cheapest thing TinyRenderer draws).
+    The world seed draws the landmark patterns and the clutter layout; ``decor`` draws the
+    wall, floor and clutter colours. Returns body ids by role: ``floor``, ``walls``,
+    ``clutter`` (one list each) and ``landmarks`` (one list of bodies per landmark, in the
+    order of ``spec.landmarks``). Surfaces are one-sided quads (the cheapest thing
+    TinyRenderer draws).
     """
     rng = np.random.default_rng(spec.seed)
+    paint = np.random.default_rng([int(decor), 0xDEC0])
     lo, hi = _arena(spec)
     size = hi - lo
     tex = lambda img: r.load_texture(cid, img, texture_dir)  # noqa: E731
@@ -163,7 +167,7 @@ def build_world(cid: int, spec: WorldSpec, texture_dir: Path) -> dict[str, list]
         (ox, oy), (ux, uy) = corners[k % 4]
         normal = np.array([uy, -ux]) / np.hypot(ux, uy)  # the wall's inward normal
         pos = np.array([ox + along * ux, oy + along * uy]) + inset * normal
-        rgba = (*rng.uniform(0.1, 0.9, 3), 1.0)
+        rgba = (*paint.uniform(0.1, 0.9, 3), 1.0)
         height = rng.uniform(0.3, 1.0)
         if k % 3:
             half = rng.uniform(0.1, 0.3, 2)
@@ -172,9 +176,10 @@ def build_world(cid: int, spec: WorldSpec, texture_dir: Path) -> dict[str, list]
         else:
             clutter.append(r.add_cylinder(cid, rng.uniform(0.08, 0.2), height, (*pos, height / 2), rgba=rgba))
     up = (0.0, 0.0, spec.wall_height)
-    walls = [r.add_quad(cid, (*o, 0.0), (*u, 0.0), up, texture=tex(wall_texture(rng))) for o, u in corners]
+    walls = [r.add_quad(cid, (*o, 0.0), (*u, 0.0), up, texture=tex(wall_texture(paint))) for o, u in corners]
     cells = np.maximum(np.round(size / 0.5), 1).astype(int)  # 0.5 m floor tiles
-    floor_img = r.checker(2 * TEXTURE_PX, int(cells.max()), (150, 140, 120), (175, 165, 145))
+    tile = paint.uniform(100, 190, 3)
+    floor_img = r.checker(2 * TEXTURE_PX, int(cells.max()), tile.astype(int), (tile + 25).astype(int))
     floor = r.add_quad(cid, (*lo, 0.0), (size[0], 0, 0), (0, size[1], 0), texture=tex(floor_img))
     return {"floor": [floor], "walls": walls, "clutter": clutter, "landmarks": pillars}
 
@@ -187,7 +192,7 @@ def add_robot(cid: int, mount: Mount) -> int:
     lift = BASE_HEIGHT / 2 + 0.005  # base centre above the floor
     wheel = (0.7071068, 0.0, 0.0, 0.7071068)  # axle along the body's y axis
     top = mount.height - lift - 0.01  # housing top, body frame
-    parts = [r.Part("cylinder", (0.17, BASE_HEIGHT), rgba=(0.15, 0.15, 0.18, 1)),
+    parts = [r.Part("cylinder", (ROBOT_RADIUS, BASE_HEIGHT), rgba=(0.15, 0.15, 0.18, 1)),
              r.Part("cylinder", (0.035, 0.02), (0.0, 0.12, -0.005), (0.05, 0.05, 0.05, 1), wheel),
              r.Part("cylinder", (0.035, 0.02), (0.0, -0.12, -0.005), (0.05, 0.05, 0.05, 1), wheel),
              r.Part("box", (0.015, 0.015, (top - 0.05) / 2), (0.0, 0.0, (top - 0.05) / 2),
@@ -202,145 +207,229 @@ def place_robot(cid: int, robot: int, q: Sequence[float]) -> None:
     r.set_pose(cid, robot, (q[0], q[1], BASE_HEIGHT / 2 + 0.005), yaw=q[2])
 
 
-# ----------------------------------------------------------------------------- trajectories
-@dataclass(frozen=True)
-class CircleSpec:
-    """Closed-loop circle tracking, (3-1) + (3-80), sampled as camera frames."""
-
-    f: float                 # Hz, circle frequency (Section 3.4)
-    k1: float                # (3-80)
-    k2: float                # (3-80)
-    dt: float                # s, RK4 step
-    frame_every: int         # RK4 steps per frame
-    frames: int              # frames per sequence
-    disturbance_bound: tuple[float, float, float]  # |d_i| bounds, Assumption 3.1 (m/s, m/s, rad/s)
-    initial_error: tuple[float, float, float]      # max |q(0) - q_d(0)| per component
-
-
-def simulate_circles(centres: np.ndarray, radii: np.ndarray, phases: np.ndarray,
-                     seeds: Sequence[int], spec: CircleSpec) -> tuple[np.ndarray, np.ndarray]:
-    """Robot poses of several sequences, each driven around its circle by (3-80).
-
-    ``centres`` (S, 2), ``radii`` and ``phases`` (S,); sequence ``s`` draws its initial
-    error and disturbance from ``seeds[s]`` alone, so results do not depend on which
-    sequences are simulated together. Returns ``t`` (F,) and ``q`` (S, F, 3) at the frame
-    times, heading wrapped to (-pi, pi].
-    """
-    centres, radii, phases = np.asarray(centres, float), np.asarray(radii, float), np.asarray(phases, float)
-    n_steps = (spec.frames - 1) * spec.frame_every + 1
-    t = np.arange(n_steps) * spec.dt
-    q = np.empty((len(radii), spec.frames, 3))
-    rngs = [np.random.default_rng(s) for s in seeds]
-    q0_err = np.stack([g.uniform(-1, 1, 3) for g in rngs]) * np.asarray(spec.initial_error)
-    draws = [sinusoid_disturbance(g, 1, 3, np.asarray(spec.disturbance_bound, float)) for g in rngs]
-    for radius in np.unique(radii):  # (3-80)'s reference velocities depend on r: batch per radius
-        idx = np.flatnonzero(radii == radius)
-        dist = SinusoidDisturbance.concat([draws[i] for i in idx])
-        c, ph = centres[idx], phases[idx]
-
-        def rhs(tk: float, qk: np.ndarray, c=c, ph=ph, radius=radius, dist=dist) -> np.ndarray:
-            q_d, v_r = circle_reference(tk, c, radius, spec.f, ph)
-            return unicycle_rhs(qk, circle_tracking_control(qk, q_d, v_r, spec.k1, spec.k2), dist(tk))
-
-        q_start, _ = circle_reference(0.0, c, radius, spec.f, ph)
-        traj = integrate_rk4(rhs, q_start + q0_err[idx], t)  # (T, B, 3)
-        q[idx] = traj[::spec.frame_every].transpose(1, 0, 2)
-    q[..., 2] = wrap_angle(q[..., 2])
-    return t[::spec.frame_every], q
 
 
 # ----------------------------------------------------------------------------- rendering
-@dataclass(frozen=True)
-class Augment:
-    """Per-frame image augmentation draws (lighting and sensor noise)."""
-
-    light_direction: np.ndarray  # (N, 3)
-    ambient: np.ndarray          # (N,)
-    diffuse: np.ndarray          # (N,)
-    gain: np.ndarray             # (N,) brightness multiplier
-    noise_std: np.ndarray        # (N,) grey levels, additive zero-mean noise (sensor_noise)
-    noise_seed: np.ndarray       # (N,) uint64
-
-    def take(self, rows: slice) -> Augment:
-        """The draws of a block of frames."""
-        return Augment(*(getattr(self, f.name)[rows] for f in fields(self)))
-
-
-DEFAULT_LIGHT = np.array([0.4, 0.6, 1.0])
-
-
-def augmentation(seed: int, enabled: np.ndarray, light_jitter: float, ambient_range: tuple[float, float],
-                 gain_range: tuple[float, float], noise_std: float) -> Augment:
-    """Draw augmentation for frames where ``enabled`` (N,) is true; identity elsewhere."""
-    n = len(enabled)
-    rng = np.random.default_rng(seed)
-    on = np.asarray(enabled, bool)
-    direction = DEFAULT_LIGHT + on[:, None] * rng.uniform(-light_jitter, light_jitter, (n, 3))
-    direction[:, 2] = np.abs(direction[:, 2]) + 0.2  # light from above
-    ambient = np.where(on, rng.uniform(*ambient_range, n), 0.6)
-    gain = np.where(on, rng.uniform(*gain_range, n), 1.0)
-    return Augment(direction, ambient, 0.95 - ambient, gain, np.where(on, noise_std, 0.0),
-                   rng.integers(0, 2**63, n, dtype=np.uint64))
-
-
-def render_frames(cid: int, cam: r.Camera, mount: Mount, robot: int, q: np.ndarray,
-                  aug: Augment) -> np.ndarray:
-    """Render the camera view of each pose ``q`` (N, 3): uint8 (N, H, W, 3)."""
-    eye, yaw = camera_pose(q, mount)
-    target = eye + np.stack([np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)], axis=-1)
-    out = np.empty((len(q), cam.height, cam.width, 3), np.uint8)
-    for i in range(len(q)):
-        place_robot(cid, robot, q[i])
-        img = r.render(cid, cam, eye[i], target[i], light_direction=aug.light_direction[i],
-                       ambient=float(aug.ambient[i]), diffuse=float(aug.diffuse[i]))
-        if aug.gain[i] != 1.0 or aug.noise_std[i] > 0:
-            noise = sensor_noise(int(aug.noise_seed[i]), img.shape, float(aug.noise_std[i]))
-            img = np.clip(np.rint(img * np.float32(aug.gain[i]) + noise), 0, 255).astype(np.uint8)
-        out[i] = img
-    return out
-
-
-_TRIANGULAR_STD = np.sqrt(2 * (256**2 - 1) / 12)  # of the sum of two uniform bytes
-
-
-def sensor_noise(seed: int, shape: tuple[int, ...], std: float) -> np.ndarray:
-    """Zero-mean pixel noise with standard deviation ``std`` (float32, ``shape``).
-
-    The sum of two uniform random bytes (a triangular distribution, bell-like and
-    bounded): a tenth of the cost of Gaussian draws, which dominated the render time.
-    """
-    n = int(np.prod(shape))
-    raw = np.frombuffer(np.random.default_rng(seed).bytes(2 * n), np.uint8).reshape(2, *shape)
-    return (raw[0].astype(np.float32) + raw[1] - np.float32(255)) * np.float32(std / _TRIANGULAR_STD)
-
-
 class Renderer:
-    """A headless client holding the world and the robot, ready to render poses."""
+    """A headless client holding the world in one decor and the robot, ready to render poses."""
 
-    def __init__(self, spec: WorldSpec, cam: r.Camera, mount: Mount):
+    def __init__(self, spec: WorldSpec, cam: r.Camera, mount: Mount, decor: int = 0):
         self.cid = r.connect()
         self.cam, self.mount = cam, mount
         with tempfile.TemporaryDirectory(prefix="dwell_tex_") as tmp:  # textures are loaded into memory
-            self.bodies = build_world(self.cid, spec, Path(tmp))
+            self.bodies = build_world(self.cid, spec, decor, Path(tmp))
         self.robot = add_robot(self.cid, mount)
+        self._owner = np.full(self.robot + 2, -1)  # body id -> landmark index (-1: not a landmark)
+        for j, bodies in enumerate(self.bodies["landmarks"]):
+            self._owner[bodies] = j
 
-    def frames(self, q: np.ndarray, aug: Augment) -> np.ndarray:
-        return render_frames(self.cid, self.cam, self.mount, self.robot, q, aug)
+    def frame(self, q: np.ndarray, draws: AppearanceDraws, i: int, landmark: int) -> tuple[np.ndarray, float]:
+        """The camera frame of pose ``q`` (3,) with the draws of row ``i``, and the fraction of
+        its pixels that show landmark ``landmark`` (from the segmentation mask)."""
+        eye, yaw = camera_pose(q, self.mount)
+        place_robot(self.cid, self.robot, q)
+        rgb, seg = r.render(self.cid, self.cam, eye, eye + (np.cos(yaw), np.sin(yaw), 0.0),
+                            light_direction=draws.light_direction[i], ambient=float(draws.ambient[i]),
+                            diffuse=float(draws.diffuse[i]), segmentation=True)
+        visible = float(np.mean(self._owner[np.minimum(seg, len(self._owner) - 1)] == landmark))
+        return apply_appearance(rgb, draws, i), visible
 
     def close(self) -> None:
         r.disconnect(self.cid)
 
 
-# One renderer per worker process (multiprocessing initializer / task pair).
-_WORKER: Renderer | None = None
+class RenderSet:
+    """One process's renderers of a world, one per decor seed, built on first use."""
+
+    def __init__(self, spec: WorldSpec, cam: r.Camera, mount: Mount):
+        self.spec, self.cam, self.mount = spec, cam, mount
+        self.renderers: dict[int, Renderer] = {}
+
+    def render(self, q: np.ndarray, draws: AppearanceDraws, landmark: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """Frames uint8 (N, H, W, 3) of poses ``q`` (N, 3) and the visible fraction (N,) of
+        each frame's ``landmark``."""
+        images = np.empty((len(q), self.cam.height, self.cam.width, 3), np.uint8)
+        visible = np.empty(len(q))
+        for i in range(len(q)):
+            decor = int(draws.decor[i])
+            if decor not in self.renderers:
+                self.renderers[decor] = Renderer(self.spec, self.cam, self.mount, decor)
+            images[i], visible[i] = self.renderers[decor].frame(q[i], draws, i, int(landmark[i]))
+        return images, visible
+
+    def close(self) -> None:
+        for renderer in self.renderers.values():
+            renderer.close()
+        self.renderers.clear()
 
 
-def init_worker(spec: WorldSpec, cam: r.Camera, mount: Mount) -> None:
+# One render set per worker process (multiprocessing initializer / task pair).
+_WORKER: RenderSet | None = None
+
+
+def _init_worker(spec: WorldSpec, cam: r.Camera, mount: Mount) -> None:
     global _WORKER
-    _WORKER = Renderer(spec, cam, mount)
+    _WORKER = RenderSet(spec, cam, mount)
 
 
-def render_block(start: int, q: np.ndarray, aug: Augment) -> tuple[int, np.ndarray]:
-    """Worker task: render a block of frames starting at frame ``start``."""
-    assert _WORKER is not None, "init_worker has not run in this process"
-    return start, _WORKER.frames(q, aug)
+def _render_task(task: tuple[int, np.ndarray, AppearanceDraws, np.ndarray]
+                 ) -> tuple[int, np.ndarray, np.ndarray]:
+    assert _WORKER is not None, "_init_worker has not run in this process"
+    start, q, draws, landmark = task
+    return (start, *_WORKER.render(q, draws, landmark))
+
+
+# ----------------------------------------------------------------------------- the world
+WORLD_FILE = "world.json"
+WORLD_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class World:
+    """Everything that fixes how a frame is rendered: the world, the camera and its mount,
+    the appearance model of each condition, and what counts as a landmark in view."""
+
+    spec: WorldSpec
+    camera: r.Camera
+    mount: Mount
+    appearances: Mapping[str, AppearanceModel]
+    conditions: Mapping[str, str] = field(default_factory=dict)  # condition -> appearance name
+    in_view_fraction: float = 0.02   # least image fraction showing the nearest landmark
+    region_radius: float = 0.8       # m, feedback regions about the landmarks
+
+    @property
+    def landmarks(self) -> np.ndarray:
+        return np.asarray(self.spec.landmarks, float)
+
+    def condition_appearance(self, name: str) -> AppearanceModel:
+        """The appearance model of a condition (``tour``, ``iid``, ...) or of an appearance
+        name (``reference``: no randomisation)."""
+        key = self.conditions.get(name, name)
+        if key not in self.appearances:
+            known = sorted({*self.appearances, *self.conditions})
+            raise KeyError(f"unknown condition or appearance {name!r} (known: {', '.join(known)})")
+        return self.appearances[key]
+
+    def draw_appearance(self, seed: int, n: int, condition: str) -> AppearanceDraws:
+        """Per-frame draws of ``n`` frames under ``condition`` (seeded)."""
+        return draw_appearance(self.condition_appearance(condition), seed, n)
+
+    def nearest_landmark(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The landmark each pose (..., 3) is about (the nearest) and its distance (m)."""
+        return nearest_landmark(q, self.landmarks)
+
+    def intrinsics(self) -> dict[str, float]:
+        """The pinhole camera and its mounting (the dataset's ``intrinsics.json``)."""
+        return {**self.camera.intrinsics(), "mount_height": self.mount.height, "mount_yaw": self.mount.yaw}
+
+    def to_json(self) -> dict:
+        return {"format_version": WORLD_FORMAT, "spec": asdict(self.spec), "camera": self.intrinsics(),
+                "appearances": {k: m.to_json() for k, m in self.appearances.items()},
+                "conditions": dict(self.conditions), "in_view_fraction": self.in_view_fraction,
+                "region_radius": self.region_radius}
+
+    @classmethod
+    def from_json(cls, raw: dict) -> World:
+        spec = dict(raw["spec"])
+        spec["landmarks"] = tuple(tuple(map(float, p)) for p in spec["landmarks"])
+        c = raw["camera"]
+        return cls(spec=WorldSpec(**spec), camera=r.Camera(int(c["width"]), int(c["height"]), c["fov_deg"],
+                                                           c["near"], c["far"]),
+                   mount=Mount(height=c["mount_height"], yaw=c["mount_yaw"]),
+                   appearances={k: AppearanceModel.from_json(v) for k, v in raw["appearances"].items()},
+                   conditions=dict(raw["conditions"]), in_view_fraction=float(raw["in_view_fraction"]),
+                   region_radius=float(raw["region_radius"]))
+
+
+def save_world(world: World, directory: Path) -> Path:
+    path = Path(directory) / WORLD_FILE
+    path.write_text(json.dumps(world.to_json(), indent=2, sort_keys=True))
+    return path
+
+
+def load_world(artifact_dir: Path) -> World:
+    """The world of a ``landmarks`` artifact directory (its ``world.json``).
+
+    Raises :class:`~pipeline.errors.DataError` naming the file when it is missing or malformed.
+    """
+    from pipeline.artifacts import read_json
+    from pipeline.errors import DataError
+
+    path = Path(artifact_dir) / WORLD_FILE
+    raw = read_json(path)
+    try:
+        return World.from_json(raw)
+    except (KeyError, TypeError, ValueError) as err:
+        raise DataError(f"{path}: malformed world description ({type(err).__name__}: {err})") from None
+
+
+class FramePool:
+    """Parallel, deterministic rendering of a :class:`World`, for one big batch or many small.
+
+    ::
+
+        with FramePool(world, workers) as pool:
+            images, in_view = pool.render(q, world.draw_appearance(seed, len(q), "tour"))
+
+    Worker processes are forked once (each builds the world, one client per decor seed,
+    on first use) and reused by every call. A frame's pixels depend only on its pose and
+    its appearance draws, so the bytes are identical for any number of workers.
+    """
+
+    def __init__(self, world: World, workers: int = 1):
+        self.world, self.workers = world, max(1, int(workers))
+        self._pool = None
+        self._local: RenderSet | None = None
+
+    def __enter__(self) -> FramePool:
+        w = self.world
+        if self.workers > 1:
+            # fork: the world is rebuilt in each worker (nothing GL-like is inherited) and a
+            # fork costs milliseconds where spawning re-imports the whole program
+            self._pool = mp.get_context("fork").Pool(self.workers, initializer=_init_worker,
+                                                     initargs=(w.spec, w.camera, w.mount))
+        else:
+            self._local = RenderSet(w.spec, w.camera, w.mount)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._pool is not None:
+            self._pool.close()
+            self._pool.join()
+            self._pool = None
+        if self._local is not None:
+            self._local.close()
+            self._local = None
+
+    def render_into(self, out: np.ndarray, q: np.ndarray, draws: AppearanceDraws,
+                    progress: Callable[[int], object] | None = None) -> np.ndarray:
+        """Render poses ``q`` (N, 3) into ``out`` (N, H, W, 3) uint8 (an array or a memory
+        map); returns the fraction (N,) of each frame's pixels showing its nearest landmark.
+        ``progress(n)`` is called as blocks of ``n`` frames finish."""
+        q = np.asarray(q, float)
+        if len(draws) != len(q):
+            raise ValueError(f"{len(q)} poses but {len(draws)} appearance draws")
+        landmark, _ = self.world.nearest_landmark(q)
+        visible = np.empty(len(q))
+        chunk = max(1, min(64, math.ceil(len(q) / (4 * self.workers))))
+        tasks = [(s, q[s:s + chunk], draws.take(slice(s, s + chunk)), landmark[s:s + chunk])
+                 for s in range(0, len(q), chunk)]
+        if self._pool is None and self._local is None:
+            raise RuntimeError("FramePool.render* must be called inside its `with` block")
+        results = (self._pool.imap_unordered(_render_task, tasks) if self._pool is not None
+                   else ((s, *self._local.render(qs, d, j)) for s, qs, d, j in tasks))
+        for start, block, vis in results:
+            out[start:start + len(block)] = block
+            visible[start:start + len(block)] = vis
+            if progress is not None:
+                progress(len(block))
+        return visible
+
+    def render(self, q: np.ndarray, draws: AppearanceDraws) -> tuple[np.ndarray, np.ndarray]:
+        """Frames uint8 (N, H, W, 3) of poses ``q`` (N, 3) and ``in_view`` (N,): whether the
+        frame's nearest landmark covers at least ``world.in_view_fraction`` of the image."""
+        cam = self.world.camera
+        images = np.empty((len(q), cam.height, cam.width, 3), np.uint8)
+        visible = self.render_into(images, q, draws)
+        return images, visible >= self.world.in_view_fraction

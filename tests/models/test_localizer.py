@@ -90,3 +90,21 @@ def test_checkpoint_round_trip_gives_identical_predictions(tmp_path, frames: np.
 def test_saliency_shape(frames: np.ndarray) -> None:
     s = saliency(Localizer(LocalizerSpec(**SMALL)), frames[:2])
     assert s.shape == (2, 40, 48) and np.all(s >= 0) and s.max() > 0
+
+
+@pytest.mark.parametrize("stem", ["pool", "stride4"])
+def test_both_stems_downsample_by_four_and_the_schema_knows_the_smallest_frame(stem: str) -> None:
+    from pipeline.stages.localizer.schema import min_input_size
+
+    widths = (8, 16, 32)
+    model = Localizer(LocalizerSpec(widths=widths, feat_dim=16, stem=stem)).eval()
+    side = min_input_size(list(widths))
+
+    def before_last_stage(n: int) -> tuple[int, int]:
+        x = model.encoder.stem(torch.zeros(1, 3, n, n))
+        return tuple(model.encoder.stages[:-1](x).shape[-2:])
+
+    with torch.no_grad():
+        assert model.encoder.stem(torch.zeros(1, 3, 96, 96)).shape[-2:] == (24, 24)
+        assert before_last_stage(side) == (2, 2)        # every stage still halves a real map
+        assert before_last_stage(side // 2) == (1, 1)   # smaller: the last stage sees one padded cell

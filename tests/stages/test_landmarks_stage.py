@@ -1,146 +1,143 @@
-"""Stage `landmarks` on the smoke preset: determinism, labels vs the rendered view, splits."""
+"""Stage `landmarks` on the smoke preset: through the runner (runtime outside the key),
+splits and conditions, in-view labels, the world file, the report, and bad configs."""
 
 from __future__ import annotations
 
-import logging
 from pathlib import Path
 
 import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
-from tqdm import tqdm
+from omegaconf import OmegaConf
 
+from pipeline import runner
 from pipeline.config import validate
-from pipeline.errors import ConfigError, DataError
-from pipeline.stage import StageContext
-from pipeline.stages import landmarks as stage
-from pipeline.vision import render as r
-from pipeline.vision.dataset import IMAGES, LandmarkDataset
-from pipeline.vision.world import Renderer, camera_pose, in_image, landmark_centre_pixels, sensor_noise
+from pipeline.errors import ConfigError
+from pipeline.stages.landmarks import plan, present
+from pipeline.stages.landmarks.schema import LandmarksConfig
+from pipeline.vision.dataset import IMAGES, INDEX, LandmarkDataset
+from pipeline.vision.world import load_world
 
 CONF = Path(__file__).resolve().parents[2] / "conf"
 
 
-def preset_config(*overrides: str, preset: str = "smoke") -> stage.LandmarksConfig:
+def compose_cfg(*overrides: str, preset: str = "smoke"):
     with initialize_config_dir(config_dir=str(CONF), version_base=None):
-        cfg = compose("config", overrides=[f"experiment={preset}", *overrides])
-    return validate(stage.LandmarksConfig, cfg.landmarks, "landmarks")
+        return compose("config", overrides=[f"experiment={preset}", *overrides])
 
 
-def run_stage(cfg: stage.LandmarksConfig, out: Path) -> tuple[dict, LandmarkDataset]:
-    out.mkdir(parents=True)
-    ctx = StageContext(out=out, inputs={}, log=logging.getLogger("test"),
-                       progress=lambda it=None, **kw: tqdm(it, disable=True, **kw))
-    metrics = stage.run(cfg, ctx)
-    return metrics, LandmarkDataset.open(out)
+def preset_config(*overrides: str, preset: str = "smoke") -> LandmarksConfig:
+    return validate(LandmarksConfig, compose_cfg(*overrides, preset=preset).landmarks, "landmarks")
+
+
+def run_through_runner(tmp: Path, workers: int):
+    cfg = compose_cfg("target=landmarks", "tracking=none", f"paths.data={tmp / 'data'}",
+                      f"paths.outputs={tmp / 'outputs'}", f"runtime.workers={workers}")
+    return runner.run(cfg, "smoke")["landmarks"], cfg
 
 
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory):
-    cfg = preset_config()
-    metrics, data = run_stage(cfg, tmp_path_factory.mktemp("lm") / "two")
-    return cfg, metrics, data
+    result, cfg = run_through_runner(tmp_path_factory.mktemp("lm2"), workers=2)
+    return preset_config(), result, LandmarkDataset.open(result.path), cfg
 
 
-def test_smoke_preset_is_the_paper_world_small(smoke):
-    cfg, metrics, data = smoke
-    assert cfg.workers == 2 and cfg.trajectory.r == 0.8 and cfg.trajectory.k2 == 3.0
-    assert len(data.landmarks) == 5 and data.images().shape[1:] == (32, 32, 3)
-    per_split = sum(metrics[f"frames_{s}"] for s in ("train", "val", "test"))
-    assert metrics["frames"] == len(data.index) == per_split
-    assert data.intrinsics["mount_yaw"] == pytest.approx(np.pi / 2)
-    assert data.images()[::10].std() > 20  # structured images, not blank
+def test_runtime_workers_change_neither_the_key_nor_a_byte(smoke, tmp_path):
+    _, two, data, _ = smoke
+    one, _ = run_through_runner(tmp_path, workers=1)
+    assert one.key == two.key
+    for name in (IMAGES, INDEX, "world.json", "sequences.parquet"):
+        assert (one.path / name).read_bytes() == (two.path / name).read_bytes(), name
 
 
-def test_one_and_two_workers_write_identical_bytes(smoke, tmp_path):
-    cfg, _, data = smoke
-    cfg.workers, cfg.chunk_frames = 1, 37  # other block boundaries too
-    _, single = run_stage(cfg, tmp_path / "one")
-    assert (single.root / IMAGES).read_bytes() == (data.root / IMAGES).read_bytes()
-    assert single.index.equals(data.index)
+def test_every_split_and_condition_is_there_and_shows_its_landmark(smoke):
+    cfg, _, data, _ = smoke
+    assert data.images().shape[1:] == (32, 32, 3) and len(data.landmarks) == 5
+    seen = data.index[data.index["in_view"]]
+    assert set(seen["condition"]) == {"train", "val", "iid", "held_out_trajectory", "held_out_appearance",
+                                      "tour"}
+    assert (seen.groupby("condition")["landmark"].nunique() == 5).all()
+    assert data.index.groupby("sequence")["split"].nunique().eq(1).all()  # splits are by sequence
+    passes = data.index[data.index["family"] == "pass"]
+    assert 0 < passes["in_view"].mean() < 1   # a pass sees its landmark only near the closest point
+    np.testing.assert_array_equal(data.index["in_view"], data.index["visible"] >= cfg.in_view_fraction)
 
 
-def test_landmark_centre_is_in_view_and_is_what_the_camera_sees(smoke):
-    cfg, metrics, data = smoke
-    assert metrics["centre_in_view_fraction"] == 1.0
-    # Check the labels against the rendered view at a resolution where a pixel is small.
-    spec, (cam, mount) = stage.world_spec(cfg), stage.camera(cfg)
-    fine = r.Camera(96, 96, cam.fov_deg, cam.near, cam.far)
-    q = data.index[["x", "y", "theta"]].to_numpy()
-    centres = data.landmarks[data.index["landmark"].to_numpy()]
-    px = landmark_centre_pixels(q, centres, spec, mount, fine)
-    assert in_image(px, fine).all()
-    world = Renderer(spec, fine, mount)
-    try:
-        eye, yaw = camera_pose(q, mount)
-        for i in range(0, len(q), 7):
-            target = eye[i] + np.array([np.cos(yaw[i]), np.sin(yaw[i]), 0.0])
-            _, seg = r.render(world.cid, fine, eye[i], target, segmentation=True)
-            seen = seg[int(px[i, 1]), int(px[i, 0])]
-            assert seen in world.bodies["landmarks"][data.index["landmark"].iloc[i]], f"frame {i}"
-    finally:
-        world.close()
+def test_held_out_appearance_uses_its_own_decor_and_the_rest_the_training_decors(smoke):
+    cfg, _, data, _ = smoke
+    decor = data.index.groupby("condition")["decor"].unique()
+    assert set(decor["held_out_appearance"]) == set(cfg.appearance["held_out"].decor_seeds)
+    assert set(decor["train"]) <= set(cfg.appearance["train"].decor_seeds)
+    assert not set(cfg.appearance["held_out"].decor_seeds) & set(cfg.appearance["train"].decor_seeds)
 
 
-def test_splits_are_disjoint_by_sequence(smoke):
-    cfg, _, data = smoke
-    seqs = stage.sequence_table(cfg)
-    by_split = {s: set(data.split(s)["sequence"]) for s in ("train", "val", "test")}
-    assert not (by_split["train"] & by_split["val"]) and not (by_split["train"] & by_split["test"])
-    assert not (by_split["val"] & by_split["test"])
-    assert all(data.index.groupby("sequence")["split"].nunique() == 1)
-    assert set(seqs["sequence"]) == set(data.index["sequence"])
-    assert (seqs["radius"] <= cfg.region_radius + 1e-12).all()
+def test_the_world_file_renders_the_dataset_frames_again(smoke):
+    from pipeline.stages.landmarks.compute import frame_appearance
+    from pipeline.vision.world import FramePool
+
+    cfg, result, data, _ = smoke
+    world = load_world(result.path)
+    assert world == plan.world(cfg)
+    assert world.intrinsics() == data.intrinsics
+    frames = plan.plan_frames(cfg)
+    draws = frame_appearance(cfg, world, frames)
+    rows = np.flatnonzero(data.index["condition"] == "tour")[:5]
+    with FramePool(world, 1) as pool:
+        images, in_view = pool.render(frames.q[rows], draws.take(rows))
+    np.testing.assert_array_equal(images, data.images()[rows])
+    np.testing.assert_array_equal(in_view, data.index["in_view"].to_numpy()[rows])
 
 
-@pytest.mark.parametrize("preset", ["smoke", "paper"])
-def test_test_sequences_differ_from_training_in_radius_phase_and_seed(preset):
-    seqs = stage.sequence_table(preset_config(preset=preset))
-    train, test = seqs[seqs["split"] == "train"], seqs[seqs["split"] != "train"]
-    for key in ("radius", "phase", "seed"):
-        assert not set(test[key].round(9)) & set(train[key].round(9)), key
-    assert (seqs.groupby("split")["landmark"].nunique() == 5).all()
+def test_planned_sequences_differ_in_seed_and_adding_a_set_changes_no_other(smoke):
+    cfg = smoke[0]
+    base = plan.plan_frames(cfg, closed_loop=False)
+    more = preset_config("+landmarks.sets.extra={split: train, family: free, frames: 3}")
+    grown = plan.plan_frames(more, closed_loop=False)
+    n = len(base.t)
+    np.testing.assert_array_equal(grown.q[:n], base.q)
+    seeds = {plan.sequence_seed(cfg, name, j, k) for name, s in cfg.sets.items() for j in range(5)
+             for k in range(s.sequences)}
+    assert len(seeds) == sum(5 * s.sequences for s in cfg.sets.values())
 
 
-def test_driven_circles_track_the_nominal_radius_and_frequency(smoke):
-    cfg, _, data = smoke
-    circles = stage.driven_circles(data.index, stage.sequence_table(cfg), data.landmarks)
-    assert len(circles) == data.index["sequence"].nunique()
-    np.testing.assert_allclose(circles["radius_mean_m"], circles["radius"], atol=0.05)
-    np.testing.assert_allclose(circles["f_hz"], cfg.trajectory.f, rtol=0.3)  # 1-2 s arcs in smoke
+def test_report_section(smoke):
+    cfg, result, _, full = smoke
+    sec = present.report(cfg, result.path, OmegaConf.to_container(full.paper, resolve=True))
+    summary = sec.tables["landmarks_summary"]
+    assert list(summary["set"]) == list(cfg.sets) and (summary["in_view_frames"] > 0).all()
+    assert sec.audit["holds"].all() and {"fig_3_1", "fig_3_1_frames"} == set(sec.figures)
+    assert sec.paper_vs_ours.set_index("kind").loc["measured", "ours"] == pytest.approx(0.05, rel=0.2)
 
 
-def test_augmentation_only_on_train_frames(smoke):
-    cfg, _, data = smoke
-    seqs = stage.sequence_table(cfg)
-    aug = stage.frame_augmentation(cfg, data.index, seqs)
-    train = (data.index["split"] == "train").to_numpy()
-    assert (aug.noise_std[train] > 0).all() and (aug.noise_std[~train] == 0).all()
-    assert (aug.gain[~train] == 1).all() and np.unique(aug.gain[train]).size == train.sum()
+@pytest.mark.parametrize("override, key", [
+    ("landmarks.sets.pass.family=spiral", "landmarks.sets.pass.family"),
+    ("landmarks.sets.iid_free.condition=ood", "landmarks.sets.iid_free.condition"),
+    ("+landmarks.sets.train_free.condition=iid", "landmarks.sets.train_free.condition"),
+    ("+landmarks.sets.tour.appearance=night", "landmarks.sets.tour.appearance"),
+    ("landmarks.sets.val_circle.split=test", "landmarks.sets.val_circle.condition"),
+    ("landmarks.sets.train_circle.distance_m=[0.4,2.0]", "landmarks.sets.train_circle.distance_m"),
+    ("landmarks.sets.approach.reach_m=3.0", "landmarks.sets.approach.reach_m"),
+    ("landmarks.sets.train_free.distance_m=[0.1,0.5]", "landmarks.sets.train_free.distance_m"),
+    ("landmarks.sets.pass.reach_m=0.5", "landmarks.sets.pass.reach_m"),
+    ("landmarks.sets.train_circle.sequences=0", "landmarks.sets.train_circle.sequences"),
+    ("landmarks.camera.width=8", "landmarks.camera.width"),
+    ("landmarks.camera.mount_yaw_deg=-90", "landmarks.sets.train_circle"),
+    ("landmarks.appearance.train.ambient=[0.8,0.2]", "landmarks.appearance.train.ambient"),
+    ("landmarks.circle.dt=0.03", "landmarks.circle.dt"),
+    ("landmarks.tour.order=[0,9]", "landmarks.tour.order"),
+])
+def test_bad_config_names_the_key(override, key):
+    with pytest.raises(ConfigError, match=rf"^{key.replace('.', r'[.]')}\b"):
+        preset_config(override)
 
 
-def test_sensor_noise_is_seeded_zero_mean_with_the_requested_spread():
-    a, b = sensor_noise(5, (200, 96, 3), 3.0), sensor_noise(5, (200, 96, 3), 3.0)
-    np.testing.assert_array_equal(a, b)
-    assert abs(a.mean()) < 0.05 and a.std() == pytest.approx(3.0, rel=0.02)
-    assert not np.array_equal(a, sensor_noise(6, (200, 96, 3), 3.0))
+def test_an_empty_split_is_rejected():
+    with pytest.raises(ConfigError, match="'val' split is empty"):
+        preset_config("~landmarks.sets.val_circle", "~landmarks.sets.val_free")
 
 
-def test_corrupted_stage_output_fails_at_load(smoke, tmp_path):
-    _, _, data = smoke
-    root = tmp_path / "copy"
-    root.mkdir()
-    for f in data.root.iterdir():
-        (root / f.name).write_bytes(f.read_bytes())
-    raw = bytearray((root / IMAGES).read_bytes())
-    raw[len(raw) // 2] ^= 1
-    (root / IMAGES).write_bytes(bytes(raw))
-    with pytest.raises(DataError, match=str(root / IMAGES)):
-        LandmarkDataset.open(root)
-
-
-def test_config_rules_name_the_key():
-    with pytest.raises(ConfigError, match=r"landmarks\.trajectory\.dt"):
-        preset_config("landmarks.trajectory.dt=0.03")
-    with pytest.raises(ConfigError, match=r"landmarks\.camera\.far"):
-        preset_config("landmarks.camera.far=0.01")
+def test_footprint_counts_every_frame():
+    cfg = preset_config(preset="paper")
+    total = sum(b for _, b in cfg.footprint())
+    frames = sum(5 * s.sequences * s.frames for s in cfg.sets.values())
+    assert frames * 96 * 96 * 3 <= total <= 2 * frames * 96 * 96 * 3

@@ -1,7 +1,9 @@
-"""Stage `localizer` on a tiny fake landmark dataset: training, artifacts, report rows."""
+"""Stage `localizer` on a tiny fake landmark dataset: training, artifacts, baselines, tables,
+report, runtime independence, tracking, and bad configs."""
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 from pathlib import Path
@@ -9,19 +11,26 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from hydra import compose, initialize_config_dir
 
 from models.localizer import load_localizer, predict_poses
 from pipeline.config import validate
 from pipeline.errors import ConfigError
-from pipeline.stage import StageContext
-from pipeline.stages import localizer as stage
+from pipeline.runtime import Runtime
+from pipeline.stage import NoTracking, StageContext
+from pipeline.stages.localizer import compute, present
+from pipeline.stages.localizer.schema import LocalizerConfig
 from pipeline.vision.dataset import write_dataset
 
+CONF = Path(__file__).resolve().parents[2] / "conf"
 LANDMARKS = np.array([[0.0, 0.0], [3.0, 0.0], [6.0, 0.0], [4.5, 2.6], [1.5, 2.6]])
 INTRINSICS = {"width": 32, "height": 32, "fov_deg": 60.0, "fx": 27.7, "fy": 27.7, "cx": 16.0, "cy": 16.0,
               "near": 0.05, "far": 20.0, "mount_height": 0.3, "mount_yaw": math.pi / 2}
 PAPER = {"ch3": {"table_3_1": {"AtLoc": {"median_position_m": 0.21, "median_orientation_deg": 7.56},
                                "dissertation": {"median_position_m": 0.15, "median_orientation_deg": 10.41}}}}
+NO_TRACKING = NoTracking()
+SPLITS = (("train", "train", 0.0), ("train", "train", 0.05), ("val", "val", 0.2), ("test", "iid", 0.1),
+          ("test", "tour", 0.3))
 
 
 def _frames(landmark: int, phase: np.ndarray) -> np.ndarray:
@@ -33,103 +42,174 @@ def _frames(landmark: int, phase: np.ndarray) -> np.ndarray:
 
 
 def make_dataset(root: Path, per_sequence: int = 16) -> None:
-    """Five landmarks, one train/val/test sequence each, the robot on a 0.8 m circle."""
+    """Five landmarks, each with train, val and test (iid, tour) sequences on a 0.8 m circle;
+    the last frame of every sequence is out of view."""
     images, rows, seq = [], [], 0
     for j, (cx, cy) in enumerate(LANDMARKS):
-        for split, offset in (("train", 0.0), ("val", 0.2), ("test", 0.1)):
+        for split, condition, offset in SPLITS:
             phase = offset + np.linspace(0, 2 * np.pi, per_sequence, endpoint=False)
             images.append(_frames(j, phase))
             heading = np.arctan2(np.sin(phase + np.pi / 2), np.cos(phase + np.pi / 2))
-            rows.append(pd.DataFrame({"split": split, "landmark": j, "sequence": seq,
-                                      "t": np.arange(per_sequence) * 0.5,
-                                      "x": cx + 0.8 * np.cos(phase), "y": cy + 0.8 * np.sin(phase),
-                                      "theta": heading}))
+            rows.append(pd.DataFrame({
+                "split": split, "condition": condition, "set": condition, "family": "circle", "landmark": j,
+                "sequence": seq, "t": np.arange(per_sequence) * 0.5, "x": cx + 0.8 * np.cos(phase),
+                "y": cy + 0.8 * np.sin(phase), "theta": heading, "decor": 0, "visible": 0.2,
+                "in_view": np.arange(per_sequence) < per_sequence - 1}))
             seq += 1
     index = pd.concat(rows, ignore_index=True)
     index.insert(0, "frame", np.arange(len(index)))
     write_dataset(root, np.concatenate(images), index, INTRINSICS, LANDMARKS)
 
 
-def smoke_config(**over) -> stage.LocalizerConfig:
-    node = {"seed": 0, "threads": 1, "model": {"widths": [8, 16], "feat_dim": 32, "dropout": 0.1},
-            "batch_size": 16, "max_epochs": 4, "patience": 4, "learning_rate": 3e-3, "lr_schedule": "cosine",
-            **over}
-    return validate(stage.LocalizerConfig, node, "localizer")
+def config(**over) -> LocalizerConfig:
+    node = {"seeds": [0, 1], "model": {"widths": [8, 16], "feat_dim": 32, "dropout": 0.1, "stem": "stride4"},
+            "batch_size": 16, "max_epochs": 3, "patience": 3, "learning_rate": 3e-3, "lr_schedule": "cosine",
+            "augment": {"brightness": 0.1, "shift_px": 1, "noise_std": 2.0},
+            "data": {"width": 32, "height": 32, "landmarks": LANDMARKS.tolist(),
+                     "sets": {"t": {"split": "train", "sequences": 2, "frames": 16}}}, **over}
+    return validate(LocalizerConfig, node, "localizer")
+
+
+def run(out: Path, data: Path, cfg: LocalizerConfig, workers: int = 1, tracking=NO_TRACKING) -> dict:
+    out.mkdir(parents=True)
+    ctx = StageContext(out=out, inputs={"landmarks": data}, log=logging.getLogger("test"),
+                       progress=lambda it=None, **kw: __import__("tqdm").tqdm(it, disable=True, **kw),
+                       runtime=Runtime(workers=workers, threads=1, device="cpu", inference_batch=7),
+                       tracking=tracking)
+    return compute.run(cfg, ctx)
 
 
 @pytest.fixture(scope="module")
 def artifact(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("loc")
     make_dataset(root / "landmarks")
-    out = root / "out"
-    out.mkdir()
-    ctx = StageContext(out=out, inputs={"landmarks": root / "landmarks"}, log=logging.getLogger("test"),
-                       progress=lambda it=None, **kw: it)
-    metrics = stage.run(smoke_config(), ctx)
-    assert set(metrics) >= {"atloc_median_position_m", "posenet_median_orientation_deg"}
-    return out
+    metrics = run(root / "out", root / "landmarks", config())
+    assert {"iid/atloc/median_position_m", "tour/pixel_knn/median_orientation_deg"} <= set(metrics)
+    return root / "out"
 
 
-def test_artifacts_and_training_lowers_the_loss(artifact: Path) -> None:
-    for v in ("atloc", "posenet"):
-        assert (artifact / f"{v}.npz").is_file() and (artifact / f"{v}.json").is_file()
-        curves = pd.read_csv(artifact / f"curves_{v}.csv")
-        assert len(curves) == 4
-        assert curves["train_loss"].iloc[-1] < curves["train_loss"].iloc[0]
+def test_checkpoints_and_curves(artifact: Path) -> None:
+    book = json.loads((artifact / "checkpoints.json").read_text())
+    assert book["landmarks_key"] == "landmarks" and book["image"] == {"width": 32, "height": 32}
+    assert np.allclose(book["landmarks"], LANDMARKS) and book["intrinsics"]["fx"] == 27.7
+    entries = {(e["variant"], e["seed"]): e for e in book["checkpoints"]}
+    assert set(entries) == {("atloc", 0), ("atloc", 1), ("posenet", 0), ("posenet", 1)}
+    for (v, s), e in entries.items():
+        assert (artifact / e["file"]).is_file() and e["val_median_position_m"] >= 0
+        curves = pd.read_csv(artifact / f"curves_{v}_seed{s}.csv")
+        assert len(curves) == 3 and curves["train_loss"].iloc[-1] < curves["train_loss"].iloc[0]
         assert curves["gamma"].iloc[0] != -2.0   # the loss weights are trained too
-    assert (artifact / "lightning_logs" / "atloc" / "metrics.csv").is_file()
+    assert (artifact / "lightning_logs" / "atloc_seed0" / "metrics.csv").is_file()
 
 
-def test_saved_model_reproduces_the_stored_predictions(artifact: Path) -> None:
+def test_saved_models_reproduce_the_predictions_of_in_view_test_frames(artifact: Path) -> None:
     pred = pd.read_parquet(artifact / "predictions.parquet")
-    assert (pred["split"] == "test").all() and len(pred) == 5 * 16
-    images = np.load(artifact.parent / "landmarks" / "images.npy")[pred["frame"].to_numpy()]
-    again = predict_poses(load_localizer(artifact / "atloc"), images)
-    np.testing.assert_allclose(again, pred[["atloc_x", "atloc_y", "atloc_theta"]].to_numpy(), atol=1e-6)
+    assert set(pred["condition"]) == {"iid", "tour"}
+    assert set(pred["method"]) == {"atloc", "posenet", "pixel_knn", "pose_oracle"}
+    cnn = pred[(pred["method"] == "atloc") & (pred["seed"] == 1)]
+    assert len(cnn) == 5 * 2 * 15   # two test sequences per landmark, in-view frames only
+    images = np.load(artifact.parent / "landmarks" / "images.npy")[cnn["frame"].to_numpy()]
+    book = json.loads((artifact / "checkpoints.json").read_text())
+    entry = next(e for e in book["checkpoints"] if (e["variant"], e["seed"]) == ("atloc", 1))
+    again = predict_poses(load_localizer(artifact / entry["file"]), images)
+    np.testing.assert_allclose(again, cnn[["pred_x", "pred_y", "pred_theta"]].to_numpy(), atol=1e-6)
+    assert pred.loc[pred["method"] == "pixel_knn", "seed"].isna().all()
 
 
-def test_metrics_match_predictions(artifact: Path) -> None:
+def test_the_oracle_is_the_nearest_training_pose_and_sets_the_novelty(artifact: Path) -> None:
     pred = pd.read_parquet(artifact / "predictions.parquet")
-    table = pd.read_csv(artifact / "metrics.csv", dtype={"landmark": str})
-    assert sorted(table["landmark"].unique()) == ["1", "2", "3", "4", "5", "all"]
-    pos = np.hypot(pred["posenet_x"] - pred["x"], pred["posenet_y"] - pred["y"])
-    d = np.angle(np.exp(1j * (pred["posenet_theta"] - pred["theta"])))
-    row = table[(table["variant"] == "posenet") & (table["landmark"] == "all")].iloc[0]
-    assert row["median_position_m"] == pytest.approx(np.median(pos))
-    assert row["mean_orientation_deg"] == pytest.approx(np.degrees(np.abs(d)).mean())
+    oracle = pred[pred["method"] == "pose_oracle"]
+    idx = pd.read_parquet(artifact.parent / "landmarks" / "index.parquet")
+    train = idx[(idx["split"] == "train") & idx["in_view"]][["x", "y"]].to_numpy()
+    gap = oracle[["pred_x", "pred_y"]].to_numpy()[:, None] - train[None]
+    assert (np.hypot(gap[..., 0], gap[..., 1]).min(axis=1) < 1e-12).all()
+    assert (oracle["position_m"] <= oracle["novelty_m"] + 1e-12).all()
+    np.testing.assert_allclose(pred.groupby("frame")["novelty_m"].nunique(), 1)
 
 
-def test_report_rows_and_figures(artifact: Path) -> None:
-    sec = stage.report(smoke_config(), artifact, PAPER)
+def test_tables_match_the_predictions(artifact: Path) -> None:
+    pred = pd.read_parquet(artifact / "predictions.parquet")
+    per_seed = pd.read_csv(artifact / "generalisation_seeds.csv")
+    gen = pd.read_csv(artifact / "generalisation.csv").set_index(["condition", "method"])
+    rows = pred[(pred["condition"] == "tour") & (pred["method"] == "posenet")]
+    medians = rows.groupby("seed")["position_m"].median()
+    assert gen.loc[("tour", "posenet"), "median_position_m"] == pytest.approx(medians.mean())
+    assert gen.loc[("tour", "posenet"), "median_position_m_sd"] == pytest.approx(medians.std(ddof=1))
+    assert gen.loc[("tour", "posenet"), "seeds"] == 2 and gen.loc[("tour", "pixel_knn"), "seeds"] == 1
+    assert len(per_seed) == 2 * (2 * 2 + 2)
+    d = np.angle(np.exp(1j * (rows["pred_theta"] - rows["theta"])))
+    np.testing.assert_allclose(rows["orientation_deg"], np.degrees(np.abs(d)))
+
+
+def test_report_rows_verdicts_and_figures(artifact: Path) -> None:
+    sec = present.report(config(), artifact, PAPER)
     t = sec.tables["table_3_1"]
     assert list(t.columns[:4]) == ["method", "source", "median_position_m", "median_orientation_deg"]
-    assert list(t["source"]) == ["paper", "paper", "ours", "ours"]
+    assert {"condition", "seeds", "median_position_m_sd", "median_orientation_deg_sd"} <= set(t.columns)
+    assert list(t["source"]) == ["paper", "paper", "ours", "ours", "ours", "ours"]
     assert t.iloc[0]["median_position_m"] == 0.21 and t.iloc[1]["median_orientation_deg"] == 10.41
-    assert t.iloc[2:]["median_position_m"].notna().all()
-    assert len(sec.tables["localizer_per_landmark"]) == 2 * 6
-    assert len(sec.paper_vs_ours) == 2 and sec.paper_vs_ours["paper"].tolist() == [0.15, 10.41]
+    assert (t.iloc[2:]["condition"] == "iid").all() and list(t.iloc[2:4]["seeds"]) == [2, 2]
+    gen = sec.tables["localizer_generalisation"]
+    assert set(gen["method"]) == {"atloc", "posenet", "pixel_knn", "pose_oracle"} and len(gen) == 8
+    ver = sec.tables["localizer_verdicts"].set_index(["condition", "method"])
+    assert ver.loc[("tour", "atloc"), "attention"] in ("helps", "hurts", "within the seed spread")
+    assert "pixel lookup" in sec.markdown or ver["beats_pixel_knn"].all()
     assert set(sec.figures) == {"fig_3_2a", "fig_3_2b", "fig_3_3a", "fig_3_3b", "fig_3_4a", "fig_3_4b",
-                                "fig_3_train", "fig_3_attention"}
-    assert isinstance(sec.summary["attention_beats_baseline_position"], bool)
+                                "fig_3_train", "fig_3_attention", "fig_3_generalisation",
+                                "fig_3_error_vs_novelty"}
+    assert sec.paper_vs_ours["paper"].tolist() == [0.15, 10.41]
 
 
-def test_parallel_workers_give_the_same_models(artifact: Path, tmp_path: Path) -> None:
-    out = tmp_path / "out"
-    out.mkdir()
-    ctx = StageContext(out=out, inputs={"landmarks": artifact.parent / "landmarks"},
-                       log=logging.getLogger("test"), progress=lambda it=None, **kw: it)
-    stage.run(smoke_config(workers=2), ctx)
-    a, b = (pd.read_parquet(d / "predictions.parquet") for d in (artifact, out))
-    pd.testing.assert_frame_equal(a, b, check_exact=True)
-    tables = [pd.read_csv(d / "metrics.csv") for d in (artifact, out)]
-    pd.testing.assert_frame_equal(*tables, check_exact=True)
+def test_two_worker_processes_give_identical_bytes(artifact: Path, tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setattr(compute, "SPAWN_MIN_IMAGES", 0)   # spawn even for this tiny training
+    cfg = config(seeds=[0], max_epochs=1)
+    for workers in (1, 2):
+        run(tmp_path / f"w{workers}", artifact.parent / "landmarks", cfg, workers=workers)
+    for name in ("predictions.parquet", "generalisation.csv", "curves_posenet_seed0.csv", "atloc_seed0.npz",
+                 "checkpoints.json"):
+        assert (tmp_path / "w1" / name).read_bytes() == (tmp_path / "w2" / name).read_bytes(), name
+
+
+def test_training_logs_into_the_stages_mlflow_run(artifact: Path, tmp_path: Path) -> None:
+    import mlflow
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    mlflow.set_tracking_uri(uri)
+    run_id = mlflow.MlflowClient(uri).create_run(mlflow.MlflowClient(uri).create_experiment("t")).info.run_id
+    tracking = type("Tracking", (), {"uri": uri, "run_id": run_id, "log_metrics": lambda *a, **k: None})()
+    run(tmp_path / "out", artifact.parent / "landmarks", config(seeds=[0], variants=["posenet"]), workers=1,
+        tracking=tracking)
+    client = mlflow.MlflowClient(uri)
+    history = client.get_metric_history(run_id, "posenet_seed0-val_loss")
+    assert len(history) == 3 and len({m.step for m in history}) == 3
+    keys = set(client.get_run(run_id).data.metrics)
+    assert {"posenet_seed0-train_loss", "posenet_seed0-beta", "posenet_seed0-gamma"} <= keys
+    assert any(k.startswith("posenet_seed0-lr") for k in keys)
+    assert client.list_artifacts(run_id, "checkpoints/posenet_seed0")
+    assert client.get_run(run_id).info.status == "RUNNING"   # the stage's tracker ends its own run
 
 
 @pytest.mark.parametrize("over, key", [({"variants": ["atloc", "vit"]}, "localizer.variants"),
                                        ({"variants": []}, "localizer.variants"),
+                                       ({"seeds": [0, 100]}, "localizer.seeds"),
                                        ({"learning_rate": 0.0}, "localizer.learning_rate"),
                                        ({"lr_schedule": "step"}, "localizer.lr_schedule"),
+                                       ({"model": {"stem": "vit"}}, "localizer.model.stem"),
+                                       ({"model": {"widths": [4] * 5}}, "localizer.model.widths"),
+                                       ({"batch_size": 200}, "localizer.batch_size"),
+                                       ({"learning_rate": 1e10}, "localizer.learning_rate"),
+                                       ({"max_epochs": 10**6}, "localizer.max_epochs"),
                                        ({"model": {"dropout": 1.0}}, "localizer.model.dropout")])
 def test_bad_config_names_the_key(over, key) -> None:
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
-        smoke_config(**over)
+        config(**over)
+
+
+@pytest.mark.parametrize("preset", ["smoke", "paper"])
+def test_presets_validate_and_fit_the_encoder(preset) -> None:
+    with initialize_config_dir(config_dir=str(CONF), version_base=None):
+        cfg = compose("config", overrides=[f"experiment={preset}"])
+    loc = validate(LocalizerConfig, cfg.localizer, "localizer")
+    assert loc.data.width == cfg.landmarks.camera.width and loc.batch_size <= loc.data.train_frames()
+    assert not set(loc.seeds) & set(loc.tuning_seeds)
+    assert (preset == "paper") == (len(loc.seeds) >= 3)

@@ -17,10 +17,12 @@ INTRINSICS_FAKE = {"width": 8, "height": 6, "fov_deg": 60.0, "fx": 5.2, "fy": 5.
 def fake(root, n=10):
     rng = np.random.default_rng(0)
     images = rng.integers(0, 256, size=(n, 6, 8, 3), dtype=np.uint8)
-    index = pd.DataFrame({"frame": np.arange(n), "split": ["train"] * (n - 4) + ["val"] * 2 + ["test"] * 2,
-                          "landmark": np.arange(n) % 2, "sequence": np.arange(n) // 3,
-                          "t": np.linspace(0, 1, n), "x": rng.normal(size=n), "y": rng.normal(size=n),
-                          "theta": rng.uniform(-3, 3, size=n)})
+    split = ["train"] * (n - 4) + ["val"] * 2 + ["test"] * 2
+    index = pd.DataFrame({"frame": np.arange(n), "split": split, "condition": split[:-2] + ["iid", "tour"],
+                          "set": "s", "family": "circle", "landmark": np.arange(n) % 2,
+                          "sequence": np.arange(n) // 3, "t": np.linspace(0, 1, n), "x": rng.normal(size=n),
+                          "y": rng.normal(size=n), "theta": rng.uniform(-3, 3, size=n), "decor": 0,
+                          "visible": np.linspace(0.0, 0.5, n), "in_view": np.arange(n) != 7})
     landmarks = np.array([[0.0, 0.0], [3.0, 0.0]])
     write_dataset(root, images, index, INTRINSICS_FAKE, landmarks)
     return images, index, landmarks
@@ -36,6 +38,8 @@ def test_round_trip(tmp_path):
     np.testing.assert_array_equal(ds.landmarks, landmarks)
     assert ds.intrinsics == INTRINSICS_FAKE
     assert set(ds.split("val")["frame"]) == {6, 7}
+    assert set(ds.split("val", in_view=True)["frame"]) == {6}
+    assert list(ds.split("test")["condition"]) == ["iid", "tour"]
 
 
 def test_truncated_images_name_the_file(tmp_path):
@@ -70,7 +74,7 @@ def test_garbled_index_names_it(tmp_path):
     (tmp_path / INDEX).write_bytes(b"not parquet")
     with pytest.raises(DataError, match=f"{INDEX}: checksum mismatch"):
         LandmarkDataset.open(tmp_path)
-    with pytest.raises(DataError, match=f"{INDEX}: unreadable"):  # the parser itself complains
+    with pytest.raises(DataError, match=f"{INDEX}: cannot be read as Parquet"):  # the parser complains
         LandmarkDataset.open(tmp_path, verify=False)
 
 

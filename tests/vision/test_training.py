@@ -1,0 +1,69 @@
+"""Training glue: in-loop augmentation keeps labels consistent; divergence is one clear error."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from models.localizer import LocalizerSpec, to_input
+from pipeline.vision import render as r
+from pipeline.vision.training import (
+    Augmentation,
+    PoseDataModule,
+    TrainingDiverged,
+    TrainSettings,
+    augment_batch,
+    fit_localizer,
+)
+
+CAM = r.Camera(48, 48, 60.0)
+
+
+def test_no_augmentation_is_the_plain_input():
+    images = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (4, 48, 48, 3), dtype=np.uint8))
+    poses = torch.rand(4, 3)
+    x, p = augment_batch(images, poses, Augmentation(), CAM.focal, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(x, to_input(images))
+    torch.testing.assert_close(p, poses)
+
+
+def test_a_horizontal_shift_turns_the_heading_label_as_a_camera_yaw_would():
+    """A point seen straight ahead moves by du pixels in the image; projecting it from the
+    augmented heading must move it by the same du."""
+    eye, yaw = np.array([0.0, 0.0, 0.25]), 0.3
+    point = eye + np.array([np.cos(yaw), np.sin(yaw), 0.0]) * 2.0
+    u0 = r.project(point, eye, yaw, CAM)[0]
+    images = np.zeros((8, 48, 48, 3), np.uint8)
+    images[:, :, int(u0)] = 255    # a bright column where the point projects
+    poses = torch.tensor([[0.0, 0.0, yaw]] * 8, dtype=torch.float64)
+    aug = Augmentation(shift_px=4)
+    x, p = augment_batch(torch.from_numpy(images), poses, aug, CAM.focal, torch.Generator().manual_seed(3))
+    du = x[:, 0, 24].argmax(dim=1).numpy() - int(u0)
+    assert len(set(du.tolist())) > 2 and np.abs(du).max() <= 4
+    u1 = np.array([r.project(point, eye, float(th), CAM)[0] for th in p[:, 2]])
+    np.testing.assert_allclose(u1 - u0, du, atol=0.05)
+    torch.testing.assert_close(p[:, :2], poses[:, :2])   # the position label stays
+
+
+def test_photometric_augmentation_is_seeded_and_bounded():
+    images = torch.full((16, 8, 8, 3), 128, dtype=torch.uint8)
+    aug = Augmentation(brightness=0.2, contrast=0.2, colour=0.1, noise_std=4.0)
+    a, _ = augment_batch(images, torch.zeros(16, 3), aug, CAM.focal, torch.Generator().manual_seed(1))
+    b, _ = augment_batch(images, torch.zeros(16, 3), aug, CAM.focal, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a, b)
+    means = a.mean(dim=(2, 3))
+    grey = 128 / 255
+    assert float(means.min()) > grey * np.exp(-0.3) - 0.02 and float(means.max()) < grey * np.exp(0.3) + 0.02
+    assert float(means.std()) > 0.01 and float(a.min()) >= 0.0 and float(a.max()) <= 1.0
+
+
+def test_a_diverging_loss_is_one_error_naming_the_learning_rate(tmp_path):
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (16, 32, 32, 3), dtype=np.uint8)
+    poses = rng.uniform(-1, 1, (16, 3))
+    data = PoseDataModule((frames, poses), (frames[:4], poses[:4]), 8, 0)
+    spec = LocalizerSpec(widths=(8, 16), feat_dim=16, stem="stride4")
+    with pytest.raises(TrainingDiverged, match=r"localizer\.learning_rate"):
+        settings = TrainSettings(learning_rate=1e12, batch_size=8, max_epochs=3)
+        fit_localizer(spec, data, settings, tmp_path, "m", accelerator="cpu", progress_bar=False)
