@@ -174,12 +174,12 @@ def test_training_logs_into_the_stages_mlflow_run(artifact: Path, tmp_path: Path
     import mlflow
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    mlflow.set_tracking_uri(uri)
-    run_id = mlflow.MlflowClient(uri).create_run(mlflow.MlflowClient(uri).create_experiment("t")).info.run_id
+    client = mlflow.MlflowClient(uri)
+    experiment = client.create_experiment("t", artifact_location=(tmp_path / "artifacts").as_uri())
+    run_id = client.create_run(experiment).info.run_id
     tracking = type("Tracking", (), {"uri": uri, "run_id": run_id, "log_metrics": lambda *a, **k: None})()
     run(tmp_path / "out", artifact.parent / "landmarks", config(seeds=[0], variants=["posenet"]), workers=1,
         tracking=tracking)
-    client = mlflow.MlflowClient(uri)
     history = client.get_metric_history(run_id, "posenet_seed0-val_loss")
     assert len(history) == 3 and len({m.step for m in history}) == 3
     keys = set(client.get_run(run_id).data.metrics)
