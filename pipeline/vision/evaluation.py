@@ -38,16 +38,19 @@ def wrong_landmark(pred: np.ndarray, landmark: np.ndarray, centres: np.ndarray) 
     return d.argmin(axis=1) != np.asarray(landmark)
 
 
-def pixel_features(images: np.ndarray, size: int, chunk: int = 2048) -> np.ndarray:
-    """Frames (N, H, W, 3) uint8 -> (N, size*size*3) float32: area-downsampled to
-    ``size`` x ``size`` (block means; H and W cropped to multiples), then per image zero
-    mean and unit norm (so brightness and contrast changes do not count)."""
-    n, h, w, _ = images.shape
+def pixel_features(images: np.ndarray, size: int, rows: np.ndarray | None = None, chunk: int = 2048
+                   ) -> np.ndarray:
+    """Frames (N, H, W, 3) uint8 (``rows`` of them: a memory map is read a chunk at a
+    time) -> (n, size*size*3) float32: area-downsampled to ``size`` x ``size`` (block
+    means; H and W cropped to multiples), then per image zero mean and unit norm (so
+    brightness and contrast changes do not count)."""
+    rows = np.arange(len(images)) if rows is None else np.asarray(rows)
+    h, w = images.shape[1:3]
     size = min(size, h, w)
     bh, bw = h // size, w // size
-    out = np.empty((n, size * size * 3), np.float32)
-    for i in range(0, n, chunk):
-        x = np.asarray(images[i:i + chunk, :size * bh, :size * bw], np.float32)
+    out = np.empty((len(rows), size * size * 3), np.float32)
+    for i in range(0, len(rows), chunk):
+        x = np.asarray(images[rows[i:i + chunk], :size * bh, :size * bw], np.float32)
         x = x.reshape(len(x), size, bh, size, bw, 3).mean(axis=(2, 4)).reshape(len(x), -1)
         x -= x.mean(axis=1, keepdims=True)
         x /= np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-6)

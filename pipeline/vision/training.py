@@ -78,12 +78,15 @@ def augment_batch(images: torch.Tensor, poses: torch.Tensor, aug: Augmentation, 
 
     if aug.shift_px > 0:
         s = aug.shift_px
-        du, dv = (torch.randint(-s, s + 1, (2, b), generator=gen, device=dev)).tolist()
-        padded = torch.nn.functional.pad(x, (s, s, s, s), mode="replicate")
+        du, dv = torch.randint(-s, s + 1, (2, b), generator=gen, device=dev)
         h, w = x.shape[2:]
-        # content moves right by du: the camera turned left (counter-clockwise) by atan(du/f)
-        x = torch.stack([padded[i, :, s - dv[i]:s - dv[i] + h, s - du[i]:s - du[i] + w] for i in range(b)])
-        turn = torch.atan(torch.tensor(du, dtype=poses.dtype, device=dev) / focal_px)
+        # output pixel j shows input pixel j - shift (clamped: edges repeat); content moving
+        # right by du is the camera turning left (counter-clockwise) by atan(du / f)
+        rows = (torch.arange(h, device=dev) - dv[:, None]).clamp(0, h - 1)
+        cols = (torch.arange(w, device=dev) - du[:, None]).clamp(0, w - 1)
+        x = torch.gather(x, 2, rows[:, None, :, None].expand(b, 3, h, w))
+        x = torch.gather(x, 3, cols[:, None, None, :].expand(b, 3, h, w))
+        turn = torch.atan(du.to(poses.dtype) / focal_px)
         poses = torch.cat([poses[:, :2], torch.atan2(torch.sin(poses[:, 2:] + turn[:, None]),
                                                      torch.cos(poses[:, 2:] + turn[:, None]))], dim=1)
     if aug.contrast > 0:

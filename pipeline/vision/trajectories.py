@@ -107,43 +107,48 @@ def free_poses(rng: np.random.Generator, centre: np.ndarray, n: int, distance: t
     return np.column_stack([xy, heading])
 
 
-def arc(start: np.ndarray, heading: float, curvature: float, s: np.ndarray) -> np.ndarray:
-    """Poses (len(s), 3) of a unicycle with constant inputs (v, kappa v), (3-1) without
-    disturbance, at arc lengths ``s`` (m, negative: before the start pose)."""
+def arc(start: np.ndarray, heading: np.ndarray, curvature: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Poses (..., n, 3) of unicycles with constant inputs (v, kappa v), (3-1) without
+    disturbance, at arc lengths ``s`` (..., n) (m, negative: before the start pose) from
+    start positions (..., 2), headings (...) and curvatures (...)."""
     s = np.asarray(s, float)
-    k = curvature
+    h, k = np.asarray(heading, float)[..., None], np.asarray(curvature, float)[..., None]
+    start = np.asarray(start, float)
     # sin(k s)/k and (1 - cos(k s))/k, continuous at k = 0
     along = s * np.sinc(k * s / np.pi)
     side = k * s**2 / 2 * np.sinc(k * s / (2 * np.pi)) ** 2
-    c, sn = np.cos(heading), np.sin(heading)
-    xy = np.asarray(start, float) + along[:, None] * np.array([c, sn]) + side[:, None] * np.array([-sn, c])
-    return np.column_stack([xy, wrap_angle(heading + k * s)])
+    c, sn = np.cos(h), np.sin(h)
+    x = start[..., 0:1] + along * c - side * sn
+    y = start[..., 1:2] + along * sn + side * c
+    return np.stack([x, y, wrap_angle(h + k * s)], axis=-1)
 
 
-def pass_poses(centre: np.ndarray, closest: float, polar: float, curvature: float, reach: float,
-               frames: int, mount_yaw: float, entering_only: bool = False, grid: int = 2001
+def pass_poses(centre: np.ndarray, closest: np.ndarray, polar: np.ndarray, curvature: np.ndarray,
+               reach: float, frames: int, mount_yaw: float, entering_only: bool = False, grid: int = 801
                ) -> tuple[np.ndarray, np.ndarray]:
-    """One drive past the landmark at ``centre``: ``frames`` poses evenly spaced in arc
-    length over the part of the drive within ``reach`` m of the landmark.
+    """Drives past landmarks: for each of S drives, ``frames`` poses evenly spaced in arc
+    length over the part of the drive within ``reach`` m of its landmark.
 
-    At arc length 0 the robot is ``closest`` m from the landmark, in direction ``polar``,
-    with the landmark straight along the optical axis; the path is an arc of
-    ``curvature`` (1/m, 0: straight). ``entering_only`` keeps the half before arc length 0
-    (an approach). Returns the poses (frames, 3) and their arc lengths (frames,).
+    At arc length 0 drive i is ``closest[i]`` m from ``centre[i]`` (S, 2), in direction
+    ``polar[i]``, with the landmark straight along the optical axis; the path is an arc of
+    ``curvature[i]`` (1/m, 0: straight). ``entering_only`` keeps the half before arc
+    length 0 (an approach). Returns the poses (S, frames, 3) and arc lengths (S, frames).
     """
-    centre = np.asarray(centre, float)
-    start = centre + closest * np.array([np.cos(polar), np.sin(polar)])
+    centre, closest = np.asarray(centre, float), np.asarray(closest, float)
+    polar, n = np.asarray(polar, float), len(closest)
+    start = centre + closest[:, None] * np.stack([np.cos(polar), np.sin(polar)], axis=1)
     heading = polar + np.pi - mount_yaw
     span = 2.0 * reach + np.pi * closest  # longer than any drive within reach of the centre
-    s = np.linspace(-span, span, grid)
+    s = span[:, None] * np.linspace(-1.0, 1.0, grid)
     q = arc(start, heading, curvature, s)
-    inside = np.hypot(q[:, 0] - centre[0], q[:, 1] - centre[1]) <= reach
+    inside = np.hypot(q[..., 0] - centre[:, None, 0], q[..., 1] - centre[:, None, 1]) <= reach
+    mid, rows = grid // 2, np.arange(n)
     # the contiguous stretch within reach around s = 0
-    mid = grid // 2
-    lo = mid - int(np.argmin(inside[mid::-1])) + 1 if not inside[0] else 0
-    hi = mid + int(np.argmin(inside[mid:])) - 1 if not inside[-1] else grid - 1
-    s_lo, s_hi = s[lo], (0.0 if entering_only else s[hi])
-    s_frames = np.linspace(s_lo, s_hi, frames)
+    back, ahead = inside[:, mid::-1], inside[:, mid:]
+    lo = np.where(back.all(axis=1), 0, mid - np.argmin(back, axis=1) + 1)
+    hi = np.where(ahead.all(axis=1), grid - 1, mid + np.argmin(ahead, axis=1) - 1)
+    s_lo, s_hi = s[rows, lo], (np.zeros(n) if entering_only else s[rows, hi])
+    s_frames = s_lo[:, None] + (s_hi - s_lo)[:, None] * np.linspace(0.0, 1.0, frames)
     return arc(start, heading, curvature, s_frames), s_frames
 
 

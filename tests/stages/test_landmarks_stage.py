@@ -114,6 +114,7 @@ def test_report_section(smoke):
     ("landmarks.sets.iid_free.condition=ood", "landmarks.sets.iid_free.condition"),
     ("+landmarks.sets.train_free.condition=iid", "landmarks.sets.train_free.condition"),
     ("+landmarks.sets.tour.appearance=night", "landmarks.sets.tour.appearance"),
+    ("landmarks.sets.appearance_free.appearance=train", "landmarks.sets.appearance_free.appearance"),
     ("landmarks.sets.val_circle.split=test", "landmarks.sets.val_circle.condition"),
     ("landmarks.sets.train_circle.distance_m=[0.4,2.0]", "landmarks.sets.train_circle.distance_m"),
     ("landmarks.sets.approach.reach_m=3.0", "landmarks.sets.approach.reach_m"),

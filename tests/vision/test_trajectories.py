@@ -47,7 +47,8 @@ def test_free_poses_fill_the_annulus_with_the_landmark_within_the_bearing():
 
 @pytest.mark.parametrize("curvature", [0.0, 0.4, -0.4])
 def test_a_pass_sees_the_landmark_on_axis_at_its_closest_point(curvature):
-    q, s = tr.pass_poses(CENTRE, 0.5, 1.0, curvature, 0.9, 41, np.pi / 2)
+    q, s = tr.pass_poses(CENTRE[None], [0.5], [1.0], [curvature], 0.9, 41, np.pi / 2)
+    q, s = q[0], s[0]
     d = np.hypot(q[:, 0] - CENTRE[0], q[:, 1] - CENTRE[1])
     assert d.max() <= 0.9 + 1e-2 and d[[0, -1]].min() > 0.85   # it spans the reach
     assert s[20] == pytest.approx(0.0, abs=1e-2) and d.min() == pytest.approx(0.5, abs=1e-3)
@@ -56,8 +57,12 @@ def test_a_pass_sees_the_landmark_on_axis_at_its_closest_point(curvature):
     np.testing.assert_allclose(step, step[0], rtol=1e-3)       # evenly spaced along the path
     heading_rate = np.diff(np.unwrap(q[:, 2])) / np.diff(s)
     np.testing.assert_allclose(heading_rate, curvature, atol=1e-9)  # a unicycle with constant inputs
-    approach, s_in = tr.pass_poses(CENTRE, 0.5, 1.0, curvature, 1.3, 11, np.pi / 2, entering_only=True)
-    assert s_in[-1] == 0.0 and np.hypot(*(approach[0, :2] - CENTRE)) == pytest.approx(1.3, abs=1e-2)
+    approach, s_in = tr.pass_poses(np.stack([CENTRE, -CENTRE]), [0.5, 0.6], [1.0, 2.0], [curvature, 0.0], 1.3,
+                                   11, np.pi / 2, entering_only=True)
+    assert approach.shape == (2, 11, 3) and (s_in[:, -1] == 0.0).all()
+    assert np.hypot(*(approach[0, 0, :2] - CENTRE)) == pytest.approx(1.3, abs=1e-2)
+    np.testing.assert_allclose(approach[0], tr.pass_poses(CENTRE[None], [0.5], [1.0], [curvature], 1.3, 11,
+                                                          np.pi / 2, entering_only=True)[0][0])  # batch-free
 
 
 def test_arc_is_continuous_in_the_curvature():

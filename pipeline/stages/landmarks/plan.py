@@ -72,17 +72,12 @@ def tour_reference(cfg: LandmarksConfig) -> tuple[np.ndarray, np.ndarray]:
 
 def _sequence(cfg: LandmarksConfig, s: SetConfig, centre: np.ndarray, rng: np.random.Generator,
               tour: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray]:
-    """Times and poses of one non-circle sequence about ``centre``."""
+    """Times and poses of one free or tour sequence about ``centre``."""
     mount_yaw = float(np.radians(cfg.camera.mount_yaw_deg))
     if s.family == "free":
         bearing = float(np.radians(s.bearing_deg))
         q = tr.free_poses(rng, centre, s.frames, tuple(s.distance_m), bearing, mount_yaw)
         return np.arange(s.frames) / cfg.frame_rate_hz, q
-    if s.family in ("pass", "approach"):
-        q, arc_s = tr.pass_poses(centre, rng.uniform(*s.distance_m), rng.uniform(-np.pi, np.pi),
-                                 rng.uniform(*s.curvature), s.reach_m, s.frames, mount_yaw,
-                                 entering_only=s.family == "approach")
-        return (arc_s - arc_s[0]) / cfg.tour.speed, q
     t_ref, q_ref = tour  # family "tour": the lap's frames near this landmark
     near = np.hypot(q_ref[:, 0] - centre[0], q_ref[:, 1] - centre[1]) <= s.reach_m
     return t_ref[near], tr.jitter(rng, q_ref[near], s.jitter)
@@ -96,19 +91,33 @@ def plan_frames(cfg: LandmarksConfig, closed_loop: bool = True) -> FramePlan:
     """
     centres = np.asarray(cfg.landmarks, float)
     tour = tour_reference(cfg) if any(s.family == "tour" for s in cfg.sets.values()) else None
+    mount_yaw = float(np.radians(cfg.camera.mount_yaw_deg))
     parts: list[tuple[int, int, int, np.ndarray, np.ndarray]] = []  # set, landmark, sequence, t, q
     circles: list[tuple[int, int, int, float, float, int]] = []      # ..., radius, phase, seed
     for k_set, (name, s) in enumerate(cfg.sets.items()):
+        drives = []  # pass / approach: (sequence, landmark, closest, polar, curvature), one batch
         for j, centre in enumerate(centres):
             for k in range(s.sequences):
                 seed = sequence_seed(cfg, name, j, k)
                 rng = np.random.default_rng(seed)
+                empty = (k_set, j, len(parts), np.empty(0), np.empty((0, 3)))  # filled below
                 if s.family == "circle":
                     radius, phase = rng.uniform(*s.distance_m), rng.uniform(-np.pi, np.pi)
                     circles.append((k_set, j, len(parts), radius, phase, seed))
-                    parts.append((k_set, j, len(parts), np.empty(0), np.empty((0, 3))))  # filled below
+                    parts.append(empty)
+                elif s.family in ("pass", "approach"):
+                    drives.append((len(parts), j, rng.uniform(*s.distance_m), rng.uniform(-np.pi, np.pi),
+                                   rng.uniform(*s.curvature)))
+                    parts.append(empty)
                 else:
                     parts.append((k_set, j, len(parts), *_sequence(cfg, s, centre, rng, tour)))
+        if drives:
+            seq, lm, closest, polar, kappa = (np.array(c) for c in zip(*drives))
+            q, arc_s = tr.pass_poses(centres[lm], closest, polar, kappa, s.reach_m, s.frames, mount_yaw,
+                                     entering_only=s.family == "approach")
+            t = (arc_s - arc_s[:, :1]) / cfg.tour.speed
+            for i, k_seq in enumerate(seq):
+                parts[k_seq] = (k_set, int(lm[i]), int(k_seq), t[i], q[i])
     names = list(cfg.sets)
     by_frames: dict[int, list[tuple]] = {}
     for c in circles:  # one closed-loop simulation per sequence length

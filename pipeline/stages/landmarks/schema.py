@@ -191,7 +191,12 @@ class LandmarksConfig:
             if not any(s.split == split for s in self.sets.values()):
                 yield "sets", f"the {split!r} split is empty: give it at least one set"
         clear = self._region_clearance()
+        looks: dict[str, str] = {}   # condition -> appearance (World.condition_appearance)
         for name, s in self.sets.items():
+            condition = s.condition or s.split
+            if looks.setdefault(condition, s.appearance) != s.appearance:
+                yield f"sets.{name}.appearance", (f"every set of condition {condition!r} must share one "
+                                                  f"appearance (another uses {looks[condition]!r})")
             if s.appearance not in self.appearance:
                 yield f"sets.{name}.appearance", (f"unknown appearance {s.appearance!r} "
                                                   f"(known: {', '.join(sorted(self.appearance))})")

@@ -194,7 +194,7 @@ def baselines(cfg: LocalizerConfig, images: np.ndarray, train: pd.DataFrame, tes
               ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Pixel-kNN and pose-oracle poses of the test frames, and each frame's novelty (m)."""
     train_poses, test_poses = train[POSE].to_numpy(), test[POSE].to_numpy()
-    feats = {name: ev.pixel_features(images[rows["frame"].to_numpy()], cfg.knn_size)
+    feats = {name: ev.pixel_features(images, cfg.knn_size, rows["frame"].to_numpy())
              for name, rows in (("train", train), ("test", test))}
     knn = ev.pixel_knn(feats["train"], train_poses, feats["test"], cfg.knn)
     oracle, novelty = ev.pose_oracle(train_poses, test_poses, cfg.heading_length_m)

@@ -1,7 +1,7 @@
 """Tune the localizer on the validation split only: train candidate configs (tuning seeds)
 on a rendered ``landmarks`` artifact and print their validation errors (never a test number).
 
-    .venv/bin/python bench/tune_localizer.py DATA_DIR [--stride 2] [--workers 2] \
+    .venv/bin/python -m pipeline.stages.localizer.tune DATA_DIR [--stride 2] [--workers 2] \
         --candidate base= --candidate grid3=model.pool_grid=3 --candidate noaug=augment.noise_std=0+...
 
 Each candidate is a "+"-separated list of ``localizer`` overrides on the paper preset;
@@ -30,7 +30,7 @@ from pipeline.stages.localizer.schema import LocalizerConfig
 from pipeline.vision import evaluation as ev
 from pipeline.vision.dataset import LandmarkDataset
 
-CONF = Path(__file__).resolve().parents[1] / "conf"
+CONF = Path(__file__).resolve().parents[3] / "conf"
 
 
 def candidate_config(overrides: list[str], epochs: int | None) -> LocalizerConfig:
