@@ -17,10 +17,15 @@ landmark dataset's resolution (96 x 96 by default):
   the ``g`` embedding, which is mapped back to ``d`` and added to ``v`` (residual). This is
   what AtLoc does; attending over spatial positions would need the unpooled map and a
   different head, and would no longer be the architecture the dissertation cites;
-* dropout as a module (so ``eval()`` turns it off), then two linear heads: position
-  ``(x, y)`` in standardised units (de-standardised with the training statistics held in
-  the spec) and heading as ``(cos, sin)``, decoded with ``atan2`` (wrap-safe: every heading
-  has one smooth code).
+* dropout as a module (so ``eval()`` turns it off), then two linear heads: position and
+  heading. Heading as ``(cos, sin)``, decoded with ``atan2`` (wrap-safe: every heading has
+  one smooth code). Position either directly, ``(x, y)`` in standardised units
+  (de-standardised with the training statistics held in the spec; AtLoc's head), or, with
+  ``anchors`` (the landmark centres), as a mixture over the landmarks: a softmax over one
+  logit per landmark weighs each landmark's centre plus its own predicted offset,
+  ``xy = sum_j p_j (c_j + s d_j)``. The mixture is differentiable, so the paper's loss
+  trains it unchanged; it spares the network learning the room's coordinate frame five
+  times over (each landmark's offsets share the scale ``s``, the training offsets' spread).
 
 ``attention=False`` removes the block and gives the PoseNet-style baseline with the same
 encoder, dropout and heads. :func:`save_localizer` / :func:`load_localizer` store a model as
@@ -53,6 +58,8 @@ class LocalizerSpec:
     stem: str = "pool"                      # "pool" (3x3 s2 conv + max-pool) or "stride4" (5x5 s4 conv)
     xy_mean: tuple[float, float] = (0.0, 0.0)   # training-set position statistics (m)
     xy_scale: tuple[float, float] = (1.0, 1.0)
+    anchors: tuple[tuple[float, float], ...] = ()   # landmark centres (m): the mixture position head
+    offset_scale: float = 1.0                       # m, scale s of the offsets from an anchor
 
 
 class BasicBlock(nn.Module):
@@ -140,20 +147,32 @@ class Localizer(nn.Module):
         self.encoder = Encoder(tuple(spec.widths), spec.blocks, spec.feat_dim, spec.pool_grid, spec.stem)
         self.attention = VectorSelfAttention(spec.feat_dim) if spec.attention else nn.Identity()
         self.dropout = nn.Dropout(spec.dropout)
-        self.head_xy = nn.Linear(spec.feat_dim, 2)
+        n = len(spec.anchors)
+        self.head_xy = nn.Linear(spec.feat_dim, 3 * n if n else 2)
         self.head_heading = nn.Linear(spec.feat_dim, 2)
         self.register_buffer("xy_mean", torch.tensor(spec.xy_mean, dtype=torch.float32))
         self.register_buffer("xy_scale", torch.tensor(spec.xy_scale, dtype=torch.float32))
+        self.register_buffer("anchor_xy", torch.tensor(spec.anchors, dtype=torch.float32).reshape(n, 2))
 
     def codes(self, x: Tensor) -> Tensor:
-        """Raw head outputs (B, 4): standardised x, y, then the (cos, sin) heading code."""
+        """Raw head outputs (B, P + 2): the position code (direct: standardised x, y;
+        anchored: one logit per landmark, then its x, y offsets), then the (cos, sin)
+        heading code."""
         f = self.dropout(self.attention(self.encoder(x - 0.5)))
         return torch.cat([self.head_xy(f), self.head_heading(f)], dim=1)
 
+    def position(self, code: Tensor) -> Tensor:
+        """World positions (B, 2) from the position code (B, P)."""
+        n = len(self.anchor_xy)
+        if not n:
+            return self.xy_mean + self.xy_scale * code
+        weights = torch.softmax(code[:, :n], dim=1).unsqueeze(2)
+        offsets = self.spec.offset_scale * code[:, n:].reshape(-1, n, 2)
+        return (weights * (self.anchor_xy + offsets)).sum(dim=1)
+
     def forward(self, x: Tensor) -> Tensor:
         c = self.codes(x)
-        xy = self.xy_mean + self.xy_scale * c[:, :2]
-        return torch.cat([xy, torch.atan2(c[:, 3:4], c[:, 2:3])], dim=1)
+        return torch.cat([self.position(c[:, :-2]), torch.atan2(c[:, -1:], c[:, -2:-1])], dim=1)
 
 
 def to_input(images: Tensor) -> Tensor:
@@ -193,11 +212,16 @@ def save_localizer(model: Localizer, path: Path) -> None:
     path.with_suffix(".json").write_text(json.dumps(asdict(model.spec), indent=2))
 
 
+def _tuples(value):
+    """JSON lists back to the spec's (nested) tuples."""
+    return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
+
+
 def load_localizer(path: Path) -> Localizer:
     """The model written by :func:`save_localizer` at ``path``, in eval mode."""
     path = Path(path)
     raw = json.loads(path.with_suffix(".json").read_text())
-    spec = LocalizerSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
+    spec = LocalizerSpec(**{k: _tuples(v) for k, v in raw.items()})
     model = Localizer(spec)
     with np.load(path.with_suffix(".npz")) as arrays:
         model.load_state_dict({k: torch.from_numpy(arrays[k]) for k in arrays.files})

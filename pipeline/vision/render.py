@@ -17,7 +17,9 @@ arrays written as PNG (PyBullet loads textures from files only).
 
 from __future__ import annotations
 
+import os
 import struct
+import sys
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -31,13 +33,21 @@ _SHAPES = {"box": "GEOM_BOX", "cylinder": "GEOM_CYLINDER", "sphere": "GEOM_SPHER
 
 
 class _LazyPyBullet:
-    """``pybullet``, imported on first use: importing it prints a build banner to stderr and
-    costs start-up time, which runs that render nothing (cached reruns, config errors) skip."""
+    """``pybullet``, imported on first use (start-up time that runs rendering nothing skip),
+    with the build banner its C extension prints to stderr on import silenced."""
 
     def __getattr__(self, name: str):
-        import pybullet
-
-        return getattr(pybullet, name)
+        if "pybullet" not in sys.modules:
+            sys.stderr.flush()
+            saved = os.dup(2)
+            try:
+                with open(os.devnull, "w") as null:
+                    os.dup2(null.fileno(), 2)
+                    import pybullet  # noqa: F401
+            finally:
+                os.dup2(saved, 2)
+                os.close(saved)
+        return getattr(sys.modules["pybullet"], name)
 
 
 pb = _LazyPyBullet()

@@ -108,3 +108,18 @@ def test_both_stems_downsample_by_four_and_the_schema_knows_the_smallest_frame(s
         assert model.encoder.stem(torch.zeros(1, 3, 96, 96)).shape[-2:] == (24, 24)
         assert before_last_stage(side) == (2, 2)        # every stage still halves a real map
         assert before_last_stage(side // 2) == (1, 1)   # smaller: the last stage sees one padded cell
+
+
+def test_the_anchored_head_mixes_landmark_centres_plus_offsets(tmp_path, frames: np.ndarray) -> None:
+    anchors = ((0.0, 0.0), (3.0, 0.0), (1.5, 2.6))
+    model = Localizer(LocalizerSpec(widths=(8, 16), feat_dim=16, anchors=anchors, offset_scale=0.5)).eval()
+    code = torch.tensor([[20.0, 0.0, 0.0, 1.0, -1.0, 0, 0, 0, 0],     # landmark 0, offset (0.5, -0.5)
+                         [0.0, 0.0, 0.0, 0.0, 0.0, 0, 0, 0, 0]])      # undecided: the centres' mean
+    xy = model.position(code)
+    torch.testing.assert_close(xy[0], torch.tensor([0.5, -0.5]), atol=1e-6, rtol=0)
+    torch.testing.assert_close(xy[1], torch.tensor([1.5, 2.6 / 3]), atol=1e-6, rtol=0)
+    assert model.codes(to_input(torch.from_numpy(frames))).shape == (5, 3 * 3 + 2)
+    save_localizer(model, tmp_path / "m")
+    loaded = load_localizer(tmp_path / "m")
+    assert loaded.spec == model.spec
+    np.testing.assert_array_equal(predict_poses(loaded, frames), predict_poses(model, frames))

@@ -160,32 +160,29 @@ def test_report_rows_verdicts_and_figures(artifact: Path) -> None:
     assert sec.paper_vs_ours["paper"].tolist() == [0.15, 10.41]
 
 
-def test_two_worker_processes_give_identical_bytes(artifact: Path, tmp_path: Path, monkeypatch) -> None:
-    monkeypatch.setattr(compute, "SPAWN_MIN_IMAGES", 0)   # spawn even for this tiny training
-    cfg = config(seeds=[0], max_epochs=1)
-    for workers in (1, 2):
-        run(tmp_path / f"w{workers}", artifact.parent / "landmarks", cfg, workers=workers)
-    for name in ("predictions.parquet", "generalisation.csv", "curves_posenet_seed0.csv", "atloc_seed0.npz",
-                 "checkpoints.json"):
-        assert (tmp_path / "w1" / name).read_bytes() == (tmp_path / "w2" / name).read_bytes(), name
-
-
-def test_training_logs_into_the_stages_mlflow_run(artifact: Path, tmp_path: Path) -> None:
+def test_spawned_workers_give_identical_bytes_and_log_into_the_stages_mlflow_run(
+        artifact: Path, tmp_path: Path, monkeypatch) -> None:
     import mlflow
 
+    monkeypatch.setattr(compute, "SPAWN_MIN_IMAGES", 0)   # spawn even for this tiny training
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     client = mlflow.MlflowClient(uri)
     experiment = client.create_experiment("t", artifact_location=(tmp_path / "artifacts").as_uri())
     run_id = client.create_run(experiment).info.run_id
     tracking = type("Tracking", (), {"uri": uri, "run_id": run_id, "log_metrics": lambda *a, **k: None})()
-    run(tmp_path / "out", artifact.parent / "landmarks", config(seeds=[0], variants=["posenet"]), workers=1,
-        tracking=tracking)
-    history = client.get_metric_history(run_id, "posenet_seed0-val_loss")
-    assert len(history) == 3 and len({m.step for m in history}) == 3
+    cfg = config(seeds=[0], max_epochs=2)
+    run(tmp_path / "w1", artifact.parent / "landmarks", cfg, workers=1)
+    run(tmp_path / "w2", artifact.parent / "landmarks", cfg, workers=2, tracking=tracking)
+    for name in ("predictions.parquet", "generalisation.csv", "curves_posenet_seed0.csv", "atloc_seed0.npz",
+                 "checkpoints.json"):
+        assert (tmp_path / "w1" / name).read_bytes() == (tmp_path / "w2" / name).read_bytes(), name
     keys = set(client.get_run(run_id).data.metrics)
-    assert {"posenet_seed0-train_loss", "posenet_seed0-beta", "posenet_seed0-gamma"} <= keys
-    assert any(k.startswith("posenet_seed0-lr") for k in keys)
-    assert client.list_artifacts(run_id, "checkpoints/posenet_seed0")
+    for name in ("atloc_seed0", "posenet_seed0"):   # both spawned trainings logged into the one run
+        history = client.get_metric_history(run_id, f"{name}-val_loss")
+        assert len(history) == 2 and len({m.step for m in history}) == 2
+        assert {f"{name}-train_loss", f"{name}-beta", f"{name}-gamma"} <= keys
+        assert any(k.startswith(f"{name}-lr") for k in keys)
+        assert client.list_artifacts(run_id, f"checkpoints/{name}")
     assert client.get_run(run_id).info.status == "RUNNING"   # the stage's tracker ends its own run
 
 

@@ -123,9 +123,13 @@ def train_job(job: Job, tick=None) -> dict[str, Any]:
             augmentation=Augmentation(a.brightness, a.contrast, a.colour, a.shift_px, a.noise_std),
             focal_px=float(ds.intrinsics["fx"]), seed=job.seed)
         m = cfg.model
+        anchors = {}
+        if m.anchors:  # the offsets' scale: their spread about the landmark each frame shows
+            offsets = split["train"][1][:, :2] - ds.landmarks[rows["train"]["landmark"].to_numpy()]
+            anchors = {"anchors": tuple(map(tuple, ds.landmarks.tolist())), "offset_scale": float(offsets.std())}
         spec = LocalizerSpec(attention=VARIANTS[job.variant][0], widths=tuple(m.widths), blocks=m.blocks,
                              feat_dim=m.feat_dim, pool_grid=m.pool_grid, dropout=m.dropout, stem=m.stem,
-                             xy_mean=mean, xy_scale=scale)
+                             xy_mean=mean, xy_scale=scale, **anchors)
         fit = fit_localizer(spec, data, settings, job.out / "lightning_logs", job.name, tick=tick,
                             tracking=job.tracking, accelerator=job.accelerator,
                             progress_bar=False if _TICKS is not None else None)

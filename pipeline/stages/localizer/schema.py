@@ -27,6 +27,7 @@ class ModelConfig:
     pool_grid: int = param(1, ge=1, le=8, doc="1: global average pooling (AtLoc); g: g x g average grid")
     dropout: float = param(0.5, ge=0.0, lt=1.0, doc="AtLoc's dropout rate")
     stem: str = "pool"
+    anchors: bool = False   # position as a mixture over the landmark centres (models.localizer)
 
     def problems(self):
         if len(self.widths) < 2:
