@@ -1,26 +1,34 @@
 # Dwell: the single source of every parameter.
-#   python -m pipeline                      -> target=report, experiment=paper (the whole paper)
-#   python -m pipeline target=<stage>       -> that stage and whatever it consumes
-#   python -m pipeline experiment=smoke     -> the seconds-long preset (tests, CI)
-# An experiment preset named E is the set of files conf/<stage>/E.yaml.
+#   dwell                                   -> target=report, experiment=paper (the whole paper)
+#   dwell target=<stage>                    -> that stage and whatever it consumes
+#   dwell experiment=smoke                  -> the seconds-long preset (tests, CI)
+#   dwell --help                            -> stages, main keys, presets
+# (`dwell` is the console script; `python -m pipeline` is the same program.)
+# The per-stage files conf/<stage>/<F>.yaml are chosen by `fidelity` (paper | smoke). An
+# experiment preset conf/experiment/<E>.yaml picks a fidelity and may set any value, like
+# the presets of lightning-hydra-template; it is merged last, so it wins over the stage files.
 defaults:
+  - _self_
   - paper: dissertation          # every number the dissertation reports (node `paper`)
   - world: default               # landmark / feedback-region layout shared by ch3 stages
+  - fidelity: paper              # set by the experiment preset
+  - optional relay_explorer: ${fidelity}
+  - optional nonholonomic: ${fidelity}
+  - optional landmarks: ${fidelity}
+  - optional localizer: ${fidelity}
+  - optional drift_data: ${fidelity}
+  - optional drift_pretrain: ${fidelity}
+  - optional adaptive: ${fidelity}
+  - report: ${fidelity}
+  - tracking: mlflow             # mlflow | none (conf/tracking/)
   - experiment: paper
-  - optional relay_explorer: ${experiment}
-  - optional nonholonomic: ${experiment}
-  - optional landmarks: ${experiment}
-  - optional localizer: ${experiment}
-  - optional drift_data: ${experiment}
-  - optional drift_pretrain: ${experiment}
-  - optional adaptive: ${experiment}
-  - report: ${experiment}
-  - _self_
+  - override hydra/help: dwell
+  - override hydra/job_logging: dwell
 
 target: report        # a stage name or a list of them
-force: false          # true, or a list of stage names to recompute
+force: false          # true, or a list of stage names to recompute (their report sections too)
 seed: 0               # every stage's seed interpolates this
-tracking: mlflow      # mlflow | none
+verbose: false        # true: third-party INFO logs (Lightning, matplotlib...) too
 runtime:              # how a run uses the machine; never part of a cache key (pipeline/runtime.py)
   workers: 0          # parallel worker processes (rendering, training); 0: one per available CPU
   threads: 0          # torch threads per process; 0: available CPUs / workers
@@ -30,8 +38,9 @@ sweep:                # what the multirun summary plots (pipeline.callbacks.Swee
   metrics: []         # e.g. [relay_explorer/dwell_bound_relay_s]; empty: the first metric
   x: null             # swept key on the x axis; null: the first swept key
 paths:
-  data: data          # the stage store
-  outputs: outputs    # Hydra run dirs, mlflow.db, reports/
+  root: ${oc.env:DWELL_ROOT,.}      # the checkout: `dwell` sets DWELL_ROOT to it unless you do
+  data: ${paths.root}/data          # the stage store
+  outputs: ${paths.root}/outputs    # Hydra run dirs, mlflow.db, reports/
 
 hydra:
   run:
@@ -39,7 +48,11 @@ hydra:
   sweep:
     dir: ${paths.outputs}/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
     subdir: ${hydra.job.num}
+  job:
+    name: dwell
   callbacks:
+    run_dir:
+      _target_: pipeline.callbacks.RunDirGuard
     tracking:
       _target_: pipeline.callbacks.TrackingSetup
     sweep_summary:

@@ -1,66 +1,109 @@
-"""``python -m pipeline [key=value ...]``: run ``target`` (default: the full report)."""
+"""``dwell [key=value ...]`` (or ``python -m pipeline``): run ``target`` (default: the
+full report). ``dwell --help`` lists the stages, the main keys and the presets."""
 
 from __future__ import annotations
 
+import json
+import logging
 import os
-import shutil
 import sys
 from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from hydra.errors import HydraException
+from hydra.errors import HydraException, MissingConfigException
 from omegaconf import DictConfig
 
-from pipeline import runner
+from pipeline import console, runner
+from pipeline.callbacks import RunDirGuard, SweepSummary
+from pipeline.codehash import ROOT
 from pipeline.errors import ConfigError, DwellError
+from pipeline.provenance import Invocation
+from pipeline.stage import Stage, registry
+from pipeline.suggest import did_you_mean, unknown_key_hint
+
+log = logging.getLogger("dwell")
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+def _needs(stage: Stage) -> str:
+    """What ``stage`` consumes; for inputs that depend on its config, with the defaults."""
+    if not callable(stage.inputs):
+        return ", ".join(stage.inputs)
+    try:
+        return ", ".join(runner.stage_inputs(stage, stage.schema())) + " (with its defaults)"
+    except Exception:  # noqa: BLE001 - a schema without defaults
+        return "depends on its config"
+
+
+def stage_help() -> str:
+    """The stages for ``--help``: name, description, what it consumes."""
+    stages = registry()
+    width = max(map(len, stages))
+    lines = ["== Stages (target=<stage> runs it and the stages it consumes) =="]
+    for name, st in sorted(stages.items()):
+        needs = _needs(st)
+        lines.append(f"  {name.ljust(width)}  {st.description}" + (f" (needs: {needs})" if needs else ""))
+    return "\n".join(lines)
+
+
+console.install()
+ROOT_ENV = "DWELL_ROOT"  # paths.root in conf/config.yaml
+
+
+@hydra.main(version_base="1.3", config_path=str(ROOT / "conf"), config_name="config")
 def main(cfg: DictConfig) -> None:
     hc = HydraConfig.get()
+    console.set_verbose(bool(cfg.get("verbose", False)))
+    multirun = hc.mode.name == "MULTIRUN"
     out = Path(hc.runtime.output_dir)
+    inv = Invocation(experiment=hc.runtime.choices["experiment"], overrides=tuple(hc.overrides.task),
+                     run_dir=out, sweep_dir=Path(hc.sweep.dir) if multirun else None)
     try:
-        results = runner.run(cfg, hc.runtime.choices["experiment"])
-    except ConfigError as err:
-        if hc.mode.name == "RUN":  # rejected before any work: leave nothing behind
-            _remove_run_dir(out, Path(cfg.paths.outputs))
-        print(f"config error: {err}", file=sys.stderr)
-        sys.exit(2)
-    except DwellError as err:
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(1)
+        results = runner.run(cfg, inv.experiment, inv)
+    except Exception as err:  # noqa: BLE001 - a sweep's other jobs go on; one line each
+        code = 2 if isinstance(err, ConfigError) else 1
+        if not multirun and not isinstance(err, DwellError):
+            raise  # a bug: the full traceback
+        message = f"{'config error' if code == 2 else 'error'}: {err}" if isinstance(err, DwellError) \
+            else f"error: {type(err).__name__}: {(str(err).splitlines() or [''])[0]}"
+        print(message, file=sys.stderr, flush=True)
+        if multirun:
+            if not isinstance(err, DwellError):
+                log.debug("job failed", exc_info=err)
+            (out / runner.JOB_ERROR).write_text(json.dumps({"exit_code": code, "error": message}))
+            return
+        if code == 2:  # rejected before any work: leave nothing behind
+            runner.remove_run_dir(out, Path(cfg.paths.outputs), RunDirGuard.existed)
+        sys.exit(code)
     runner.write_run_record(results, out / runner.RUN_RECORD)
 
 
-def _remove_run_dir(path: Path, outputs: Path) -> None:
-    """Delete Hydra's run dir for this job, then its parents up to ``outputs`` (inclusive)
-    that are left empty."""
-    shutil.rmtree(path, ignore_errors=True)
-    outputs = outputs.resolve()
-    for parent in path.resolve().parents:
-        if (parent != outputs and outputs not in parent.parents) or any(parent.iterdir()):
-            break
-        parent.rmdir()
-
-
 def composition_error(err: HydraException) -> str:
-    """One line for a Hydra composition error (unknown key, bad option, syntax)."""
+    """One line for a Hydra composition error (unknown key, bad option, syntax), with the
+    closest valid key or option where there is one."""
     cause = err.__cause__
     key = getattr(cause, "full_key", None)
     if key:
         rule = str(getattr(cause, "msg", cause)).strip().splitlines()[0]
-        return f"{key}: {rule} (a new key needs a leading +, e.g. +{key}=...)"
+        return f"{key}: {rule}{unknown_key_hint(cause)} (a new key needs a leading +, e.g. +{key}=...)"
+    if isinstance(err, MissingConfigException) and err.missing_cfg_file and err.options:
+        group, _, option = err.missing_cfg_file.rpartition("/")
+        return (f"{group}: no option {option!r} (options: {', '.join(err.options)})"
+                f"{did_you_mean(option, err.options)}")
     message = " ".join(str(err).split("Config search path")[0].split())
     override = getattr(err, "override", None)  # OverrideParseException: the offending override
     return f"{override}: {message}" if override else message
 
 
 def cli() -> None:
-    """Run :func:`main`, turning Hydra's multi-line composition errors into one line
-    (unless the user asked for full traces with HYDRA_FULL_ERROR=1)."""
+    """The ``dwell`` console script: :func:`main`, with paths anchored at the checkout
+    (``DWELL_ROOT``), Hydra's multi-line composition errors as one line (unless
+    HYDRA_FULL_ERROR=1 asks for full traces), the stages after ``--help``, a hint after an
+    unresolved ``--cfg`` print, and a sweep's exit status from its jobs."""
     traces = os.environ.get("HYDRA_FULL_ERROR") == "1"
     os.environ["HYDRA_FULL_ERROR"] = "1"  # let composition errors reach us, unformatted
+    os.environ.setdefault(ROOT_ENV, str(ROOT))  # anchor paths at the checkout, not the cwd
+    args = sys.argv[1:]
     try:
         main()
     except HydraException as err:
@@ -68,6 +111,14 @@ def cli() -> None:
             raise
         print(f"config error: {composition_error(err)}", file=sys.stderr)
         sys.exit(2)
+    except SystemExit:  # Hydra exits after printing --help
+        if "--help" in args or "-h" in args:
+            print(stage_help())
+        raise
+    if any(a in ("--cfg", "-c") or a.startswith("--cfg=") for a in args) and "--resolve" not in args:
+        print("# ${...} are interpolations; add --resolve to print their values", file=sys.stderr)
+    if SweepSummary.exit_code:
+        sys.exit(SweepSummary.exit_code)
 
 
 if __name__ == "__main__":

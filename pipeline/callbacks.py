@@ -2,34 +2,65 @@
 
 from __future__ import annotations
 
+import logging
+from pathlib import Path
 from typing import Any
 
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
-from pipeline.tracking import ensure_store, experiment_name, tracking_uri
+from pipeline.runner import existing_dirs
+
+log = logging.getLogger("dwell.sweep")
+
+
+class RunDirGuard(Callback):
+    """Note which directories on the way to the run dir exist before Hydra creates it, so
+    that a run rejected by validation removes only what it created itself
+    (:func:`pipeline.runner.remove_run_dir`): never a user's pre-created
+    ``paths.outputs`` or a mount point."""
+
+    existed: set[Path] = set()
+
+    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+        RunDirGuard.existed = existing_dirs(Path(config.hydra.run.dir))
 
 
 class TrackingSetup(Callback):
-    """Create the MLflow sqlite store and experiment before the jobs of a multirun start.
-
-    (A single run creates it lazily, only once a stage has been computed, so that a
-    run rejected by config validation writes nothing.)
-    """
+    """Open the sweep's parent run before the jobs of a multirun start (they nest their
+    invocation runs under it) and close it, with the sweep summary, at the end."""
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
-        if config.tracking != "none":
-            experiment = config.hydra.runtime.choices.experiment
-            ensure_store(tracking_uri(config.paths.outputs), experiment_name(experiment))
+        from pipeline.config import validate
+        from pipeline.errors import ConfigError
+        from pipeline.tracking import TrackingConfig, open_sweep
+
+        try:
+            cfg = validate(TrackingConfig, config.get("tracking", {}), "tracking")
+        except ConfigError:
+            return  # every job reports it
+        overrides = list(config.hydra.overrides.task)
+        open_sweep(cfg, Path(config.paths.outputs), config.hydra.runtime.choices.experiment,
+                   Path(config.hydra.sweep.dir), overrides)
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        from pipeline import sweep
+        from pipeline.tracking import close_sweep
+
+        sweep_dir = Path(config.hydra.sweep.dir)
+        artifacts = [p for p in (sweep_dir / sweep.SUMMARY, sweep_dir / "sweep_summary.png") if p.is_file()]
+        close_sweep(sweep_dir, SweepSummary.exit_code != 0, artifacts)
 
 
 class SweepSummary(Callback):
-    """At the end of a multirun, write ``sweep_summary.csv`` (one row per job: overrides and
-    stage metrics) and ``sweep_summary.png`` (``sweep.metrics`` against ``sweep.x``)."""
+    """At the end of a multirun, write ``sweep_summary.csv`` (one row per job: status,
+    overrides, stage metrics; a failed job's row has its error line) and
+    ``sweep_summary.png`` (``sweep.metrics`` against ``sweep.x``, finished jobs).
+    ``exit_code`` becomes the worst exit code of the jobs (the sweep's exit status)."""
+
+    exit_code = 0
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
-        from pathlib import Path
-
         from pipeline import sweep
 
         sweep_dir = Path(config.hydra.sweep.dir)
@@ -37,6 +68,12 @@ class SweepSummary(Callback):
         if df.empty:
             return
         df.to_csv(sweep_dir / sweep.SUMMARY, index=False)
-        metrics = list(config.sweep.metrics or sweep.default_metrics(df))
-        png = sweep.plot(df, metrics, config.sweep.x, sweep_dir / "sweep_summary")
-        print(f"sweep summary: {sweep_dir / sweep.SUMMARY}" + (f", plot: {png}" if png else ""))
+        done = df[df["status"] == "ok"]
+        metrics = list(config.sweep.metrics or sweep.default_metrics(done))
+        png = sweep.plot(done, metrics, config.sweep.x, sweep_dir / "sweep_summary") if len(done) else None
+        print(f"sweep summary: {sweep_dir / sweep.SUMMARY}" + (f", plot: {png}" if png else ""), flush=True)
+        failed = df[df["status"] != "ok"]
+        if len(failed):
+            log.warning("%d of %d jobs did not finish (see the status and error columns)",
+                        len(failed), len(df))
+            SweepSummary.exit_code = int(failed["exit_code"].fillna(1).max())

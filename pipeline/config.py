@@ -20,6 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from pipeline.errors import ConfigError
+from pipeline.suggest import unknown_key_hint
 
 T = TypeVar("T")
 
@@ -86,7 +87,8 @@ def validate(schema: type[T], node: DictConfig | Mapping[str, Any] | None, key: 
     except OmegaConfBaseException as err:
         sub = getattr(err, "full_key", None) or ""
         msg = str(getattr(err, "msg", None) or err).strip().splitlines()[0]
-        raise ConfigError(f"{key}.{sub}: {msg}" if sub else f"{key}: {msg}") from None
+        hint = unknown_key_hint(err)
+        raise ConfigError(f"{key}.{sub}: {msg}{hint}" if sub else f"{key}: {msg}{hint}") from None
     for problem in _bound_problems(obj, key):
         raise ConfigError(problem)
     return obj  # type: ignore[return-value]

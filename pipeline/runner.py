@@ -1,30 +1,39 @@
-"""Resolve a target into the stage graph and run it through the store (imperative shell)."""
+"""Resolve a target into the stage graph and run it through the store (imperative shell).
+
+Light on purpose: a fully cached run goes through here, the store, the tracker's record
+check and the report's publishing without importing torch, pandas, matplotlib or mlflow
+(stages import those inside the functions that compute or render).
+"""
 
 from __future__ import annotations
 
 import json
 import logging
-import platform
+import os
 import shutil
-import sys
-import tempfile
+import time
+import uuid
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from filelock import FileLock
 from omegaconf import DictConfig, ListConfig
-from tqdm.auto import tqdm
 
+from pipeline import console, provenance
 from pipeline import runtime as rt
 from pipeline.config import to_plain, validate
 from pipeline.errors import ConfigError
-from pipeline.stage import Stage, StageContext, registry
+from pipeline.provenance import Invocation
+from pipeline.stage import NoTracking, Stage, StageContext, registry, resolve
 from pipeline.store import Result, Store, stage_key
-from pipeline.tracking import make_tracker
+from pipeline.tracking import Tracker, TrackingConfig
 
 log = logging.getLogger("dwell")
+
+RUN_RECORD = "stages.json"  # in the Hydra run dir of a run that finished
+JOB_ERROR = "error.json"  # in the job dir of a multirun job that failed: exit_code, error
 
 
 @dataclass(frozen=True)
@@ -35,6 +44,8 @@ class Plan:
     configs: dict[str, Any]
     inputs: dict[str, tuple[str, ...]]
     runtime: rt.Runtime
+    tracking: TrackingConfig
+    forced: frozenset[str]
 
 
 def stage_inputs(stage: Stage, cfg: Any) -> tuple[str, ...]:
@@ -49,7 +60,8 @@ def _as_list(value: Any) -> list[str]:
 
 
 def plan(cfg: DictConfig, stages: Mapping[str, Stage]) -> Plan:
-    """Validate ``target`` and every needed stage config; no side effects."""
+    """Validate ``target``, every needed stage config, ``force``, ``runtime`` and
+    ``tracking``; no side effects."""
     order: list[str] = []
     configs: dict[str, Any] = {}
     inputs: dict[str, tuple[str, ...]] = {}
@@ -73,33 +85,43 @@ def plan(cfg: DictConfig, stages: Mapping[str, Stage]) -> Plan:
     for target in _as_list(cfg.target):
         visit(target, "target")
     force = cfg.get("force", False)
-    if not isinstance(force, bool):
+    if isinstance(force, bool):
+        forced = frozenset(order if force else ())
+    else:
         for name in _as_list(force):
             if name not in stages:
                 raise ConfigError(f"force: unknown stage {name!r} (known: {', '.join(sorted(stages))})")
+        forced = frozenset(_as_list(force))
     runtime = rt.resolve(validate(rt.RuntimeConfig, cfg.get("runtime", {}), "runtime"))
-    return Plan(order, configs, inputs, runtime)
+    tracking = validate(TrackingConfig, cfg.get("tracking", {}), "tracking")
+    return Plan(order, configs, inputs, runtime, tracking, forced)
 
 
-def _forced(cfg: DictConfig, name: str) -> bool:
-    force = cfg.get("force", False)
-    return force if isinstance(force, bool) else name in _as_list(force)
+def store_forced(stage: Stage, name: str, inputs: Sequence[str], forced: frozenset[str]) -> bool:
+    """Whether the store recomputes ``name``: it was named in ``force``, or it renders the
+    report sections of a stage that was (so that ``force=[x]`` re-renders x's section)."""
+    return name in forced or (stage.consumes_reports and bool(forced.intersection(inputs)))
 
 
-def _versions() -> dict[str, str]:
-    import numpy
-    return {"python": platform.python_version(), "numpy": numpy.__version__}
+def publish(src: Path, dest: Path, finalize=None) -> Path:
+    """Replace ``dest`` by a copy of ``src`` completed by ``finalize(copy)``. Readers never
+    see a half-written tree; parallel jobs publishing to one place take turns (the last one
+    wins); leftovers of a killed publisher are removed. Directories get the umask's mode."""
+    from filelock import FileLock
 
-
-def publish(src: Path, dest: Path) -> None:
-    """Replace ``dest`` by a copy of ``src``; readers never see a half-written tree, and
-    parallel jobs publishing to one place take turns (the last one wins)."""
     dest.parent.mkdir(parents=True, exist_ok=True)
     with FileLock(str(dest.parent / f".{dest.name}.lock")):
-        tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}-", dir=dest.parent))
+        for leftover in dest.parent.glob(f".{dest.name}.tmp-*"):  # we hold the lock: a dead publisher's
+            shutil.rmtree(leftover, ignore_errors=True)
+        tmp = dest.with_name(f".{dest.name}.tmp-{uuid.uuid4().hex[:8]}")
+        old = dest.with_name(f".{dest.name}.old")
         try:
-            shutil.copytree(src, tmp, dirs_exist_ok=True)
-            old = dest.with_name(f".{dest.name}.old")
+            shutil.copytree(src, tmp, copy_function=shutil.copyfile)
+            mode = 0o777 & ~_umask()  # not the store entry's mode (a temporary dir's 0700)
+            for d in [tmp, *(p for p in tmp.rglob("*") if p.is_dir())]:
+                d.chmod(mode)
+            if finalize is not None:
+                finalize(tmp)
             shutil.rmtree(old, ignore_errors=True)
             if dest.exists():
                 dest.rename(old)
@@ -108,9 +130,13 @@ def publish(src: Path, dest: Path) -> None:
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
+    return dest
 
 
-RUN_RECORD = "stages.json"
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def write_run_record(results: Mapping[str, Result], path: Path) -> None:
@@ -126,52 +152,120 @@ def timing_table(results: Sequence[Result]) -> str:
     rows = [("stage", "status", "wall_s", "key")]
     rows += [(r.stage, "cached" if r.cached else "computed", f"{r.wall_s:.2f}", r.key) for r in results]
     widths = [max(len(row[i]) for row in rows) for i in range(4)]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in rows]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
     return "\n".join(lines)
 
 
-def run(cfg: DictConfig, experiment: str) -> dict[str, Result]:
-    """Run ``cfg.target`` and its inputs; return each stage's store result."""
+def _iso(t: float | None) -> str | None:
+    return None if t is None else datetime.fromtimestamp(t, UTC).isoformat(timespec="seconds")
+
+
+def run_provenance(inv: Invocation, results: Mapping[str, Result], runtime: rt.Runtime,
+                   report: str) -> dict[str, Any]:
+    """What produced a published report: commit, date, overrides, each stage's key and
+    status (with when its artifact was computed), package versions, machine."""
+    git = provenance.git_state()
+    return {
+        "commit": git["commit"], "dirty": git["dirty"], "date": _iso(time.time()),
+        "experiment": inv.experiment, "report": report, "overrides": list(inv.overrides),
+        "result_overrides": provenance.result_overrides(inv.overrides),
+        "run_dir": str(inv.run_dir) if inv.run_dir else None,
+        "stages": [{"stage": r.stage, "key": r.key, "status": "cached" if r.cached else "computed",
+                    "wall_s": round(float(r.manifest.get("wall_s", r.wall_s)), 3),
+                    "computed_at": _iso(r.manifest.get("end_time"))} for r in results.values()],
+        "versions": provenance.versions(), "machine": provenance.machine(), "runtime": asdict(runtime),
+    }
+
+
+def run(cfg: DictConfig, experiment: str, invocation: Invocation | None = None) -> dict[str, Result]:
+    """Run ``cfg.target`` and its inputs; return each stage's store result. Prints the
+    timing table and where the report is."""
+    inv = invocation or Invocation(experiment)
     stages = registry()
     p = plan(cfg, stages)
     store = Store(cfg.paths.data)
-    tracker = make_tracker(cfg, experiment)
+    tracker = Tracker(p.tracking, cfg.paths.outputs, cfg.paths.data, inv)
     results: dict[str, Result] = {}
-    for name in p.order:
-        stage = stages[name]
-        config = to_plain(p.configs[name])
-        input_keys = {d: results[d].key + (f"/r{stages[d].report_version}" if stage.consumes_reports else "")
-                      for d in p.inputs[name]}
-        key = stage_key(name, config, input_keys, stage.version)
-        record = {"config": config, "inputs": input_keys, "version": stage.version,
-                  "versions": _versions(), "experiment": experiment}
-        stage_log = log.getChild(name)
-
-        def compute(tmp: Path, stage: Stage = stage, name: str = name, key: str = key,
-                    log: logging.Logger = stage_log) -> Mapping[str, Any]:
-            log.info("computing %s (key %s)", name, key)
-            ctx = StageContext(out=tmp, inputs={d: results[d].path for d in p.inputs[name]},
-                               log=log, progress=_progress(name), store=store, runtime=p.runtime)
-            return stage.compute(p.configs[name], ctx)
-
-        res = store.get_or_compute(name, key, record, compute, force=_forced(cfg, name))
-        stage_log.info("%s %s (key %s, %.2f s)", name, "cached" if res.cached else "computed",
-                       key, res.wall_s)
-        if not res.cached:
-            tracker.log_stage(name, key, config, res.manifest.get("metrics", {}), res.wall_s,
-                              stage.description)
-        if stage.publish_to:
-            publish(res.path, Path(cfg.paths.outputs) / stage.publish_to / experiment)
-        results[name] = res
-    print(timing_table(list(results.values())), file=sys.stdout, flush=True)
+    published: Path | None = None
+    try:
+        for name in p.order:
+            stage = stages[name]
+            results[name] = _run_stage(stage, stages, p, store, tracker, results, experiment)
+            if stage.publish_to:
+                report = provenance.report_name(experiment, inv.overrides)
+                facts = run_provenance(inv, results, p.runtime, report)
+                finish = resolve(stage.finalize) if stage.finalize else None
+                published = publish(results[name].path, Path(cfg.paths.outputs) / stage.publish_to / report,
+                                    (lambda tree, f=finish, facts=facts: f(tree, facts)) if finish else None)
+    except BaseException:
+        tracker.finish(failed=True)
+        raise
+    tracker.finish(report=published)
+    print(timing_table(list(results.values())), flush=True)
+    if published is not None:
+        print(f"report: {published / 'report.md'}", flush=True)
     return results
 
 
-def _progress(name: str):
-    def progress(iterable=None, **kwargs):
-        kwargs.setdefault("desc", name)
-        kwargs.setdefault("mininterval", 1.0)
-        kwargs.setdefault("dynamic_ncols", True)
-        return tqdm(iterable, **kwargs)
-    return progress
+def _run_stage(stage: Stage, stages: Mapping[str, Stage], p: Plan, store: Store, tracker: Tracker,
+               results: Mapping[str, Result], experiment: str) -> Result:
+    name = stage.name
+    config = to_plain(p.configs[name])
+    input_keys = {d: results[d].key + (f"/r{stages[d].report_version}/{stages[d].report_code(stage.run)}"
+                                       if stage.consumes_reports else "")
+                  for d in p.inputs[name]}
+    code = stage.code()
+    key = stage_key(name, config, input_keys, f"{stage.version}/{code}")
+    record = {"config": config, "inputs": input_keys, "version": stage.version, "code": code,
+              "versions": provenance.versions(), "experiment": experiment}
+    stage_log = log.getChild(name)
+    handle = None
+
+    def compute(tmp: Path) -> Mapping[str, Any]:
+        nonlocal handle
+        handle = tracker.start_stage(name, key, config, input_keys, stage.description)
+        stage_log.info("computing (key %s)", key)
+        ctx = StageContext(out=tmp, inputs={d: results[d].path for d in p.inputs[name]}, log=stage_log,
+                           progress=console.progress(name, stage_log), store=store, runtime=p.runtime,
+                           tracking=handle or NoTracking(), forced=p.forced)
+        return stage.compute(p.configs[name], ctx)
+
+    force = store_forced(stage, name, p.inputs[name], p.forced)
+    if force or store.manifest(name, key) is None:
+        tracker.connect()  # import mlflow and open its DB before the stage's clock starts
+    try:
+        res = store.get_or_compute(name, key, record, compute, force=force)
+    except BaseException as err:
+        tracker.end_stage(handle, name, key, None, error=err)
+        raise
+    if res.cached:
+        tracker.cached_stage(name, key, res.manifest, stage.description)
+        stage_log.debug("cached (key %s)", key)
+    else:
+        tracker.end_stage(handle, name, key, res.manifest)
+        stage_log.info("computed in %.1f s (key %s)", res.wall_s, key)
+    return res
+
+
+def remove_run_dir(path: Path, outputs: Path, existed: set[Path]) -> None:
+    """Undo Hydra's run dir of a rejected run: delete ``path`` and then each parent up to
+    ``outputs`` that this run created and left empty. A directory that existed before the
+    run (a user's ``paths.outputs``, a mount point) is never removed."""
+    path, outputs = path.resolve(), outputs.resolve()
+    if path in existed or (outputs != path and outputs not in path.parents):
+        return
+    shutil.rmtree(path, ignore_errors=True)
+    for parent in path.parents:
+        if parent in existed or (parent != outputs and outputs not in parent.parents):
+            break
+        try:
+            parent.rmdir()  # only if empty
+        except OSError:
+            break
+
+
+def existing_dirs(path: Path) -> set[Path]:
+    """``path`` and its ancestors that exist now (resolved)."""
+    path = Path(os.path.abspath(path))
+    return {p for p in [path, *path.parents] if p.is_dir()}

@@ -35,7 +35,7 @@ class RuntimeConfig:
 
     workers: int = param(0, ge=0, le=1024, doc="parallel worker processes; 0: one per available CPU")
     threads: int = param(0, ge=0, le=1024, doc="torch threads per process; 0: CPUs / workers")
-    device: str = "auto"
+    device: str = param("auto", doc="auto (cuda where torch sees a GPU), cpu or cuda")
     inference_batch: int = param(256, ge=1, le=65536, doc="frames per localizer forward pass")
 
     def problems(self):

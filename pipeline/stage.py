@@ -2,8 +2,11 @@
 
 A stage is a pure-ish function ``run(cfg, ctx) -> metrics`` that writes its artifacts
 into ``ctx.out``. It is declared once with :func:`register`, naming its config schema
-(a dataclass), the stages whose artifacts it consumes, and a code version string that
-is part of its cache key (bump it whenever the stage's output would change).
+(a dataclass) and the stages whose artifacts it consumes. Its cache key covers the
+source of the code behind ``run`` (:meth:`Stage.code`: its module, its schema's module
+and every project module they import, :mod:`pipeline.codehash`), so an edit recomputes
+it by itself; ``version`` is only a manual bump (e.g. for a change in a data file the
+code reads).
 
 A stage may also contribute a :class:`Section` to the report through ``report``.
 Everything here is free of Hydra and of the store; the shell (``pipeline.runner``)
@@ -26,6 +29,8 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from pipeline.codehash import code_hash
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -73,7 +78,9 @@ class StageContext:
     ``runtime`` holds the execution settings (workers, threads, device, inference
     batch): they may change how fast a stage runs, never what it writes, so they are
     outside every cache key (:mod:`pipeline.runtime`). ``tracking`` is the stage's
-    tracking run (:class:`NoTracking` describes the interface).
+    tracking run (:class:`NoTracking` describes the interface). ``forced`` names the
+    stages the run was told to recompute (``force=``), so that a stage caching
+    sub-artifacts of its own (the report's sections) recomputes them too.
     """
 
     out: Path
@@ -83,6 +90,7 @@ class StageContext:
     store: Any = None
     runtime: Runtime | None = None
     tracking: Any = NoTracking()
+    forced: frozenset[str] = frozenset()
 
 
 @dataclass
@@ -137,15 +145,29 @@ class Stage:
     run: RunFn | str
     # the consumed stages; a callable gets the validated config (the report uses this)
     inputs: tuple[str, ...] | Callable[[Any], Iterable[str]] = ()
+    # manual bump on top of the code hash (e.g. a change in a data file the code reads)
     version: str = "1"
     report: ReportFn | str | None = None
-    # bump when the report function's output changes (re-runs the report, not the stage)
+    # manual bump of the report section (its key already covers the presentation code)
     report_version: str = "1"
-    # the report stage: its key also covers the report_version of each input
+    # the report stage: its key also covers each input's report section code and version
     consumes_reports: bool = False
-    # copy the artifact to outputs/<publish_to>/<experiment>/ after every run (hit or not)
+    # copy the artifact to outputs/<publish_to>/<name>/ after every run (hit or not), where
+    # name is the experiment (+ a hash of the result-changing overrides); ``finalize``
+    # (tree, provenance) completes the copy before it is published
     publish_to: str | None = None
+    finalize: Callable[[Path, Mapping[str, Any]], None] | str | None = None
     description: str = ""
+
+    def code(self) -> str:
+        """Hash of the code behind ``run``: its module, the schema's module and every
+        project module they import (package ``__init__`` files included)."""
+        return code_hash([self.run, self.schema.__module__])
+
+    def report_code(self, renderer: Callable[..., Any] | str) -> str:
+        """Hash of the code behind this stage's report section as ``renderer`` (the
+        report stage's ``run``) draws it: presentation, schema and report modules."""
+        return code_hash([self.report, self.schema.__module__, renderer])
 
     def compute(self, cfg: Any, ctx: StageContext) -> Mapping[str, float]:
         """Run the stage (importing its compute module on first use)."""

@@ -1,7 +1,9 @@
 """Multirun summaries: one row per job (its overrides and its stages' metrics) and a plot.
 
-Columns: ``job``, one per override key (``relay_explorer.k_r_hat``), and one per stage
-metric named ``<stage>/<metric>`` (plus ``<stage>/cached``).
+Columns: ``job``, ``status`` (``ok``, ``failed``, or ``unfinished`` for a job that left
+neither record, e.g. killed), ``exit_code`` and ``error`` (the one-line error of a failed
+job), one per override key (``relay_explorer.k_r_hat``), and one per stage metric named
+``<stage>/<metric>`` (plus ``<stage>/cached``).
 """
 
 from __future__ import annotations
@@ -14,9 +16,10 @@ import pandas as pd
 import yaml
 
 from pipeline import plotting
-from pipeline.runner import RUN_RECORD
+from pipeline.runner import JOB_ERROR, RUN_RECORD
 
 SUMMARY = "sweep_summary.csv"
+STATUS_COLUMNS = ("job", "status", "exit_code", "error")
 
 
 def _parse(value: str):
@@ -27,26 +30,32 @@ def _parse(value: str):
 
 
 def collect(sweep_dir: Path) -> pd.DataFrame:
-    """Rows for every job dir under ``sweep_dir`` that finished (has a run record)."""
+    """One row per job dir under ``sweep_dir`` (a dir Hydra wrote overrides into)."""
     rows = []
-    for job in sorted((p for p in sweep_dir.iterdir() if p.is_dir()), key=lambda p: p.name):
+    for job in sorted((p for p in sweep_dir.iterdir() if p.is_dir()), key=lambda p: (len(p.name), p.name)):
         record_file, overrides_file = job / RUN_RECORD, job / ".hydra" / "overrides.yaml"
-        if not record_file.exists() or not overrides_file.exists():
+        if not overrides_file.exists():
             continue
-        row: dict = {"job": job.name}
+        row: dict = {"job": job.name, "status": "unfinished", "exit_code": None, "error": ""}
         for item in yaml.safe_load(overrides_file.read_text()) or []:
             key, _, value = str(item).lstrip("+~").partition("=")
             row[key] = _parse(value)
-        for stage, rec in json.loads(record_file.read_text()).items():
-            row[f"{stage}/cached"] = rec["cached"]
-            row.update({f"{stage}/{m}": v for m, v in rec["metrics"].items()})
+        if record_file.exists():
+            row.update(status="ok", exit_code=0)
+            for stage, rec in json.loads(record_file.read_text()).items():
+                row[f"{stage}/cached"] = rec["cached"]
+                row.update({f"{stage}/{m}": v for m, v in rec["metrics"].items()})
+        elif (job / JOB_ERROR).exists():
+            failure = json.loads((job / JOB_ERROR).read_text())
+            row.update(status="failed", exit_code=failure["exit_code"], error=failure["error"])
         rows.append(row)
     return pd.DataFrame(rows)
 
 
 def swept_keys(df: pd.DataFrame) -> list[str]:
     """Override columns whose value differs between jobs (metric columns are ``stage/name``)."""
-    return [c for c in df.columns if c != "job" and "/" not in c and df[c].astype(str).nunique() > 1]
+    return [c for c in df.columns
+            if c not in STATUS_COLUMNS and "/" not in c and df[c].astype(str).nunique() > 1]
 
 
 def plot(df: pd.DataFrame, metrics: Sequence[str], x: str | None, path: Path) -> Path | None:

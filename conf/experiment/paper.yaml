@@ -1,2 +1,4 @@
 # @package _global_
-# Full fidelity: every stage reads conf/<stage>/paper.yaml (the paper's parameters).
+# The whole paper at full fidelity (the default).
+defaults:
+  - override /fidelity: paper

@@ -1,8 +1,7 @@
-"""Stage ``report``: gather every chapter's Section into ``outputs/reports/<experiment>/``.
+"""Rendering of the report: each stage's Section into the store, then the report tree.
 
-Layout (DESIGN.md, results contract): ``report.md``, ``summary.json``,
-``tables/<name>.csv`` + ``.md``, ``figures/<name>.png`` + ``.pdf``, and the
-cross-chapter tables ``theory_audit.csv`` and ``paper_vs_ours.csv``.
+The published copy gets its provenance and the deviations notes in
+:mod:`pipeline.stages.report.publish`.
 """
 
 from __future__ import annotations
@@ -10,13 +9,13 @@ from __future__ import annotations
 import json
 import math
 import shutil
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
 from pipeline import plotting
+from pipeline.artifacts import read_csv, read_json
 from pipeline.config import validate
 from pipeline.stage import (
     AUDIT_COLUMNS,
@@ -27,33 +26,11 @@ from pipeline.stage import (
     Section,
     Stage,
     StageContext,
-    register,
     registry,
 )
+from pipeline.stages.report.markdown import frame as _markdown_table
+from pipeline.stages.report.schema import DEVIATIONS, SECTIONS, VERSION, ReportConfig
 from pipeline.store import MANIFEST, stage_key
-
-
-@dataclass
-class ReportConfig:
-    # stages whose sections to include; empty = every registered stage with a report
-    sections: list[str] = field(default_factory=list)
-    paper: dict[str, Any] = field(default_factory=dict)  # interpolated from the `paper` node
-
-    def problems(self):
-        known = registry()
-        for name in self.sections:
-            if name not in known or known[name].report is None:
-                yield "sections", f"{name!r} is not a stage with a report section"
-
-
-def _inputs(cfg: ReportConfig) -> tuple[str, ...]:
-    if cfg.sections:
-        return tuple(cfg.sections)
-    return tuple(name for name, st in registry().items() if st.report is not None)
-
-
-def _markdown_table(df: pd.DataFrame) -> str:
-    return df.to_markdown(index=False, floatfmt=".4g")
 
 
 def relative_diff(paper: float, ours: float) -> float:
@@ -79,10 +56,6 @@ def _check_columns(df: pd.DataFrame, columns: tuple[str, ...], defaults: dict[st
     if missing:
         raise ValueError(f"{stage}: {what} lacks columns {missing}")
     return df.assign(**{c: v for c, v in defaults.items() if c not in df.columns})
-
-
-SECTIONS = "report_sections"  # store namespace of the rendered sections
-VERSION = "2"  # of this module's output: keys both the rendered sections and the report
 
 
 def render_section(stage: str, sec: Section, out: Path) -> None:
@@ -120,7 +93,7 @@ def assemble(section_dirs: list[Path], out: Path) -> dict:
     tables_dir, figures_dir = out / "tables", out / "figures"
     tables_dir.mkdir(parents=True, exist_ok=True)
     figures_dir.mkdir(parents=True, exist_ok=True)
-    metas = sorted(((json.loads((d / "section.json").read_text()), d) for d in section_dirs),
+    metas = sorted(((read_json(d / "section.json"), d) for d in section_dirs),
                    key=lambda m: (m[0]["chapter"], m[0]["order"]))
     seen: set[str] = set()
     audits, pvo, summary = [], [], {}
@@ -146,11 +119,11 @@ def assemble(section_dirs: list[Path], out: Path) -> dict:
             md += [f"### `{name}`", "", meta["captions"].get(name, ""), "",
                    f"![{name}](figures/{name}.png)", ""]
         if meta["deviations"]:
-            links = ", ".join(f"[{x}](../../../docs/deviations/{x})" for x in meta["deviations"])
+            links = ", ".join(f"[{x}]({DEVIATIONS}/{x})" for x in meta["deviations"])
             md += [f"Deviations from the dissertation that apply: {links}.", ""]
         for name, rows in (("audit.csv", audits), ("paper_vs_ours.csv", pvo)):
             if (d / name).exists():
-                rows.append(pd.read_csv(d / name).assign(stage=stage))
+                rows.append(read_csv(d / name).assign(stage=stage))
         summary[stage] = meta["summary"]
     audit = (pd.concat(audits, ignore_index=True) if audits
              else pd.DataFrame(columns=[*AUDIT_COLUMNS, *AUDIT_DEFAULTS]))
@@ -174,29 +147,29 @@ def _truthy(value: object) -> bool:
 
 
 def run(cfg: ReportConfig, ctx: StageContext) -> dict[str, float]:
-    """Render each input's section (cached in the store by stage key, report_version and
-    the paper values it prints, so a change to one chapter re-renders only that chapter),
-    then assemble."""
+    """Render each input's section, then assemble. A section is cached in the store under
+    a key of the stage's key, the code that draws it (presentation, schema and this
+    module, :meth:`Stage.report_code`), its report_version and the paper values it prints,
+    so a change to one chapter re-renders only that chapter; ``force`` naming the stage
+    (or the report) renders it again."""
     stages = registry()
     section_dirs = []
     for name in ctx.progress(list(ctx.inputs), desc="report"):
         stage, path = stages[name], ctx.inputs[name]
 
         def render(tmp: Path, stage: Stage = stage, path: Path = path, name: str = name) -> dict:
-            manifest = json.loads((path / MANIFEST).read_text())
-            stage_cfg = validate(stage.schema, manifest["config"], name)
+            stage_cfg = validate(stage.schema, read_json(path / MANIFEST)["config"], name)
             render_section(name, stage.section(stage_cfg, path, cfg.paper), tmp)
             return {}
 
         ns = f"{SECTIONS}/{name}"
+        code = stage.report_code(run)
         key = stage_key(ns, {"report_version": stage.report_version, "paper": cfg.paper},
-                        {name: path.name}, VERSION)
-        section_dirs.append(ctx.store.get_or_compute(ns, key, {"input": path.name}, render).path)
+                        {name: path.name}, f"{VERSION}/{code}")
+        force = name in ctx.forced or "report" in ctx.forced
+        section_dirs.append(ctx.store.get_or_compute(ns, key, {"input": path.name, "code": code}, render,
+                                                     force=force).path)
     summary = assemble(section_dirs, ctx.out)
     return {"sections": float(len(section_dirs)), "audit_checks": float(summary["theory_audit"]["checks"]),
             "audit_failing": float(len(summary["theory_audit"]["failing"]))}
 
-
-STAGE = register(Stage(name="report", schema=ReportConfig, run=run, inputs=_inputs, version=VERSION,
-                       consumes_reports=True, publish_to="reports",
-                       description="tables, figures and paper-vs-ours for every chapter"))

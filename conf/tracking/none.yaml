@@ -1,0 +1,2 @@
+# No tracking: nothing is logged, mlflow is never imported.
+backend: none

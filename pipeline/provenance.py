@@ -1,0 +1,122 @@
+"""What produced a result: commit, overrides, package versions, machine.
+
+Read by the report's provenance block, by the tracking tags and by the rule that names
+the report directory (:func:`report_name`). Cheap: no third-party import, one ``git``
+call per process.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import platform
+import shutil
+import subprocess
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from pipeline.codehash import ROOT
+
+# top-level config keys that change how or where a run works, never what it computes:
+# overriding them does not make a new report directory
+NOT_RESULTS = ("runtime", "tracking", "verbose", "force", "paths", "target", "experiment", "sweep",
+               "hydra")
+# distributions whose versions a report lists
+DISTRIBUTIONS = ("numpy", "scipy", "pandas", "torch", "lightning", "matplotlib", "pybullet",
+                 "hydra-core", "omegaconf", "mlflow-skinny")
+OVERRIDE_HASH_LENGTH = 8
+
+
+def override_key(override: str) -> str:
+    """The key an override sets: ``+a.b=1`` -> ``a.b``, ``hydra/launcher=local`` ->
+    ``hydra/launcher``, ``~a`` -> ``a``."""
+    return override.lstrip("+~").partition("=")[0]
+
+
+def result_overrides(overrides: Iterable[str]) -> list[str]:
+    """The overrides that may change a result (sorted): every one whose top-level key is
+    not in :data:`NOT_RESULTS`."""
+    return sorted(o for o in overrides
+                  if override_key(o).replace("/", ".").split(".")[0] not in NOT_RESULTS)
+
+
+def overrides_hash(overrides: Iterable[str]) -> str:
+    return hashlib.sha256("\n".join(result_overrides(overrides)).encode()).hexdigest()[:OVERRIDE_HASH_LENGTH]
+
+
+def report_name(experiment: str, overrides: Iterable[str]) -> str:
+    """``<experiment>`` when no override changes a result, else
+    ``<experiment>+<short hash of those overrides>``."""
+    return f"{experiment}+{overrides_hash(overrides)}" if result_overrides(overrides) else experiment
+
+
+def _git(*args: str, root: Path) -> str | None:
+    try:
+        res = subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return res.stdout.strip() if res.returncode == 0 else None
+
+
+@functools.cache
+def git_state(root: Path = ROOT) -> dict[str, Any]:
+    """``{"commit": sha or None, "dirty": bool or None}`` of the checkout at ``root``
+    (dirty: tracked files differ from the commit; untracked files do not count)."""
+    commit = _git("rev-parse", "HEAD", root=root)
+    status = _git("status", "--porcelain", "--untracked-files=no", root=root) if commit else None
+    return {"commit": commit, "dirty": None if status is None else bool(status)}
+
+
+def versions() -> dict[str, str]:
+    """Python and the installed version of each of :data:`DISTRIBUTIONS` (read from the
+    package metadata, nothing imported)."""
+    found = {"python": platform.python_version()}
+    for dist in DISTRIBUTIONS:
+        try:
+            found[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            continue
+    return found
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.partition(":")[2].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+@functools.cache
+def machine() -> dict[str, Any]:
+    """CPU model and count, OS, and the GPUs ``nvidia-smi`` lists (none without it)."""
+    from pipeline.runtime import available_cpus
+
+    gpus: list[str] = []
+    if shutil.which("nvidia-smi"):
+        try:
+            out = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"],
+                                 capture_output=True, text=True, timeout=10).stdout
+            gpus = [g.strip() for g in out.splitlines() if g.strip()]
+        except (OSError, subprocess.SubprocessError):
+            pass
+    return {"cpu": _cpu_model(), "cpus": available_cpus(), "os": platform.platform(terse=True),
+            "gpus": gpus}
+
+
+@dataclass(frozen=True)
+class Invocation:
+    """One ``python -m pipeline`` call: the preset, the command-line overrides, Hydra's run
+    directory and, in a multirun, the sweep directory."""
+
+    experiment: str
+    overrides: tuple[str, ...] = ()
+    run_dir: Path | None = None
+    sweep_dir: Path | None = None
+    started: float = field(default_factory=time.time)

@@ -1,0 +1,25 @@
+"""Report directory names and the facts a report's provenance is built from."""
+
+from pipeline import provenance as pv
+
+
+def test_only_result_changing_overrides_name_a_new_report_directory():
+    execution = ["runtime.workers=2", "tracking=none", "tracking.uri=sqlite:///x.db", "hydra/launcher=local",
+                 "hydra.launcher.n_jobs=2", "paths.data=/d", "force=true", "verbose=true", "target=report",
+                 "experiment=smoke", "sweep.x=a"]
+    assert pv.report_name("smoke", execution) == "smoke"
+    a = pv.report_name("smoke", ["relay_explorer.k_r=0.5", "seed=1", *execution])
+    assert a == pv.report_name("smoke", ["seed=1", "relay_explorer.k_r=0.5"])  # order does not matter
+    assert a.startswith("smoke+") and len(a) == len("smoke+") + pv.OVERRIDE_HASH_LENGTH
+    assert a != pv.report_name("smoke", ["relay_explorer.k_r=0.6", "seed=1"])
+    assert pv.result_overrides(["+extra.key=1", "~report.paper", "runtime.threads=4"]) == [
+        "+extra.key=1", "~report.paper"]
+
+
+def test_git_state_versions_and_machine(tmp_path):
+    git = pv.git_state()
+    assert len(git["commit"]) == 40 and isinstance(git["dirty"], bool)
+    assert pv.git_state(tmp_path) == {"commit": None, "dirty": None}  # not a checkout
+    versions = pv.versions()
+    assert {"python", "numpy", "hydra-core"} <= set(versions)
+    assert pv.machine()["cpus"] >= 1
