@@ -18,9 +18,11 @@ e_tilde_M_r: ${paper.ch2.relay.e_tilde_M_r}  # m, Section 2.3.1, Remark 2.2
 region:                                     # feedback region F (Section 2.4.1); x_goal of (2-57) = center
   center: ${paper.ch2.relay.feedback_region.center}
   radius: ${paper.ch2.relay.feedback_region.radius}
-k_vrd: 2.0                # (2-56)/(2-57) gain, omitted by the paper; tuned to the Figure 2-3 event times
-turn_radius: 0.8          # m, the relay "reaches" the leader and turns back (Section 2.4), <= R_com; ours
-x_r_init: [5.15, -5.15]   # m, x_r(t_0) in F (Assumption 2.6); ours, 0.5 m from the centre toward the leader
+# CALIBRATED, not from the paper: k_vrd, turn_radius and x_r_init were chosen on the
+# `calibration` grid below to minimise the event-time MAE against Figure 2-3 (deviations ch2.md 7)
+k_vrd: 2.0                # (2-56)/(2-57) gain, omitted by the paper; calibrated
+turn_radius: 0.8          # m, the relay "reaches" the leader and turns back (Section 2.4), <= R_com; calibrated
+x_r_init: [5.3, -5.3]     # m, x_r(t_0) in F (Assumption 2.6); calibrated, 0.28 m from the centre toward the leader
 c_r: 0.0                  # Lipschitz constant of f_r = 0 (Section 2.4), lambda_r_tilde = 2 c_r + 1 (2-31)
 
 # --- explorer agents: (2-2), (2-11), (2-17), (2-19), Table 2-1 ---
@@ -48,3 +50,10 @@ disturbance:              # Assumption 2.2: bounded sum of sinusoids (pipeline/s
 
 montecarlo:               # issue 7 section 3: N seeded disturbance draws in one vectorised batch
   draws: 1000
+
+calibration:              # the grid of the three calibrated values (table ch2_calibration: one at a time;
+                          # python -m pipeline.stages.relay_explorer.calibrate: every combination)
+  k_vrd: [1.0, 1.5, 2.0, 3.0, 4.0, 8.0]
+  turn_radius: [0.4, 0.6, 0.8, 1.0, 1.2, 1.5]   # m, <= R_com
+  x_r_init: [[5.5, -5.5], [5.3, -5.3], [5.15, -5.15], [5.0, -5.0], [4.8, -4.8], [4.5, -4.5]]  # m, in F
+  search_draws: 2         # tuning disturbance draws per grid point (stream 2: not the reported runs)

@@ -47,6 +47,24 @@ def relay_estimation_growth(dt_u: np.ndarray | float, c_r: float, d_r_bar: float
     return np.sqrt(d_r_bar ** 2 / lam * np.expm1(lam * np.asarray(dt_u, float)))
 
 
+def relay_estimation_drift_ratio(t: np.ndarray, e_tilde_norm: np.ndarray, phi_r: np.ndarray,
+                                 d_r_bar: float) -> np.ndarray:
+    """``max ||e~_r(t)|| / (d_r_bar (t - t_l^u))`` over the loss-of-feedback steps, per draw.
+
+    With ``f_r = 0`` (Section 2.4) the observer (2-6) receives the plant's input, so (2-22)
+    reduces to ``e~_r' = d_r`` and ``||e~_r(t)|| <= d_r_bar (t - t_l^u)`` (the estimate is exact
+    at the last feedback instant, or at ``t_0``): a ratio above 1 means the estimator run is
+    not (2-6). ``t`` (T,), ``e_tilde_norm`` and ``phi_r`` (T, B); 0 where feedback never drops.
+    """
+    idx = np.arange(len(t))[:, None]
+    last_fb = np.maximum.accumulate(np.where(phi_r, idx, 0), axis=0)  # t_0: exact estimate
+    elapsed = t[:, None] - t[last_fb]
+    lost = ~phi_r & (elapsed > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(lost, e_tilde_norm / (d_r_bar * elapsed), 0.0)
+    return ratio.max(axis=0)
+
+
 def leader_dwell_bound(c_e: float, d_0_bar: float, e_tilde_M_e: float, e_tilde_m_e: float) -> float:
     """Maximum loss-of-communication dwell time of the leader, (2-42).
 
@@ -148,9 +166,10 @@ class Ch2Theory:
                 "leader": leader_dwell_bound(self.c_e, self.d_0_bar, self.e_tilde_M_e, self.e_tilde_m_e)}
 
 
-def _row(check: str, equation: str, value: float, requirement: str, holds: bool, note: str = "") -> dict:
+def _row(check: str, equation: str, value: float, requirement: str, holds: bool, note: str = "",
+         by_construction: bool = False) -> dict:
     return {"check": check, "equation": equation, "value": float(value), "requirement": requirement,
-            "holds": bool(holds), "note": note}
+            "holds": bool(holds), "note": note, "by_construction": by_construction}
 
 
 def theory_audit(th: Ch2Theory, observed: Mapping[str, float]) -> list[dict]:
@@ -160,7 +179,12 @@ def theory_audit(th: Ch2Theory, observed: Mapping[str, float]) -> list[dict]:
     ``c_e_observed``, ``c2_observed``, ``explorer_speed_max``, ``v_e_max``,
     ``relay_init_in_region`` (0/1), ``disturbance_max_ratio`` (max over agents of
     ``bound / d_bar``), ``literal_et_max`` (max_t ||e~_0|| of a run with the literal
-    ``x^2`` plant) and ``plant_drift_literal`` (0/1, the plant of the main run).
+    ``x^2`` plant), ``plant_drift_literal`` (0/1, the plant of the main run),
+    ``aim_offset_max`` (max over the (2-56) legs of ``||x^_0|| / k_vrd``), ``turn_radius`` and
+    ``relay_estimator_ratio`` (:func:`relay_estimation_drift_ratio` of the run).
+
+    Each row says whether it can fail at all (``by_construction``): a value taken from the
+    run, or a bound the disturbance generator enforces, holds whatever the config.
     """
     dw, g = th.dwell_bounds(), th.graph()
     lam_hat, lam_tilde = 2 * th.k_r_hat, 2 * th.c_r + 1
@@ -168,14 +192,22 @@ def theory_audit(th: Ch2Theory, observed: Mapping[str, float]) -> list[dict]:
     return [
         _row("relay dwell prefactor: printed 1/lambda_r_hat vs derived 1/lambda_r_tilde", "(2-31) vs (2-35)",
              lam_tilde / lam_hat, "= 1 (the two prefactors agree)", math.isclose(lam_hat, lam_tilde),
-             f"lambda_r_hat = {lam_hat:g}, lambda_r_tilde = {lam_tilde:g}; "
-             "solving (2-35) gives 1/lambda_r_tilde"),
+             f"lambda_r_hat = {lam_hat:g}, lambda_r_tilde = {lam_tilde:g}; solving (2-35) gives "
+             "1/lambda_r_tilde. With Table 2-1's k_r_hat = 0.5 they agree only at c_r = 0, which "
+             "Theorem 2.3 excludes (row 'c_r > 0')"),
+        _row("c_r > 0", "Theorem 2.3, (2-31)", th.c_r, "> 0", th.c_r > 0,
+             "Theorem 2.3 takes c_r > 0; f_r = 0 (Section 2.4) makes c_r = 0 exact, and any c_r > 0 "
+             "makes lambda_r_tilde = 2 c_r + 1 > 1 = lambda_r_hat, so (2-31) and (2-35) disagree"),
         _row("e_hat_M_r < e_M_r", "(2-35)", th.e_M_r - th.e_hat_M_r, "> 0", th.e_M_r > th.e_hat_M_r,
              "otherwise (2-35) admits no loss of feedback"),
         _row("e_tilde_M_e > e_tilde_m_e", "Theorem 2.5, (2-42)", th.e_tilde_M_e - th.e_tilde_m_e, "> 0",
              th.e_tilde_M_e > th.e_tilde_m_e, "Table 2-1 gives 0.05 for both: the (2-42) bound is 0 s"),
         _row("e_tilde_M_e > e_tilde_M_r", "text after (2-45)", th.e_tilde_M_e - th.e_tilde_M_r, "> 0",
              th.e_tilde_M_e > th.e_tilde_M_r, "Table 2-1 gives 0.05 < 0.13"),
+        _row("e_tilde_M_r <= e_tilde_m_e", "Theorem 2.5 at a service, 2.2.3",
+             th.e_tilde_m_e - th.e_tilde_M_r, ">= 0", th.e_tilde_M_r <= th.e_tilde_m_e,
+             "the reset x^_0 = x^_r + x_r0 hands the relay's error to the leader (e~_0 = e~_r), which "
+             "Theorem 2.5 then needs within e~_m,e at t_m^u; Table 2-1 allows the relay 0.13 > 0.05"),
         _row("e_tilde_M_r + e_tilde_M_e <= R_com", "Remark 2.2", th.e_tilde_M_r + th.e_tilde_M_e,
              f"<= R_com = {th.R_com:g} m", th.e_tilde_M_r + th.e_tilde_M_e <= th.R_com),
         _row("leader dwell bound is positive", "(2-42)", dw["leader"], "> 0 s", dw["leader"] > 0),
@@ -187,6 +219,18 @@ def theory_audit(th: Ch2Theory, observed: Mapping[str, float]) -> list[dict]:
         _row("leader switching within the dwell bound", "(2-42)", observed["leader_loss_max_s"],
              f"<= {dw['leader']:.3g} s", observed["leader_loss_max_s"] <= dw["leader"],
              "observed longest loss-of-communication interval"),
+        _row("(2-56) aims within turn_radius of the leader", "(2-56)", observed["aim_offset_max"],
+             f"<= turn_radius = {observed['turn_radius']:g} m",
+             observed["aim_offset_max"] <= observed["turn_radius"],
+             "the printed numerator x^_0 + k_vrd (x^_0 - x_rd) heads for (1 + 1/k_vrd) x^_0, "
+             "||x^_0|| / k_vrd beyond the leader (max over the outbound legs); the relay turns back only "
+             "within turn_radius, so a larger offset lets it pass the leader and never return"),
+        _row("relay estimator is the observer (2-6)", "Section 2.4.1 vs (2-6), (2-22)",
+             observed["relay_estimator_ratio"], "<= 1: ||e~_r|| <= d_r_bar (t - t_l^u)",
+             observed["relay_estimator_ratio"] <= 1 + 1e-6,
+             "Section 2.4.1 runs the estimator of its ref. [57], which the dissertation does not give; we "
+             "run (2-6) with f_r = 0, for which (2-22) is e~_r' = d_r: the row checks the run's e~_r "
+             "against it"),
         _row("k_ef_hat > c_1 / Lambda_min", "Theorem 2.6", th.k_ef_hat * g["norm_L"] - th.c_1, "phi > 0",
              th.k_ef_hat * g["norm_L"] > th.c_1,
              f"Lambda_min = ||L x I|| = {g['norm_L']:g} as the paper defines it"),
@@ -199,13 +243,15 @@ def theory_audit(th: Ch2Theory, observed: Mapping[str, float]) -> list[dict]:
         _row("relay starts in the feedback region", "Assumption 2.6", observed["relay_init_in_region"], "= 1",
              bool(observed["relay_init_in_region"])),
         _row("disturbances bounded by d_bar", "Assumption 2.2", observed["disturbance_max_ratio"], "<= 1",
-             observed["disturbance_max_ratio"] <= 1 + 1e-12, "sum-of-sinusoid amplitudes"),
+             observed["disturbance_max_ratio"] <= 1 + 1e-12,
+             "sum-of-sinusoid amplitudes sum to fill * d_bar <= d_bar", by_construction=True),
         _row("c_e is a Lipschitz constant of x^2 on the run", "(2-23), (2-42)", observed["c_e_observed"],
              f"<= c_e = {th.c_e:g}", observed["c_e_observed"] <= th.c_e,
              "max_t ||x_0 + x^_0||_inf" + ("" if literal else "; with plant_drift=estimate the drift "
                                             "cancels in (2-23), so any c_e >= 0 is valid for the plant")),
         _row("c_2 bounds ||N_d||", "(2-21), (2-50)", observed["c2_observed"], "taken from the run", True,
-             "c_2 = max_t ||N_d(t)||, N_d = -(x^_0' + p_i') with the rotating body-frame offsets"),
+             "c_2 = max_t ||N_d(t)||, N_d = -(x^_0' + p_i') with the rotating body-frame offsets",
+             by_construction=True),
         _row("explorer speed within v_e_max", "Table 2-1, Assumption 2.7", observed["explorer_speed_max"],
              f"<= {observed['v_e_max']:g} m/s", observed["explorer_speed_max"] <= observed["v_e_max"]),
         _row("literal x^2 plant keeps e~_0 within e_tilde_M_e", "(2-2) with f_e = x^2, (2-42)",

@@ -11,12 +11,17 @@ to the relay's estimate at each leg switch. Feedback (``phi_r = a_r``) is availa
 the relay's true position is in the region; entering it resets ``x^_r = x_r`` (2.2.3).
 The leader is serviced (``phi_e`` rises to ``a_e``) when ``||x_r0|| <= R_com``
 (Assumption 2.4), which resets ``x^_0 = x^_r + x_r0`` (2.2.3).
+
+The relay's free design values (``k_vrd``, ``turn_radius``, ``x_r_init``) may be given per
+draw, so a sensitivity study or a calibration grid is one batched run.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -60,14 +65,22 @@ def follower_control(xhf: np.ndarray, xh0: np.ndarray, p: np.ndarray, laplacian:
     return -k_ef * (laplacian @ z) + k_ef * (xh0[:, None, :] - z)
 
 
-def desired_velocity_outbound(xh0: np.ndarray, xrd: np.ndarray, v_max: float, k_vrd: float) -> np.ndarray:
+def desired_velocity_outbound(xh0: np.ndarray, xrd: np.ndarray, v_max: float,
+                              k_vrd: float | np.ndarray) -> np.ndarray:
     """(2-56) as printed: ``v_max * u / ||u||`` with ``u = x^_0 + k_vrd (x^_0 - x_rd)``.
 
-    ``u`` points from ``x_rd`` to ``(1 + 1/k_vrd) x^_0``, so the relay heads for a point
-    beyond the leader along the ray from the origin (see docs/deviations/ch2.md).
+    ``u`` points from ``x_rd`` to :func:`outbound_aim_point`, a point beyond the leader
+    along the ray from the origin (see docs/deviations/ch2.md). ``k_vrd``: a scalar or one
+    value per draw, shape (B, 1).
     """
     u = xh0 + k_vrd * (xh0 - xrd)
     return v_max * u / np.maximum(np.sqrt(np.add.reduce(u * u, axis=-1, keepdims=True)), 1e-12)
+
+
+def outbound_aim_point(xh0: np.ndarray, k_vrd: float | np.ndarray) -> np.ndarray:
+    """Where (2-56)'s numerator points: ``u = k_vrd ((1 + 1/k_vrd) x^_0 - x_rd)``, so the relay
+    heads for ``(1 + 1/k_vrd) x^_0``, ``||x^_0|| / k_vrd`` beyond the leader's estimate."""
+    return (1 + 1 / np.asarray(k_vrd, float)) * xh0
 
 
 def desired_velocity_inbound(goal: np.ndarray, xrd: np.ndarray, v_max: float, k_vrd: float) -> np.ndarray:
@@ -139,11 +152,12 @@ class Ch2Params:
     d_r_bar: float
     v_r_max: float
     R_com: float
-    k_vrd: float
+    # free design values (calibrated): scalars, or one per draw ((B,), (B,), (B, 2))
+    k_vrd: float | np.ndarray
     region_center: tuple[float, float]
     region_radius: float
-    turn_radius: float
-    x_r_init: tuple[float, float]
+    turn_radius: float | np.ndarray
+    x_r_init: tuple[float, float] | np.ndarray
     # leader (2-2), (2-11), (2-17)
     k_e0_hat: float
     a: float
@@ -216,6 +230,50 @@ class Ch2Stats:
         return out
 
 
+@dataclass(frozen=True)
+class Switching:
+    """The switching signals of every draw: ``phi_r`` (T, B), True = a_r (feedback), and
+    ``phi_e`` (T, B), True = a_e (relay in communication range), on the time grid ``t``."""
+
+    t: np.ndarray
+    phi_r: np.ndarray
+    phi_e: np.ndarray
+
+    def events(self, draw: int = 0) -> dict[str, np.ndarray]:
+        """Rising / falling edge times of phi_r and phi_e for one draw (seconds)."""
+        def edges(flag: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            prev = np.concatenate([[False], flag[:-1]])
+            return self.t[flag & ~prev], self.t[~flag & prev]
+        entries, exits = edges(self.phi_r[:, draw])
+        services, losses = edges(self.phi_e[:, draw])
+        return {"feedback_region_entry": entries, "feedback_region_exit": exits,
+                "service": services, "communication_loss": losses}
+
+    def rising_edges(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Feedback-region entries and services of all draws at once, as ``(draw, t)`` arrays
+        sorted by draw, then time."""
+        out = {}
+        for name, flag in (("feedback_region_entry", self.phi_r), ("service", self.phi_e)):
+            rise = flag.copy()
+            rise[1:] &= ~flag[:-1]
+            draw, k = np.nonzero(rise.T)
+            out[name] = (draw, self.t[k])
+        return out
+
+
+def event_time_mae(ours: Mapping[str, Sequence[float]], paper: Mapping[str, Sequence[float]],
+                   horizon_s: float) -> float:
+    """Mean ``|t_ours - t_paper|`` over the paper's events, paired in order per kind
+    (Figure 2-3's entries and services). A paper event the run lacks counts as
+    ``horizon_s - t_paper``, the least it can be off by; extra events of the run are ignored."""
+    errors = []
+    for kind, theirs in paper.items():
+        mine = ours.get(kind, ())
+        errors += [abs(float(mine[i]) - p) if i < len(mine) else max(horizon_s - p, 0.0)
+                   for i, p in enumerate(theirs)]
+    return float(np.mean(errors)) if errors else math.nan
+
+
 @dataclass
 class Ch2Record:
     """Full trajectories of a run (time axis first): for figures and the event table."""
@@ -238,13 +296,16 @@ class Ch2Record:
 
     def events(self, draw: int = 0) -> dict[str, np.ndarray]:
         """Rising / falling edge times of phi_r and phi_e for one draw (seconds)."""
-        def edges(flag: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            prev = np.concatenate([[False], flag[:-1]])
-            return self.t[flag & ~prev], self.t[~flag & prev]
-        entries, exits = edges(self.phi_r[:, draw])
-        services, losses = edges(self.phi_e[:, draw])
-        return {"feedback_region_entry": entries, "feedback_region_exit": exits,
-                "service": services, "communication_loss": losses}
+        return Switching(self.t, self.phi_r, self.phi_e).events(draw)
+
+
+class Ch2Run(NamedTuple):
+    """What :func:`simulate` returns: per-draw statistics, the switching signals of every
+    draw, and (with ``record``) the full trajectories."""
+
+    stats: Ch2Stats
+    switching: Switching
+    record: Ch2Record | None
 
 
 def longest_run(flag: np.ndarray) -> np.ndarray:
@@ -285,13 +346,15 @@ def agent_disturbance(rng: np.random.Generator, draws: int, bounds: np.ndarray, 
 
 
 def simulate(prm: Ch2Params, disturbance: Disturbance, draws: int, record: bool = False,
-             block_bytes: int = 8 << 20) -> tuple[Ch2Stats, Ch2Record | None]:
+             block_bytes: int = 8 << 20,
+             progress: Callable[[Iterable[int]], Iterable[int]] = lambda it: it) -> Ch2Run:
     """Integrate the closed loop with forward Euler on ``t_k = k dt``, k = 0..steps.
 
     ``disturbance(t)`` maps times (T,) to (T, draws, A, 2) with ``||d_j|| <= d_bar_j``
     (Assumption 2.2); it is evaluated in blocks of about ``block_bytes``. At each step:
     switching signals and resets from the current state, then controls, then one Euler
-    step. Returns the per-draw :class:`Ch2Stats` and, with ``record``, the trajectories.
+    step. ``progress`` wraps the step range (a progress bar). Returns the per-draw
+    :class:`Ch2Stats`, the switching signals and, with ``record``, the trajectories.
     """
     n, dt, B, N = prm.steps, prm.dt, draws, prm.n_followers
     A = 2 + N
@@ -300,14 +363,16 @@ def simulate(prm: Ch2Params, disturbance: Disturbance, draws: int, record: bool 
     p_all, pdot_all = formation_offsets(t, np.asarray(prm.p_body, float), prm.omega)
     lap = laplacian(np.asarray(prm.adjacency, float))
     center = np.asarray(prm.region_center, float)
-    rho2, com2, turn2 = prm.region_radius ** 2, prm.R_com ** 2, prm.turn_radius ** 2
+    rho2, com2 = prm.region_radius ** 2, prm.R_com ** 2
+    turn2 = np.broadcast_to(np.asarray(prm.turn_radius, float) ** 2, (B,))
+    k_vrd = np.broadcast_to(np.asarray(prm.k_vrd, float), (B,))[:, None]
     literal = prm.plant_drift == "literal"
     rates = np.asarray(prm.guub_rates, float)
     block = int(max(1, min(n, block_bytes // (B * A * 16))))
     sq = np.add.reduce  # sums over the follower axis, without the ndarray.sum wrapper
 
     # initial conditions: exact estimates (Assumption 2.6), explorers on their desired paths
-    xr = np.tile(np.asarray(prm.x_r_init, float), (B, 1))
+    xr = np.broadcast_to(np.asarray(prm.x_r_init, float), (B, 2)).copy()
     xhr, xrd = xr.copy(), xr.copy()
     x0 = np.tile(x0d_all[0], (B, 1))
     xh0 = x0.copy()
@@ -355,7 +420,7 @@ def simulate(prm: Ch2Params, disturbance: Disturbance, draws: int, record: bool 
         fold("explorer_speed_max", np.maximum(dist2(XH0D[:m]), dist2(VF[:m]).max(-1)))
 
     with np.errstate(over="ignore", invalid="ignore"):
-        for k in range(n + 1):
+        for k in progress(range(n + 1)):
             x0d, x0d_dot, p = x0d_all[k], x0d_dot_all[k], p_all[k]
             # --- switching signals and reset maps (2.2.3) ---
             fb = dist2(xr - center) <= rho2
@@ -391,13 +456,13 @@ def simulate(prm: Ch2Params, disturbance: Disturbance, draws: int, record: bool 
             phi_r[k], phi_e[k] = fb, com
             # --- controls (each branch is the np.where of both, without computing the unused one) ---
             if outbound.all():
-                xrd_dot = desired_velocity_outbound(xh0, xrd, prm.v_r_max, prm.k_vrd)
+                xrd_dot = desired_velocity_outbound(xh0, xrd, prm.v_r_max, k_vrd)
             elif not outbound.any():
-                xrd_dot = desired_velocity_inbound(center, xrd, prm.v_r_max, prm.k_vrd)
+                xrd_dot = desired_velocity_inbound(center, xrd, prm.v_r_max, k_vrd)
             else:
                 xrd_dot = np.where(outbound[:, None],
-                                   desired_velocity_outbound(xh0, xrd, prm.v_r_max, prm.k_vrd),
-                                   desired_velocity_inbound(center, xrd, prm.v_r_max, prm.k_vrd))
+                                   desired_velocity_outbound(xh0, xrd, prm.v_r_max, k_vrd),
+                                   desired_velocity_inbound(center, xrd, prm.v_r_max, k_vrd))
             if not fb.any():
                 v_r = relay_control_estimate(xhr - xrd, xrd_dot, prm.k_r_hat)
             else:
@@ -431,8 +496,10 @@ def simulate(prm: Ch2Params, disturbance: Disturbance, draws: int, record: bool 
     roots = {k: np.where(v >= 0, np.sqrt(np.maximum(v, 0.0)), -np.inf) for k, v in acc.items()}
     stats = Ch2Stats(relay_loss_max_s=longest_run(~phi_r) * dt, leader_loss_max_s=longest_run(~phi_e) * dt,
                      formation_excess=excess, **roots)
+    switching = Switching(t, phi_r, phi_e)
     if not record:
-        return stats, None
+        return Ch2Run(stats, switching, None)
     xd = np.empty_like(X)
     xd[:, :, 0], xd[:, :, 1], xd[:, :, 2:] = XRD, x0d_all[:, None], (x0d_all[:, None] + p_all)[:, None]
-    return stats, Ch2Record(t=t, x=X, xh=XH, xd=xd, p=p_all, phi_r=phi_r, phi_e=phi_e, outbound=OUT)
+    return Ch2Run(stats, switching,
+                  Ch2Record(t=t, x=X, xh=XH, xd=xd, p=p_all, phi_r=phi_r, phi_e=phi_e, outbound=OUT))

@@ -70,20 +70,60 @@ def _paper_theory(**kw):
 
 OBSERVED = {"relay_loss_max_s": 15.0, "leader_loss_max_s": 14.0, "c_e_observed": 2.0, "c2_observed": 0.28,
             "explorer_speed_max": 0.22, "v_e_max": 0.4, "relay_init_in_region": 1.0,
-            "disturbance_max_ratio": 1.0, "literal_et_max": 2.0, "plant_drift_literal": 0.0}
+            "disturbance_max_ratio": 1.0, "literal_et_max": 2.0, "plant_drift_literal": 0.0,
+            "aim_offset_max": 0.5, "turn_radius": 0.8, "relay_estimator_ratio": 0.7}
 
 
 def test_audit_flags_the_paper_inconsistencies():
     rows = {r["check"]: r for r in b.theory_audit(_paper_theory(), OBSERVED)}
     failing = {c for c, r in rows.items() if not r["holds"]}
-    assert failing == {"e_tilde_M_e > e_tilde_m_e", "e_tilde_M_e > e_tilde_M_r",
-                       "leader dwell bound is positive", "relay switching within the printed dwell bound",
+    assert failing == {"c_r > 0", "e_tilde_M_e > e_tilde_m_e", "e_tilde_M_e > e_tilde_M_r",
+                       "e_tilde_M_r <= e_tilde_m_e", "leader dwell bound is positive",
+                       "relay switching within the printed dwell bound",
                        "relay switching within the derived dwell bound",
                        "leader switching within the dwell bound", "E^T (L x I) E >= Lambda_min ||E||^2",
                        "literal x^2 plant keeps e~_0 within e_tilde_M_e"}
     assert rows["e_tilde_M_r + e_tilde_M_e <= R_com"]["value"] == pytest.approx(0.18)
-    # the prefactor check only fails once lambda_r_hat != lambda_r_tilde
-    varied = _paper_theory(k_r_hat=0.3, e_tilde_M_e=0.2, e_tilde_m_e=0.01)
+    assert rows["e_tilde_M_r <= e_tilde_m_e"]["value"] == pytest.approx(-0.08)
+    # the prefactor check only fails once lambda_r_hat != lambda_r_tilde, e.g. for c_r > 0 as Theorem 2.3 asks
+    varied = _paper_theory(k_r_hat=0.3, e_tilde_M_e=0.2, e_tilde_m_e=0.15)
     again = {r["check"]: r for r in b.theory_audit(varied, OBSERVED)}
     assert not again["relay dwell prefactor: printed 1/lambda_r_hat vs derived 1/lambda_r_tilde"]["holds"]
     assert again["e_tilde_M_e > e_tilde_M_r"]["holds"] and again["leader dwell bound is positive"]["holds"]
+    assert again["e_tilde_M_r <= e_tilde_m_e"]["holds"]
+    lipschitz = {r["check"]: r for r in b.theory_audit(_paper_theory(c_r=0.1), OBSERVED)}
+    assert lipschitz["c_r > 0"]["holds"]
+    assert not lipschitz["relay dwell prefactor: printed 1/lambda_r_hat vs derived 1/lambda_r_tilde"]["holds"]
+
+
+def test_only_rows_that_cannot_fail_are_marked_by_construction():
+    rows = b.theory_audit(_paper_theory(), OBSERVED)
+    assert all(isinstance(r["by_construction"], bool) for r in rows)
+    fixed = {r["check"] for r in rows if r["by_construction"]}
+    assert fixed == {"disturbances bounded by d_bar", "c_2 bounds ||N_d||"}
+    assert all(r["holds"] for r in rows if r["by_construction"])
+
+
+@pytest.mark.parametrize("key, value, check", [
+    ("aim_offset_max", 1.0, "(2-56) aims within turn_radius of the leader"),   # k_vrd = 1: ||x^_0|| / 1
+    ("relay_estimator_ratio", 1.5, "relay estimator is the observer (2-6)"),
+])
+def test_new_audit_rows_can_fail(key, value, check):
+    rows = {r["check"]: r for r in b.theory_audit(_paper_theory(), {**OBSERVED, key: value})}
+    assert not rows[check]["holds"] and rows[check]["value"] == value
+    assert {r["check"]: r for r in b.theory_audit(_paper_theory(), OBSERVED)}[check]["holds"]
+
+
+def test_relay_estimation_drift_ratio_is_the_linear_growth_of_e_tilde():
+    """(2-22) with f_r = 0: ||e~_r|| <= d_r_bar (t - t_l^u), the estimate exact at the last feedback step."""
+    t = np.arange(8) * 0.5
+    phi = np.array([1, 1, 0, 0, 0, 1, 0, 0], bool)[:, None]
+    elapsed = np.array([0, 0, 0.5, 1.0, 1.5, 0, 0.5, 1.0])[:, None]
+    d = 0.01
+    assert b.relay_estimation_drift_ratio(t, d * elapsed, phi, d)[0] == pytest.approx(1.0)
+    assert b.relay_estimation_drift_ratio(t, 0.5 * d * elapsed, phi, d)[0] == pytest.approx(0.5)
+    bigger = d * elapsed + np.array([0, 0, 0, 0, 0, 0, 0.004, 0])[:, None]
+    assert b.relay_estimation_drift_ratio(t, bigger, phi, d)[0] == pytest.approx(1.8)
+    # never in F: the estimate is exact at t_0
+    never = np.zeros((8, 1), bool)
+    assert b.relay_estimation_drift_ratio(t, d * t[:, None], never, d)[0] == pytest.approx(1.0)

@@ -9,7 +9,7 @@ from pipeline.sim import relay_explorer as rx
 
 PAPER = rx.Ch2Params(
     dt=0.01, horizon_s=64.0, k_r=0.3, k_r_hat=0.5, d_r_bar=0.001, v_r_max=0.75, R_com=1.5, k_vrd=2.0,
-    region_center=(5.5, -5.5), region_radius=1.5, turn_radius=0.8, x_r_init=(5.15, -5.15), k_e0_hat=0.2,
+    region_center=(5.5, -5.5), region_radius=1.5, turn_radius=0.8, x_r_init=(5.3, -5.3), k_e0_hat=0.2,
     a=1.0, omega=0.1, d_0_bar=0.002, plant_drift="estimate", k_ef_hat=0.4,
     p_body=((-1.5, -0.86), (-1.5, 0.86)), adjacency=((0.0, 1.0), (1.0, 0.0)), d_f_bar=0.002,
     follower_reset=True, guub_rates=(0.8, 0.2))
@@ -104,6 +104,13 @@ def test_desired_velocities_and_formation_offsets():
     out = rx.desired_velocity_outbound(xh0, xrd, 0.75, 2.0)
     # u = x0 + k (x0 - x_rd) = (1 - 6, 0): towards the leader here, at v_max
     np.testing.assert_allclose(out, [[-0.75, 0.0]])
+    # in general (2-56) heads for the aim point (1 + 1/k) x^_0, not for the leader
+    xh0, xrd = np.array([[0.6, 0.8], [1.0, 0.0]]), np.array([[5.0, -5.0], [0.0, 3.0]])
+    k = np.array([[2.0], [0.5]])
+    aim = rx.outbound_aim_point(xh0, k)
+    np.testing.assert_allclose(np.linalg.norm(aim - xh0, axis=-1), np.linalg.norm(xh0, axis=-1) / k[:, 0])
+    towards = (aim - xrd) / np.linalg.norm(aim - xrd, axis=-1, keepdims=True)
+    np.testing.assert_allclose(rx.desired_velocity_outbound(xh0, xrd, 0.75, k), 0.75 * towards)
     back = rx.desired_velocity_inbound(np.array([5.5, -5.5]), np.array([[5.5, 0.0]]), 0.75, 2.0)
     np.testing.assert_allclose(back, [[0.0, -0.75]])
     t = np.array([0.0, 1e-4])
@@ -117,48 +124,113 @@ def test_longest_run():
     np.testing.assert_array_equal(rx.longest_run(flag), [2, 3])
 
 
-def test_paper_run_events_and_bounded_errors():
-    stats, rec = rx.simulate(PAPER, _dist(PAPER, 1), 1, record=True)
-    ev = rec.events()
-    np.testing.assert_allclose(ev["feedback_region_entry"][:4], [0, 19, 34, 49], atol=2.5)
-    np.testing.assert_allclose(ev["service"][:4], [8, 25, 40, 57], atol=3.5)
-    assert stats.leader_et_at_service[0] < 0.05 and stats.relay_e_loss[0] < 0.05
-    err = rec.errors()
-    np.testing.assert_allclose(err["e_tilde"][:, 0, 0], rec.x[:, 0, 0] - rec.xh[:, 0, 0])
-    # each service hands the relay's estimation error to the leader (2.2.3), and here improves it
-    for k in np.rint(ev["service"] / PAPER.dt).astype(int):
-        np.testing.assert_allclose(err["e_tilde"][k, 0, 1], err["e_tilde"][k, 0, 0], atol=1e-12)
-        assert np.linalg.norm(err["e_tilde"][k, 0, 1]) < np.linalg.norm(err["e_tilde"][k - 1, 0, 1])
+def test_paper_run_events_and_bounded_errors_over_disturbance_draws():
+    """Figure 2-3's event pattern and the error levels hold for every one of 12 disturbance
+    draws; a service hands the relay's error to the leader in every draw (2.2.3), and improves
+    the leader's estimate in most services (not all: a statistic, not a per-seed fact)."""
+    B = 12
+    run = rx.simulate(PAPER, _dist(PAPER, B, seed=11), B, record=True)
+    rec, err = run.record, run.record.errors()
+    ratios = []
+    for b in range(B):
+        ev = rec.events(b)
+        np.testing.assert_allclose(ev["feedback_region_entry"][:4], [0, 19, 34, 49], atol=2.5)
+        np.testing.assert_allclose(ev["service"][:4], [8, 25, 40, 57], atol=3.5)
+        assert len(ev["service"]) == 4
+        for k in np.rint(ev["service"] / PAPER.dt).astype(int):
+            np.testing.assert_allclose(err["e_tilde"][k, b, 1], err["e_tilde"][k, b, 0], atol=1e-12)
+            after, before = (np.linalg.norm(err["e_tilde"][j, b, 1]) for j in (k, k - 1))
+            ratios.append(after / before)
+    assert np.all(run.stats.leader_et_at_service < 0.05) and np.all(run.stats.relay_e_loss < 0.05)
+    np.testing.assert_allclose(err["e_tilde"][:, :, 0], rec.x[:, :, 0] - rec.xh[:, :, 0])
+    ratios = np.array(ratios)
+    assert (ratios < 1).mean() >= 0.8 and np.median(ratios) < 0.5
 
 
 def test_literal_drift_loses_the_leader():
-    """With f_e = x^2 in the true plant, e~_0' = (x_0 + x^_0) e~_0 + d_0 grows far past e~_M,e."""
+    """With f_e = x^2 in the true plant, e~_0' = (x_0 + x^_0) e~_0 + d_0 grows far past e~_M,e
+    (every draw of 4)."""
     prm = dataclasses.replace(PAPER, plant_drift="literal", horizon_s=12.0)
-    literal, rec = rx.simulate(prm, _dist(prm, 1), 1, record=True)
-    matched, _ = rx.simulate(dataclasses.replace(prm, plant_drift="estimate"), _dist(prm, 1), 1)
-    assert literal.leader_et_max[0] > 1.0 > 20 * matched.leader_et_max[0]
-    assert len(rec.events()["service"]) == 0  # the true leader has left the relay's path by t = 8 s
+    literal = rx.simulate(prm, _dist(prm, 4, seed=3), 4)
+    matched = rx.simulate(dataclasses.replace(prm, plant_drift="estimate"), _dist(prm, 4, seed=3), 4)
+    assert np.all(literal.stats.leader_et_max > 1.0) and np.all(matched.stats.leader_et_max < 0.05)
+    assert not literal.switching.phi_e.any()  # the true leader has left the relay's path by t = 8 s
 
 
 def test_batch_equals_draws_one_by_one():
     prm = dataclasses.replace(PAPER, horizon_s=12.0, dt=0.02)
     dist = _dist(prm, 3, seed=5)
-    batch, _ = rx.simulate(prm, dist, 3)
+    batch = rx.simulate(prm, dist, 3).stats
     for i in range(3):
         one = rx.AgentDisturbance(dist.source.take(slice(4 * i, 4 * i + 4)), 4)
-        single, _ = rx.simulate(prm, one, 1)
-        assert single.draw(0) == pytest.approx(batch.draw(i), nan_ok=True)
+        assert rx.simulate(prm, one, 1).stats.draw(0) == pytest.approx(batch.draw(i), nan_ok=True)
+
+
+def test_per_draw_design_values_equal_separate_runs():
+    """k_vrd, turn_radius and x_r_init given per draw (the sensitivity and calibration batches)
+    give the runs of each value on its own, under a shared disturbance."""
+    prm = dataclasses.replace(PAPER, horizon_s=30.0, dt=0.02)
+    designs = [(2.0, 0.8, (5.3, -5.3)), (1.0, 0.8, (5.3, -5.3)), (3.0, 0.6, (5.0, -5.0))]
+    one = _dist(prm, 1, seed=2)
+    shared = rx.AgentDisturbance(one.source.take(np.tile(np.arange(4), 3)), 4)
+    batch = rx.simulate(dataclasses.replace(prm, k_vrd=np.array([d[0] for d in designs]),
+                                            turn_radius=np.array([d[1] for d in designs]),
+                                            x_r_init=np.array([d[2] for d in designs])), shared, 3)
+    for i, (k, r, x) in enumerate(designs):
+        alone = rx.simulate(dataclasses.replace(prm, k_vrd=k, turn_radius=r, x_r_init=x), one, 1)
+        assert alone.stats.draw(0) == pytest.approx(batch.stats.draw(i), nan_ok=True)
+        for name, times in alone.switching.events(0).items():
+            np.testing.assert_array_equal(times, batch.switching.events(i)[name], err_msg=name)
+
+
+def test_rising_edges_match_the_per_draw_events():
+    t = np.arange(6) * 0.5
+    phi = np.array([[1, 0], [0, 0], [1, 1], [1, 0], [0, 1], [1, 1]], bool)
+    sw = rx.Switching(t, phi, ~phi)
+    edges = sw.rising_edges()
+    for name in ("feedback_region_entry", "service"):
+        draw, times = edges[name]
+        for b in range(2):
+            np.testing.assert_array_equal(times[draw == b], sw.events(b)[name])
+    np.testing.assert_array_equal(edges["feedback_region_entry"][1][edges["feedback_region_entry"][0] == 0],
+                                  [0.0, 1.0, 2.5])
+
+
+def test_event_time_mae_pairs_in_order_and_charges_missing_events():
+    paper = {"feedback_region_entry": [0.0, 19.0], "service": [8.0, 25.0]}
+    ours = {"feedback_region_entry": [0.0, 18.0, 40.0], "service": [9.0]}
+    # |0-0|, |18-19|, |9-8|, and the missing second service costs T - 25 = 39
+    assert rx.event_time_mae(ours, paper, horizon_s=64.0) == pytest.approx((0 + 1 + 1 + 39) / 4)
+    assert rx.event_time_mae(paper, paper, horizon_s=64.0) == 0.0
+
+
+def test_small_k_vrd_or_turn_radius_and_the_relay_never_returns():
+    """The calibration's failure modes: the relay services the leader once, never comes within
+    turn_radius, settles on the (2-56) aim point (1 + 1/k_vrd) x^_0 and never turns back."""
+    k_vrd, turn = np.array([1.0, 2.0]), np.array([0.8, 0.4])  # each one step below the calibrated value
+    prm = dataclasses.replace(PAPER, horizon_s=40.0, k_vrd=k_vrd, turn_radius=turn)
+    one = _dist(prm, 1)
+    rec = rx.simulate(prm, rx.AgentDisturbance(one.source.take(np.tile(np.arange(4), 2)), 4), 2,
+                      record=True).record
+    for b in range(2):
+        ev = rec.events(b)
+        assert len(ev["feedback_region_entry"]) == 1 and len(ev["service"]) == 1, b
+        assert rec.outbound[-1, b]
+        aim = rx.outbound_aim_point(rec.xh[-1, b, 1], k_vrd[b])
+        assert np.linalg.norm(rec.x[-1, b, 0] - aim) < 0.05, b
 
 
 def test_halving_the_step_changes_events_and_maxima_little():
-    """dt = 0.01 s (paper preset) vs 0.005 s: events within 0.05 s, error maxima within 5 %."""
-    runs = [rx.simulate(dataclasses.replace(PAPER, dt=dt), _dist(PAPER, 1), 1, record=True)
-            for dt in (0.01, 0.005)]
-    (s1, r1), (s2, r2) = runs
-    for name, times in r1.events().items():
-        np.testing.assert_allclose(times, r2.events()[name], atol=0.05, err_msg=name)
+    """dt = 0.01 s (paper preset) vs 0.005 s: events within 0.05 s, error maxima within 5 %
+    (each of 3 disturbance draws)."""
+    coarse, fine = (rx.simulate(dataclasses.replace(PAPER, dt=dt), _dist(PAPER, 3, seed=4), 3)
+                    for dt in (0.01, 0.005))
+    for b in range(3):
+        for name, times in coarse.switching.events(b).items():
+            np.testing.assert_allclose(times, fine.switching.events(b)[name], atol=0.05, err_msg=name)
     for name in ("relay_e_loss", "leader_e_max", "formation_max", "c2_observed", "leader_et_at_service"):
-        np.testing.assert_allclose(getattr(s1, name), getattr(s2, name), rtol=0.05, atol=2e-4, err_msg=name)
+        np.testing.assert_allclose(getattr(coarse.stats, name), getattr(fine.stats, name), rtol=0.05,
+                                   atol=2e-4, err_msg=name)
 
 
 def test_agent_disturbance_is_bounded_per_agent_and_matches_the_source():

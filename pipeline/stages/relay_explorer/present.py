@@ -1,145 +1,33 @@
-"""Stage ``relay_explorer``: the chapter-2 relay-explorer simulation (Section 2.4).
+"""Presentation half of stage ``relay_explorer``: chapter 2's report section.
 
-One recorded run of the configured plant (the default preset: ``plant_drift=estimate``),
-one recorded run of the other reading of (2-2) for comparison, and a Monte Carlo batch of
-``montecarlo.draws`` disturbance draws simulated as one vectorised batch. Every bound of
-Section 2.3 is checked against each draw.
-
-Artifacts: ``trajectory.npz`` and ``alternative.npz`` (recorded runs, draw 0: states,
-estimates, desired positions, errors e / e_hat / e_tilde, phi_r, phi_e),
-``checks.parquet`` (every bound vs the recorded run), ``montecarlo.parquet`` (every bound
-vs every draw), ``result.json`` (events, bounds, audit, metrics).
+Tables ``table_2_1``, ``ch2_dwell_times``, ``ch2_events``, ``ch2_error_bounds``,
+``ch2_montecarlo``, ``ch2_calibration``; figures ``fig_2_1`` .. ``fig_2_7``,
+``fig_2_literal_drift``, ``fig_2_montecarlo``; the theory audit and paper-vs-ours rows.
 """
 
 from __future__ import annotations
 
 import functools
-import json
 import math
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
-from matplotlib.ticker import NullFormatter
+from matplotlib.ticker import FixedLocator, FuncFormatter, NullLocator
 
-from pipeline import plotting
-from pipeline.config import MonteCarloConfig, SinusoidConfig, param
-from pipeline.sim import bounds_ch2 as bnd
+from pipeline import artifacts, plotting
 from pipeline.sim import relay_explorer as rx
-from pipeline.stage import AUDIT_COLUMNS, Section, Stage, StageContext, register
+from pipeline.stage import AUDIT_COLUMNS, Section
+from pipeline.stages.relay_explorer.compute import CALIBRATED as CALIBRATED_KEYS
+from pipeline.stages.relay_explorer.compute import events_by_draw
+from pipeline.stages.relay_explorer.schema import RelayExplorerConfig
 from pipeline.vision import render as pbr
 
-
-@dataclass
-class RegionConfig:
-    center: list[float] = param([5.5, -5.5], doc="m, feedback region centre = x_goal of (2-57)")
-    radius: float = param(1.5, gt=0, doc="m, Section 2.4.1")
-
-
-@dataclass
-class RelayExplorerConfig:
-    seed: int = 0
-    dt: float = param(0.01, gt=0, doc="s, forward-Euler step")
-    horizon_s: float = param(64.0, gt=0, doc="s, Figure 2-3")
-    plant_drift: str = param("estimate", doc="estimate | literal: the leader drift in the true plant (2-2)")
-    v_r_max: float = param(0.75, gt=0, doc="m/s, Table 2-1")
-    R_com: float = param(1.5, gt=0, doc="m, Table 2-1, Assumption 2.4")
-    k_r: float = param(0.3, gt=0, doc="(2-13), Table 2-1")
-    k_r_hat: float = param(0.5, gt=0, doc="(2-14), Table 2-1")
-    d_r_bar: float = param(0.001, gt=0, doc="m/s, Table 2-1, Assumption 2.2")
-    e_M_r: float = param(1.5, gt=0, doc="m, Table 2-1, (2-31)")
-    e_hat_M_r: float = param(1.2, ge=0, doc="m, Table 2-1, Theorem 2.2")
-    e_tilde_M_r: float = param(0.13, ge=0, doc="m, Table 2-1")
-    region: RegionConfig = field(default_factory=RegionConfig)
-    k_vrd: float = param(2.0, gt=0, doc="(2-56)/(2-57), omitted by the paper")
-    turn_radius: float = param(0.8, gt=0, doc="m, relay turns back within this distance of the leader")
-    x_r_init: list[float] = param([5.15, -5.15], doc="m, x_r(t_0) (Assumption 2.6)")
-    c_r: float = param(0.0, ge=0, doc="Lipschitz constant of f_r, (2-31)")
-    v_e_max: float = param(0.4, gt=0, doc="m/s, Table 2-1")
-    k_e0_hat: float = param(0.2, gt=0, doc="(2-17), Table 2-1")
-    k_ef_hat: float = param(0.4, gt=0, doc="(2-19), Table 2-1")
-    e_hat_M_e: float = param(0.08, ge=0, doc="m, Table 2-1")
-    e_tilde_M_e: float = param(0.05, ge=0, doc="m, Table 2-1")
-    e_tilde_m_e: float = param(0.05, ge=0, doc="m, Table 2-1")
-    p1: list[float] = param([-1.5, -0.86], doc="m, leader body frame (Section 2.4)")
-    p2: list[float] = param([-1.5, 0.86], doc="m, leader body frame")
-    a: float = param(1.0, gt=0, doc="m, desired circle radius")
-    omega: float = param(0.1, doc="rad/s, desired circle rate")
-    adjacency: list[list[float]] = param([[0.0, 1.0], [1.0, 0.0]], ge=0, doc="follower graph (Section 1.3.2)")
-    follower_reset: bool = True
-    d_0_bar: float = param(0.002, gt=0, doc="m/s, leader disturbance bound, omitted")
-    d_f_bar: float = param(0.002, gt=0, doc="m/s, follower disturbance bound, omitted")
-    c_e: float = param(2.2, ge=0, doc="Lipschitz constant of f_e, (2-42)")
-    c_1: float = param(0.0, ge=0, doc="MVT constant of N~, (2-50)")
-    disturbance: SinusoidConfig = field(default_factory=SinusoidConfig)  # Assumption 2.2
-    montecarlo: MonteCarloConfig = field(default_factory=MonteCarloConfig)
-
-    def problems(self):
-        if self.plant_drift not in rx.PLANT_DRIFTS:
-            yield "plant_drift", f"must be one of {', '.join(rx.PLANT_DRIFTS)} (got {self.plant_drift!r})"
-        if self.dt >= self.horizon_s:
-            yield "dt", f"must be < horizon_s = {self.horizon_s:g}"
-        if self.turn_radius > self.R_com:
-            yield "turn_radius", f"must be <= R_com = {self.R_com:g} (the relay services the leader first)"
-        if self.omega == 0:
-            yield "omega", "must be non-zero (the leader's heading follows the circle)"
-        for key in ("p1", "p2", "x_r_init"):
-            if len(getattr(self, key)) != 2:
-                yield key, "must be a planar vector [x, y]"
-        if len(self.region.center) != 2:
-            yield "region.center", "must be a planar vector [x, y]"
-        n = len(self.adjacency)
-        if n != 2 or any(len(row) != n for row in self.adjacency):
-            yield "adjacency", "must be a 2 x 2 matrix (two followers p1, p2)"
-        elif any(self.adjacency[i][j] != self.adjacency[j][i] for i in range(n) for j in range(n)) \
-                or any(self.adjacency[i][i] != 0 for i in range(n)):
-            yield "adjacency", "must be symmetric with a zero diagonal (undirected graph)"
-
-
-# ----------------------------------------------------------------------------- pure glue
-def theory(cfg: RelayExplorerConfig) -> bnd.Ch2Theory:
-    P = np.array([cfg.p1, cfg.p2], float)
-    return bnd.Ch2Theory(k_r_hat=cfg.k_r_hat, c_r=cfg.c_r, d_r_bar=cfg.d_r_bar, e_M_r=cfg.e_M_r,
-                         e_hat_M_r=cfg.e_hat_M_r, e_tilde_M_r=cfg.e_tilde_M_r, R_com=cfg.R_com, c_e=cfg.c_e,
-                         d_0_bar=cfg.d_0_bar, e_hat_M_e=cfg.e_hat_M_e, e_tilde_M_e=cfg.e_tilde_M_e,
-                         e_tilde_m_e=cfg.e_tilde_m_e, k_ef_hat=cfg.k_ef_hat, c_1=cfg.c_1,
-                         P_norm=float(np.linalg.norm(P)),
-                         laplacian=rx.laplacian(np.array(cfg.adjacency, float)))
-
-
-def params(cfg: RelayExplorerConfig, plant_drift: str | None = None) -> rx.Ch2Params:
-    rates = tuple(g.phi for g in theory(cfg).guub(0.0).values())  # phi does not depend on c_2
-    return rx.Ch2Params(
-        dt=cfg.dt, horizon_s=cfg.horizon_s, k_r=cfg.k_r, k_r_hat=cfg.k_r_hat, d_r_bar=cfg.d_r_bar,
-        v_r_max=cfg.v_r_max, R_com=cfg.R_com, k_vrd=cfg.k_vrd, region_center=tuple(cfg.region.center),
-        region_radius=cfg.region.radius, turn_radius=cfg.turn_radius, x_r_init=tuple(cfg.x_r_init),
-        k_e0_hat=cfg.k_e0_hat, a=cfg.a, omega=cfg.omega, d_0_bar=cfg.d_0_bar,
-        plant_drift=plant_drift or cfg.plant_drift, k_ef_hat=cfg.k_ef_hat,
-        p_body=(tuple(cfg.p1), tuple(cfg.p2)), adjacency=tuple(tuple(r) for r in cfg.adjacency),
-        d_f_bar=cfg.d_f_bar, follower_reset=cfg.follower_reset, guub_rates=rates)
-
-
-def disturbance(cfg: RelayExplorerConfig, prm: rx.Ch2Params, draws: int, stream: int) -> rx.AgentDisturbance:
-    rng = np.random.default_rng([cfg.seed, stream])
-    d = cfg.disturbance
-    return rx.agent_disturbance(rng, draws, prm.disturbance_bounds, terms=d.terms,
-                                freq_hz=(d.freq_hz[0], d.freq_hz[1]), fill=d.fill)
-
-
-def checks_frame(checks: list[bnd.Check]) -> pd.DataFrame:
-    """One row per (check, draw): bound, observed, ratio, holds."""
-    frames = []
-    for i, c in enumerate(checks):
-        frames.append(pd.DataFrame({"check": i, "agent": c.agent, "quantity": c.quantity,
-                                    "equation": c.equation, "kind": c.kind, "draw": np.arange(c.bound.size),
-                                    "bound": c.bound, "observed": c.observed, "ratio": c.ratio,
-                                    "holds": c.holds}))
-    return pd.concat(frames, ignore_index=True)
-
-
 CHECK_KEYS = ["check", "agent", "quantity", "equation"]
+# our event names -> the paper's (conf/paper: ch2.events, Figure 2-3's caption)
+PAPER_EVENTS = {"feedback_region_entry": "feedback_region_entries_s", "service": "services_s"}
 
 
 def montecarlo_table(mc: pd.DataFrame) -> pd.DataFrame:
@@ -158,92 +46,55 @@ def montecarlo_table(mc: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def event_rows(events: dict[str, list[float]], paper_events: dict[str, list[float]]) -> pd.DataFrame:
+def paper_events(ch2: Mapping[str, Any]) -> dict[str, list[float]]:
+    """Figure 2-3's event times under our event names."""
+    return {ours: [float(t) for t in ch2["events"][theirs]] for ours, theirs in PAPER_EVENTS.items()}
+
+
+def event_rows(events: Mapping[str, Sequence[float]], paper: Mapping[str, Sequence[float]]) -> pd.DataFrame:
     rows = []
-    pairs = (("feedback_region_entry", "feedback_region_entries_s"), ("service", "services_s"))
-    for name, paper_name in pairs:
-        ours, theirs = events[name], paper_events[paper_name]
+    for name, theirs in paper.items():
+        ours = events[name]
         for i in range(max(len(ours), len(theirs))):
             rows.append({"event": name, "index": i, "t_paper_s": theirs[i] if i < len(theirs) else math.nan,
                          "t_s": ours[i] if i < len(ours) else math.nan})
     return pd.DataFrame(rows)
 
 
-def _save_record(path: Path, rec: rx.Ch2Record) -> None:
-    """Draw 0: states, estimates, desired positions (agents relay, leader, followers), the three
-    errors of every agent, the switching signals and the relay's leg."""
-    errors = {k: v[:, 0] for k, v in rec.errors().items()}
-    np.savez_compressed(path, t=rec.t, x=rec.x[:, 0], xh=rec.xh[:, 0], xd=rec.xd[:, 0], p=rec.p,
-                        phi_r=rec.phi_r[:, 0], phi_e=rec.phi_e[:, 0], outbound=rec.outbound[:, 0], **errors)
+def calibration_table(variants: list[dict], events: pd.DataFrame, mc_events: pd.DataFrame, draws: int,
+                      paper: Mapping[str, Sequence[float]], horizon_s: float) -> pd.DataFrame:
+    """``ch2_calibration``: the event-time MAE against Figure 2-3 (:func:`rx.event_time_mae`) and
+    the event counts of each one-at-a-time variant, then of the configured point over the Monte
+    Carlo disturbance draws (mean, sd, worst services). ``relay_returns``: the relay re-entered
+    the feedback region after t_0."""
+    rows = []
+    for v, ev in zip(variants, events_by_draw(events, len(variants))):
+        entries, services = len(ev["feedback_region_entry"]), len(ev["service"])
+        rows.append({"parameter": v["parameter"], "value": v["value"],
+                     "event_time_mae_s": rx.event_time_mae(ev, paper, horizon_s), "services": services,
+                     "entries": entries, "relay_returns": entries > 1, "draws": 1,
+                     "event_time_mae_sd_s": math.nan, "services_min": services,
+                     "configured": v["parameter"] == "configured"
+                     or all(v[k] == variants[0][k] for k in ("k_vrd", "turn_radius", "x_r_init"))})
+    per_draw = events_by_draw(mc_events, draws)
+    mae = np.array([rx.event_time_mae(ev, paper, horizon_s) for ev in per_draw])
+    services = np.array([len(ev["service"]) for ev in per_draw])
+    entries = np.array([len(ev["feedback_region_entry"]) for ev in per_draw])
+    rows.append({"parameter": "disturbance draw", "value": f"{draws} Monte Carlo draws",
+                 "event_time_mae_s": float(mae.mean()), "services": float(np.median(services)),
+                 "entries": float(np.median(entries)), "relay_returns": bool((entries > 1).all()),
+                 "draws": draws,
+                 "event_time_mae_sd_s": float(mae.std(ddof=1)) if draws > 1 else math.nan,
+                 "services_min": int(services.min()), "configured": True})
+    return pd.DataFrame(rows)
 
 
 def load_record(path: Path) -> rx.Ch2Record:
-    z = np.load(path)
+    z = artifacts.load_npz(path)
     return rx.Ch2Record(t=z["t"], x=z["x"][:, None], xh=z["xh"][:, None], xd=z["xd"][:, None], p=z["p"],
                         phi_r=z["phi_r"][:, None], phi_e=z["phi_e"][:, None], outbound=z["outbound"][:, None])
 
 
-# ----------------------------------------------------------------------------- run
-def run(cfg: RelayExplorerConfig, ctx: StageContext) -> dict[str, float]:
-    th = theory(cfg)
-    prm = params(cfg)
-    alt_drift = next(d for d in rx.PLANT_DRIFTS if d != cfg.plant_drift)
-    dist = disturbance(cfg, prm, 1, stream=0)
-    ctx.log.info("recorded run (plant_drift=%s, dt=%g s, %d steps)", cfg.plant_drift, cfg.dt, prm.steps)
-    stats, rec = rx.simulate(prm, dist, 1, record=True)
-    alt_stats, alt_rec = rx.simulate(params(cfg, alt_drift), dist, 1, record=True)
-    _save_record(ctx.out / "trajectory.npz", rec)
-    _save_record(ctx.out / "alternative.npz", alt_rec)
-    checks = bnd.bound_checks(th, stats)
-    single = checks_frame(checks)
-    single.to_parquet(ctx.out / "checks.parquet", index=False)
-
-    draws = cfg.montecarlo.draws
-    ctx.log.info("Monte Carlo: %d draws in one batch", draws)
-    mc_dist = disturbance(cfg, prm, draws, stream=1)
-    mc_stats, _ = rx.simulate(prm, mc_dist, draws)
-    mc = checks_frame(bnd.bound_checks(th, mc_stats))
-    mc.to_parquet(ctx.out / "montecarlo.parquet", index=False)
-
-    literal_stats = stats if cfg.plant_drift == "literal" else alt_stats
-    observed = {"relay_loss_max_s": float(stats.relay_loss_max_s[0]),
-                "leader_loss_max_s": float(stats.leader_loss_max_s[0]),
-                "c_e_observed": float(stats.c_e_observed[0]), "c2_observed": float(stats.c2_observed[0]),
-                "explorer_speed_max": float(stats.explorer_speed_max[0]), "v_e_max": cfg.v_e_max,
-                "relay_init_in_region": float(np.hypot(*(np.subtract(cfg.x_r_init, cfg.region.center)))
-                                              <= cfg.region.radius),
-                "disturbance_max_ratio": float(max((mc_dist.source.bound.reshape(draws, -1)
-                                                    / prm.disturbance_bounds).max(),
-                                                   (dist.source.bound / prm.disturbance_bounds).max())),
-                "literal_et_max": float(literal_stats.leader_et_max[0]),
-                "plant_drift_literal": float(cfg.plant_drift == "literal")}
-    audit = bnd.theory_audit(th, observed)
-    events = {k: [round(float(v), 6) for v in vals] for k, vals in rec.events().items()}
-    alt_events = {k: [round(float(v), 6) for v in vals] for k, vals in alt_rec.events().items()}
-    dw = th.dwell_bounds()
-    guub = th.guub(observed["c2_observed"])
-    mc_violations = int((~mc["holds"]).sum())
-    metrics = {"dwell_bound_relay_s": dw["relay_printed"], "dwell_bound_relay_derived_s": dw["relay_derived"],
-               "dwell_observed_relay_s": observed["relay_loss_max_s"], "dwell_bound_leader_s": dw["leader"],
-               "dwell_observed_leader_s": observed["leader_loss_max_s"],
-               "relay_e_max_m": float(stats.relay_e_loss[0]), "leader_e_max_m": float(stats.leader_e_max[0]),
-               "leader_e_tilde_max_m": float(stats.leader_et_max[0]),
-               "alternative_leader_e_tilde_max_m": float(alt_stats.leader_et_max[0]),
-               "formation_max_m": float(stats.formation_max[0]), "c2": observed["c2_observed"],
-               "services": float(len(events["service"])),
-               "entries": float(len(events["feedback_region_entry"])),
-               "audit_failing": float(sum(not r["holds"] for r in audit)),
-               "checks_failing": float((~single["holds"]).sum()), "mc_draws": float(draws),
-               "mc_violations": float(mc_violations)}
-    result = {"events": events, "alternative_events": alt_events, "alternative_plant_drift": alt_drift,
-              "alternative_stats": alt_stats.draw(0), "stats": stats.draw(0), "dwell_bounds": dw,
-              "guub": {k: {"phi": g.phi, "eps": g.eps, "ultimate": g.ultimate} for k, g in guub.items()},
-              "graph": th.graph(), "observed": observed, "audit": audit, "metrics": metrics}
-    (ctx.out / "result.json").write_text(json.dumps(result, indent=2, sort_keys=True, default=float))
-    return metrics
-
-
-# ----------------------------------------------------------------------------- report
 TABLE_2_1 = (  # parameter, symbol, unit, path in paper.ch2, source
     ("v_r_max", "v_r,max", "m/s", ("relay", "v_r_max"), "Table 2-1"),
     ("R_com", "R_com", "m", ("relay", "R_com"), "Table 2-1"),
@@ -264,10 +115,12 @@ TABLE_2_1 = (  # parameter, symbol, unit, path in paper.ch2, source
     ("omega", "omega", "rad/s", ("explorers", "desired_circle", "omega"), "Section 2.4"),
     ("horizon_s", "T", "s", ("horizon_s",), "Figure 2-3"),
 )
-OURS = (  # parameters the paper omits
-    ("k_vrd", "k_vrd", "-"), ("turn_radius", "turn radius", "m"), ("d_0_bar", "d-bar_0", "m/s"),
-    ("d_f_bar", "d-bar_i", "m/s"), ("c_r", "c_r", "-"), ("c_e", "c_e", "-"), ("c_1", "c_1", "-"),
-    ("dt", "dt", "s"),
+CHOSEN = "ours (omitted by the paper; docs/deviations/ch2.md)"
+CALIBRATED = "calibrated to Figure 2-3's event times (omitted by the paper; ch2_calibration)"
+OURS = (  # parameters the paper omits: name, symbol, unit, source
+    ("k_vrd", "k_vrd", "-", CALIBRATED), ("turn_radius", "turn radius", "m", CALIBRATED),
+    ("d_0_bar", "d-bar_0", "m/s", CHOSEN), ("d_f_bar", "d-bar_i", "m/s", CHOSEN), ("c_r", "c_r", "-", CHOSEN),
+    ("c_e", "c_e", "-", CHOSEN), ("c_1", "c_1", "-", CHOSEN), ("dt", "dt", "s", CHOSEN),
 )
 
 
@@ -282,9 +135,14 @@ def table_2_1(cfg: RelayExplorerConfig, ch2: dict) -> pd.DataFrame:
              "value": float(functools.reduce(getattr, name.split("."), cfg)), "unit": unit, "source": src}
             for name, sym, unit, path, src in TABLE_2_1]
     rows += [{"parameter": name, "symbol": sym, "paper_value": math.nan, "value": float(getattr(cfg, name)),
-              "unit": unit, "source": "ours (omitted by the paper; docs/deviations/ch2.md)"}
-             for name, sym, unit in OURS]
+              "unit": unit, "source": src} for name, sym, unit, src in OURS]
     return pd.DataFrame(rows)
+
+
+# ----------------------------------------------------------------------------- figures
+def _legend_outside(ax: Any, **kw: Any) -> None:
+    """The legend right of the axes, where it cannot cover data (constrained layout makes room)."""
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, **kw)
 
 
 def _norms(rec: rx.Ch2Record) -> dict[str, np.ndarray]:
@@ -293,7 +151,7 @@ def _norms(rec: rx.Ch2Record) -> dict[str, np.ndarray]:
 
 def _error_figure(rec: rx.Ch2Record, agent: int, name: str, events: dict, relay: bool = False):
     n = _norms(rec)
-    fig, ax = plotting.figure(size=(6.4, 3.6))
+    fig, ax = plotting.figure(size=(7.6, 3.6))
     sub = "r" if relay else str(agent - 1)
     ax.plot(rec.t, n["e"][:, agent], lw=3.0, alpha=0.6, label=f"$\\|e_{{{sub}}}\\|$")  # wide: may coincide
     ax.plot(rec.t, n["e_hat"][:, agent], label=f"$\\|\\hat e_{{{sub}}}\\|$")
@@ -305,7 +163,7 @@ def _error_figure(rec: rx.Ch2Record, agent: int, name: str, events: dict, relay:
     ax.set_ylabel("error norm (m)")
     ax.set_title(name)
     ax.ticklabel_format(axis="y", style="sci", scilimits=(-2, 2))
-    ax.legend(fontsize=7, loc="upper right")
+    _legend_outside(ax)
     return fig
 
 
@@ -315,7 +173,7 @@ def _circle(ax, center, radius, **kw) -> None:
 
 
 def _fig_2_2(cfg: RelayExplorerConfig, rec: rx.Ch2Record):
-    fig, ax = plotting.figure(size=(5.6, 5.2))
+    fig, ax = plotting.figure(size=(7.4, 5.2))
     xh, xd = rec.xh[:, 0], rec.xd[:, 0]
     ax.plot(xd[:, 0, 0], xd[:, 0, 1], color="0.6", lw=4, alpha=0.6, label="relay desired $x_{rd}$")
     ax.plot(xh[:, 0, 0], xh[:, 0, 1], "b-", lw=1.0, label="relay estimate $\\hat x_r$")
@@ -327,12 +185,12 @@ def _fig_2_2(cfg: RelayExplorerConfig, rec: rx.Ch2Record):
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.legend(fontsize=7, loc="lower left")
+    _legend_outside(ax)
     return fig
 
 
 def _fig_2_4(rec: rx.Ch2Record):
-    fig, ax = plotting.figure(size=(5.6, 5.2))
+    fig, ax = plotting.figure(size=(7.8, 5.2))
     xh, xd = rec.xh[:, 0], rec.xd[:, 0]
     names = ("leader", "follower 1", "follower 2")
     for j, name in enumerate(names, start=1):
@@ -343,7 +201,7 @@ def _fig_2_4(rec: rx.Ch2Record):
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.legend(fontsize=7, loc="center", ncols=2)
+    _legend_outside(ax)
     return fig
 
 
@@ -358,6 +216,23 @@ def _fig_literal(rec: rx.Ch2Record, alt: rx.Ch2Record, drift: str, alt_drift: st
     return fig
 
 
+def log_ticks(lo: float, hi: float, most: int = 6) -> list[float]:
+    """Readable ticks for a log axis on [lo, hi]: the coarsest mantissa set giving at least
+    three ticks (powers of ten over many decades, 1-1.5-2-3-5-7 within one), thinned to at
+    most ``most``."""
+    decades = range(math.floor(math.log10(lo)), math.ceil(math.log10(hi)) + 1)
+    for mantissas in ((1.0,), (1.0, 3.0), (1.0, 2.0, 5.0), (1.0, 1.5, 2.0, 3.0, 5.0, 7.0),
+                      (1.0, 1.2, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0)):
+        ticks = [m * 10.0 ** e for e in decades for m in mantissas if lo <= m * 10.0 ** e <= hi]
+        if len(ticks) >= 3:
+            break
+    return ticks[::-(-len(ticks) // most)]
+
+
+def _tick_label(x: float, _pos: Any = None) -> str:
+    return f"{x:g}" if 1e-3 <= x < 1e4 else f"$10^{{{round(math.log10(x))}}}$"
+
+
 def _fig_montecarlo(mc: pd.DataFrame):
     groups = list(mc.groupby(CHECK_KEYS, sort=True))
     cols = 4
@@ -370,10 +245,15 @@ def _fig_montecarlo(mc: pd.DataFrame):
             lo, hi = min(finite.min(), 1.0) / 1.3, max(finite.max(), 1.0) * 1.3
             ax.hist(finite, bins=np.geomspace(lo, hi, 40), color="tab:blue")
             ax.set_xscale("log")
-            ax.xaxis.set_minor_formatter(NullFormatter())
+            ax.xaxis.set_major_locator(FixedLocator(log_ticks(lo, hi)))
+            ax.xaxis.set_major_formatter(FuncFormatter(_tick_label))
+            ax.xaxis.set_minor_locator(NullLocator())
+            ax.tick_params(axis="x", labelsize=7)
             ax.axvline(1.0, color="r", ls="--", lw=0.8)
         else:
             ax.text(0.5, 0.5, "bound = 0: ratio infinite", ha="center", va="center", transform=ax.transAxes)
+            ax.set_xticks([])
+            ax.set_yticks([])
         ax.set_title(f"{agent} {equation}\n{quantity}", fontsize=7)
         ax.set_xlabel("observed / bound")
         ax.set_ylabel("draws")
@@ -424,13 +304,40 @@ def _fmt(x: float) -> str:
     return f"{x:.3g}"
 
 
+def _calibration_prose(cfg: RelayExplorerConfig, cal: pd.DataFrame) -> str:
+    single = cal[cal["draws"] == 1]
+    mc = cal.iloc[-1]
+    spans = []
+    for name in CALIBRATED_KEYS:
+        g = single[single["parameter"] == name]
+        if len(g):
+            spans.append(f"{name} {_fmt(g['event_time_mae_s'].min())}-{_fmt(g['event_time_mae_s'].max())} s")
+    lost = single[~single["relay_returns"]]
+    failures = (" With " + " or ".join(f"{r.parameter} = {r.value}" for r in lost.itertuples())
+                + " the relay never returns to the feedback region: it services the leader once (first "
+                "contact at R_com) but never comes within turn_radius of it, settling instead on the (2-56) "
+                "aim point (1 + 1/k_vrd) x^_0, ||x^_0|| / k_vrd from the leader, which it then follows "
+                "(audit row '(2-56) aims within turn_radius of the leader')." if len(lost) else
+                " Every listed value lets the relay return to the feedback region.")
+    return (f"**Calibration.** The event times are *calibrated*, not reproduced: k_vrd = {cfg.k_vrd:g}, "
+            f"turn_radius = {cfg.turn_radius:g} m and x_r(t_0) = {cfg.x_r_init}, which the paper omits, "
+            "were chosen on a grid to minimise the event-time MAE against Figure 2-3's times on tuning "
+            "disturbance draws (`python -m pipeline.stages.relay_explorer.calibrate`, "
+            "docs/deviations/ch2.md). Varied one at a time (`ch2_calibration`) the MAE spans "
+            f"{'; '.join(spans)} (configured: {_fmt(single.iloc[0]['event_time_mae_s'])} s).{failures} "
+            f"Over {int(mc['draws'])} disturbance draws at the configured values the MAE is "
+            f"{_fmt(mc['event_time_mae_s'])} +- {_fmt(mc['event_time_mae_sd_s'])} s with at least "
+            f"{int(mc['services_min'])} services: robust to the disturbance, not to the calibrated values.")
+
+
 def report(cfg: RelayExplorerConfig, artifact_dir: Path, paper: dict) -> Section:
     ch2 = paper["ch2"]
-    result = json.loads((artifact_dir / "result.json").read_text())
+    result = artifacts.read_json(artifact_dir / "result.json")
     rec, alt = load_record(artifact_dir / "trajectory.npz"), load_record(artifact_dir / "alternative.npz")
-    checks = pd.read_parquet(artifact_dir / "checks.parquet")
-    mc = pd.read_parquet(artifact_dir / "montecarlo.parquet")
+    checks = artifacts.read_parquet(artifact_dir / "checks.parquet")
+    mc = artifacts.read_parquet(artifact_dir / "montecarlo.parquet")
     events = result["events"]
+    targets = paper_events(ch2)
 
     t21 = table_2_1(cfg, ch2)
     dwell = checks[checks["kind"] == "dwell"]
@@ -440,16 +347,19 @@ def report(cfg: RelayExplorerConfig, artifact_dir: Path, paper: dict) -> Section
     err = checks[checks["kind"] == "error"]
     error_bounds = err[["agent", "quantity", "equation", "bound", "observed"]].rename(
         columns={"observed": "observed_max"}).assign(holds=err["holds"].to_numpy())
-    ev = event_rows(events, ch2["events"])
+    ev = event_rows(events, targets)
     mc_table = montecarlo_table(mc)
-    audit = pd.DataFrame(result["audit"])[list(AUDIT_COLUMNS)]
+    calibration = calibration_table(result["calibration"],
+                                    artifacts.read_parquet(artifact_dir / "calibration_events.parquet"),
+                                    artifacts.read_parquet(artifact_dir / "montecarlo_events.parquet"),
+                                    cfg.montecarlo.draws, targets, cfg.horizon_s)
+    audit = pd.DataFrame(result["audit"])[[*AUDIT_COLUMNS, "by_construction"]]
 
-    pvo = [{"quantity": f"Table 2-1 {r.parameter}", "paper": r.paper_value, "ours": r.value}
+    pvo = [{"quantity": f"Table 2-1 {r.parameter}", "paper": r.paper_value, "ours": r.value, "kind": "input"}
            for r in t21.itertuples() if not math.isnan(r.paper_value)]
-    pvo += [{"quantity": f"ch2 {r.event} {r.index} (s)", "paper": r.t_paper_s, "ours": r.t_s}
-            for r in ev.itertuples() if not math.isnan(r.t_paper_s)]
-    paired = ev.dropna()
-    mae = float((paired["t_s"] - paired["t_paper_s"]).abs().mean()) if len(paired) else math.nan
+    pvo += [{"quantity": f"ch2 {r.event} {r.index} (s)", "paper": r.t_paper_s, "ours": r.t_s,
+             "kind": "calibrated"} for r in ev.itertuples() if not math.isnan(r.t_paper_s)]
+    mae = rx.event_time_mae(events, targets, cfg.horizon_s)
 
     m = result["metrics"]
     alt_drift = result["alternative_plant_drift"]
@@ -457,10 +367,11 @@ def report(cfg: RelayExplorerConfig, artifact_dir: Path, paper: dict) -> Section
     literal_m = m["leader_e_tilde_max_m" if main_is_literal else "alternative_leader_e_tilde_max_m"]
     literal_services = (events if main_is_literal else result["alternative_events"])["service"]
     first_literal = _fmt(literal_services[0]) if literal_services else "never"
-    failing = [r["check"] for r in result["audit"] if not r["holds"]]
+    failing = [r["check"] for r in result["audit"] if not r["holds"] and not r["by_construction"]]
     label = mc_table["agent"] + " " + mc_table["equation"]
     always = label[mc_table["violations"] == mc_table["draws"]].tolist()
     sometimes = label[(mc_table["violations"] > 0) & (mc_table["violations"] < mc_table["draws"])].tolist()
+    fixed = sum(bool(r["by_construction"]) for r in result["audit"])
     md = f"""
 Section 2.4 rebuilt as a planar simulation: a relay (x_r' = v_r + d_r, controllers (2-13)/(2-14),
 observer (2-6)) shuttles between the feedback region (centre {cfg.region.center}, radius
@@ -476,9 +387,12 @@ e~_0' = (x_0 + x^_0) e~_0 + d_0: in that run max ||e~_0|| = {_fmt(literal_m)} m
 {cfg.horizon_s:g} s (paper: 4 in 64 s; first at {first_literal} s), because the true leader leaves the
 estimate the relay steers to. See `fig_2_literal_drift` and docs/deviations/ch2.md.
 
-**Events.** Feedback-region entries at {', '.join(_fmt(t) for t in events['feedback_region_entry'])} s
-(paper 0, 19, 34, 49) and services at {', '.join(_fmt(t) for t in events['service'])} s (paper 8, 25,
-40, 57); mean absolute difference {_fmt(mae)} s over the paired events.
+**Events (calibrated).** Feedback-region entries at
+{', '.join(_fmt(t) for t in events['feedback_region_entry'])} s (paper 0, 19, 34, 49) and services at
+{', '.join(_fmt(t) for t in events['service'])} s (paper 8, 25, 40, 57); mean absolute difference
+{_fmt(mae)} s over the paper's events.
+
+{_calibration_prose(cfg, calibration)}
 
 **Dwell times.** The longest loss-of-feedback interval of the relay is
 {_fmt(m['dwell_observed_relay_s'])} s against the (2-31) bound {_fmt(m['dwell_bound_relay_s'])} s
@@ -489,7 +403,8 @@ switching pattern (services 15-17 s apart) therefore violates both dwell conditi
 error stays far below its threshold: the bounds assume exponential growth of e~ where the drift-free
 relay's error grows linearly.
 
-**Audit.** {len(failing)} of {len(audit)} checks fail: {'; '.join(failing) if failing else 'none'}.
+**Audit.** {len(failing)} of {len(audit) - fixed} checks that can fail do ({fixed} more hold by
+construction): {'; '.join(failing) if failing else 'none'}.
 
 **Formation (2-50).** c_1 = {cfg.c_1:g} (drift-free followers), c_2 = {_fmt(m['c2'])} m/s (max ||N_d|| on
 the run), Lambda_min = ||L x I|| = {_fmt(result['graph']['norm_L'])}: the printed bound is
@@ -504,7 +419,9 @@ every draw (`ch2_montecarlo`, `fig_2_montecarlo`).
     summary = {k: m[k] for k in ("dwell_bound_relay_s", "dwell_observed_relay_s", "dwell_bound_leader_s",
                                  "dwell_observed_leader_s", "leader_e_tilde_max_m", "formation_max_m",
                                  "mc_violations")}
-    summary.update({"event_time_mae_s": mae, "plant_drift": cfg.plant_drift, "audit_failing": failing})
+    summary.update({"event_time_mae_s": mae, "event_time_kind": "calibrated (k_vrd, turn_radius, x_r_init)",
+                    "event_time_mae_mc_mean_s": float(calibration.iloc[-1]["event_time_mae_s"]),
+                    "plant_drift": cfg.plant_drift, "audit_failing": failing})
     figures = {"fig_2_1": _fig_2_1(cfg, rec), "fig_2_2": _fig_2_2(cfg, rec),
                "fig_2_3": _error_figure(rec, 0, "Relay agent", events, relay=True),
                "fig_2_4": _fig_2_4(rec),
@@ -515,14 +432,20 @@ every draw (`ch2_montecarlo`, `fig_2_montecarlo`).
                "fig_2_montecarlo": _fig_montecarlo(mc)}
     captions = {
         "table_2_1": "Simulation parameters: Table 2-1 and Section 2.4 beside the values used; rows "
-                     "without a paper value are our choices.",
+                     "without a paper value are our choices (k_vrd and the turn radius calibrated).",
         "ch2_dwell_times": "Maximum dwell-time bounds vs the longest observed interval without feedback "
                            "(relay) or without the relay (leader).",
-        "ch2_events": "Feedback-region entries and services: Figure 2-3's times vs ours.",
+        "ch2_events": "Feedback-region entries and services: Figure 2-3's times vs ours (calibrated: "
+                      "k_vrd, turn radius and x_r(t_0) were fitted to these times).",
         "ch2_error_bounds": "Error thresholds of Section 2.3 vs the recorded run (maxima at the instants "
                             "named).",
         "ch2_montecarlo": "observed / bound over the Monte Carlo draws (draws_observed: draws where the "
                           "instant occurred; inf ratios are excluded from the quantiles, kept in ratio_max).",
+        "ch2_calibration": "Sensitivity of the calibrated event times: k_vrd, turn radius and x_r(t_0) "
+                           "varied one at a time (the recorded run's disturbance), then the configured "
+                           "values over the Monte Carlo disturbance draws. event_time_mae_s: mean "
+                           "|t - t_paper| over Figure 2-3's 8 events, a missing event counted as "
+                           "(T - t_paper).",
         "fig_2_1": "The world (cf. Figure 2-1), rendered with PyBullet at the first service.",
         "fig_2_2": "Relay estimated and desired trajectories, feedback region, communication links "
                    "(cf. Figure 2-2).",
@@ -538,11 +461,7 @@ every draw (`ch2_montecarlo`, `fig_2_montecarlo`).
     }
     return Section(chapter=2, title="Relay-explorer exploration with intermittent feedback", markdown=md,
                    tables={"table_2_1": t21, "ch2_dwell_times": dwell_times, "ch2_events": ev,
-                           "ch2_error_bounds": error_bounds, "ch2_montecarlo": mc_table},
+                           "ch2_error_bounds": error_bounds, "ch2_montecarlo": mc_table,
+                           "ch2_calibration": calibration},
                    figures=figures, captions=captions, audit=audit, paper_vs_ours=pd.DataFrame(pvo),
                    summary=summary, deviations=("ch2.md",))
-
-
-STAGE = register(Stage(name="relay_explorer", schema=RelayExplorerConfig, run=run, version="3", report=report,
-                       report_version="4",
-                       description="chapter 2: relay-explorer simulation, bounds, Monte Carlo"))
