@@ -16,11 +16,11 @@ from pipeline.config import MonteCarloConfig, SinusoidConfig, param
 
 # the two readings of (2-2) (pipeline.sim.relay_explorer.PLANT_DRIFTS; a test keeps them equal)
 PLANT_DRIFTS = ("estimate", "literal")
-MAX_STEPS = 1_000_000  # horizon_s / dt: a recorded run of 1e6 steps takes about a minute
+MAX_STEPS = 1_000_000  # horizon_s / dt: a recorded run of 1e6 steps takes minutes, the Monte Carlo hours
 WORLD_M = 100.0        # |coordinate| bound, m: Section 2.4's world spans about +-8 m
-AGENTS = 4             # relay, leader, two followers (p1, p2)
-# bytes per step and draw: trajectories kept by a recorded run (x, x^, x_d, errors, controls)
-RECORD_BYTES = 70 * 8
+# bytes per step of a recorded run: 32 floats of trajectories (x, x^, x_d, x_rd, x^_0', v_f) kept,
+# plus the errors and the saved copies while it is written
+RECORD_BYTES = 100 * 8
 # bytes per step and draw of an unrecorded batch: the switching signals and their edges
 SWITCHING_BYTES = 8
 BLOCK_BYTES = 64 << 20  # the batched loop's snapshot blocks and disturbance block, at most
