@@ -11,9 +11,9 @@
   later, such as Lightning, which adds a console handler of its own) leave printing to
   the root handlers, so that each event is one line: a library's own handler only
   prints for a logger that does not propagate to the root.
-- :func:`quiet_worker` does both in a spawned worker process, which has no Hydra
-  logging of its own; :func:`quiet_import` imports a module whose C extension prints a
-  banner (pybullet) with the process's stdout and stderr silenced.
+  A spawned worker process re-imports the program's main module, which calls it too.
+- :func:`quiet_import` imports a module whose C extension prints a banner (pybullet)
+  with the process's stdout and stderr silenced.
 """
 
 from __future__ import annotations
@@ -37,8 +37,10 @@ def verbose() -> bool:
 
 
 def set_verbose(on: bool) -> None:
-    """Let third-party INFO lines through (``verbose=true``), here and in child processes."""
+    """Let third-party INFO lines through (``verbose=true``), here and in child processes
+    (mlflow sets its loggers' handlers directly: it reads ``MLFLOW_LOGGING_LEVEL``)."""
     os.environ[VERBOSE_ENV] = "1" if on else "0"
+    os.environ.setdefault("MLFLOW_LOGGING_LEVEL", "INFO" if on else "WARNING")
 
 
 class QuietFilter(logging.Filter):
@@ -72,19 +74,6 @@ def install() -> None:
     """One line per event: loggers created from now on print only through the root's
     handlers while they propagate to it (see the module docstring)."""
     logging.setLoggerClass(_ShellLogger)
-
-
-def quiet_worker() -> None:
-    """In a freshly spawned worker: :func:`install`, and log to stderr through
-    :class:`QuietFilter` (call it before importing Lightning)."""
-    install()
-    root = logging.getLogger()
-    if not any(isinstance(f, QuietFilter) for h in root.handlers for f in h.filters):
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(logging.Formatter("[%(asctime)s] %(name)s: %(message)s", "%H:%M:%S"))
-        handler.addFilter(QuietFilter())
-        root.addHandler(handler)
-    root.setLevel(logging.INFO)
 
 
 def quiet_import(name: str) -> ModuleType:

@@ -35,9 +35,9 @@ class _LazyPyBullet:
     costs start-up time, which runs that render nothing (cached reruns, config errors) skip."""
 
     def __getattr__(self, name: str):
-        import pybullet
+        from pipeline.console import quiet_import
 
-        return getattr(pybullet, name)
+        return getattr(quiet_import("pybullet"), name)
 
 
 pb = _LazyPyBullet()

@@ -1,6 +1,7 @@
 """Quiet by default: throttled plain progress off a terminal, one line per log event."""
 
 import logging
+import sys
 
 from pipeline import console
 
@@ -51,3 +52,13 @@ def test_a_library_handler_prints_nothing_the_root_prints_and_third_party_info_i
         console.set_verbose(False)
         root.removeHandler(handler)
         logging.setLoggerClass(logging.Logger)
+
+
+def test_quiet_import_silences_a_banner_written_below_sys_stdout(tmp_path, monkeypatch, capfd):
+    banner = "import os\nos.write(1, b'banner\\n')\nos.write(2, b'b2\\n')\nVALUE = 3\n"
+    (tmp_path / "dwell_banner_module.py").write_text(banner)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "dwell_banner_module", raising=False)
+    assert console.quiet_import("dwell_banner_module").VALUE == 3
+    print("after")
+    assert capfd.readouterr() == ("after\n", "")
