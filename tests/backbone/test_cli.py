@@ -19,6 +19,7 @@ from pipeline.store import MANIFEST
 from pipeline.tracking import RECORD_SUFFIX
 
 ROOT = Path(__file__).resolve().parents[2]
+HEAVY = ("torch", "lightning", "pybullet", "matplotlib", "pandas", "scipy", "mlflow")
 
 
 def cli(tmp: Path, *overrides: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
@@ -113,6 +114,24 @@ def test_identical_rerun_is_all_cached_and_logs_nothing(smoke):
     assert again.returncode == 0, again.stderr[-3000:]
     assert computed(last_record(tmp)) == set()
     assert len(mlflow_runs(tmp)) == before
+
+
+
+def test_a_fully_cached_run_imports_no_heavy_library(smoke):
+    """The fast cached path (issue 13): store, tracker, report publishing and every stage's
+    registration stay clear of the heavy libraries when nothing needs computing."""
+    tmp, _ = smoke
+    probe = ("import runpy, sys\n"
+             f"HEAVY = set({HEAVY!r})\n"
+             "try:\n    runpy.run_module('pipeline', run_name='__main__', alter_sys=True)\n"
+             "finally:\n    print('loaded:', sorted({m.split('.')[0] for m in sys.modules} & HEAVY))\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("MLFLOW_TRACKING_URI", "DWELL_ROOT")}
+    res = subprocess.run([sys.executable, "-c", probe, "experiment=smoke", f"paths.data={tmp / 'data'}",
+                          f"paths.outputs={tmp / 'outputs'}"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=900, env=env)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert computed(last_record(tmp)) == set()
+    assert res.stdout.strip().splitlines()[-1] == "loaded: []"
 
 
 def test_a_parameter_change_recomputes_its_cone_and_publishes_beside_the_report(smoke):
