@@ -9,6 +9,7 @@ defaults:
   - experiment: paper
   - optional relay_explorer: ${experiment}
   - optional nonholonomic: ${experiment}
+  - optional planner: ${experiment}
   - optional landmarks: ${experiment}
   - optional localizer: ${experiment}
   - optional drift_data: ${experiment}

@@ -1,0 +1,33 @@
+# Stage `planner`: dwell-time-aware exploration tours (docs/deviations/ch3_planner.md).
+# The dissertation names this as future work (chapter 5) and gives no numbers: every value
+# below is ours. The loop (gains, disturbance bound, e_M, e_T, c, dt, regions, initial
+# error, the hand-built tour) is the nonholonomic stage's, interpolated whole.
+seed: ${seed}
+area: [[-1.5, -1.5], [7.5, -1.5], [7.5, 4.1], [-1.5, 4.1]]   # m, exploration area (inside loop.projection)
+obstacles:                      # m, polygons; clear of the landmarks and of the hand-built tour
+  - [[2.6, 1.0], [3.4, 1.0], [3.4, 1.6], [2.6, 1.6]]
+  - [[1.2, -1.3], [1.8, -1.3], [1.8, -0.8], [1.2, -0.8]]
+start_region: 0                 # tours start in F_1, like the hand-built tour (Assumption 3.3)
+sensing_radius: 0.5             # m, sensor footprint (disc)
+limits:
+  speed: 0.6                    # m/s, v_d1; |v_1| must stay below c = 0.8 of (3-74) while phi = u (audited)
+  omega_max: 1.5                # rad/s, |v_d2|; the hand-built tour's omega_peak
+  smoothing_s: 1.0              # s, Hann smoothing of v_d2 (Assumption 3.5: v_d' bounded)
+margins:
+  tracking_m: 0.1               # m, regions shrunk / obstacles grown by the tracking error allowance
+  time_s: 0.1                   # s, slack on every (3-72) and (3-78) condition
+  loiter_inset_m: 0.1           # m
+search:
+  sample_m: 0.05                # m, pose spacing and coverage raster
+  stations: 12                  # entry/exit poses per region
+  offsets_deg: [-35.0, 0.0, 35.0]
+  loiter_angles: 16
+  viewpoint_spacing_m: 0.3
+  headings: 8
+  shortlist: 48
+ompl:
+  rrt_iterations: 200           # RRT* iterations per obstacle detour (an iteration budget: deterministic)
+  resolution_m: 0.02
+draws: 200                      # Monte Carlo draws per tour (the nonholonomic stage's draws 0..199)
+coverage_points: 60
+loop: ${nonholonomic}

@@ -1,0 +1,151 @@
+"""Dubins motions through OMPL: shortest Dubins paths (``ompl.base.DubinsStateSpace``) and,
+where the direct path is blocked, obstacle-avoiding Dubins paths from RRT*
+(``ompl.geometric.RRTstar``).
+
+A Dubins car moves forward at constant speed with turning radius rho = v / omega_max, the
+speed and turn-rate limits of the reference (Assumptions 3.5/3.6). Poses are
+``(x, y, yaw)``. OMPL is randomised: :class:`DubinsPlanner` seeds OMPL's generator when it
+opens, and the planners it creates draw their seeds from it in a fixed order, so one seed
+gives one result. OMPL's nanobind objects are released when it closes (objects alive at
+interpreter exit make nanobind print reference-leak warnings); the validity checker is a
+plain function of a raster, so no reference cycle runs through C++.
+"""
+
+from __future__ import annotations
+
+import gc
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from pipeline.planning.world import Raster
+
+Pose = Sequence[float]
+
+
+def _checker(free: Raster) -> Callable[[object], bool]:
+    mask, (x0, y0), h = free.mask, (float(free.origin[0]), float(free.origin[1])), free.h
+    ny, nx = mask.shape
+
+    def valid(state) -> bool:
+        i, j = int((state.getY() - y0) // h), int((state.getX() - x0) // h)
+        return 0 <= i < ny and 0 <= j < nx and bool(mask[i, j])
+
+    return valid
+
+
+class DubinsPlanner:
+    """Dubins geometry and RRT* detours over the free space ``free`` (a raster of where
+    the reference may go). Use as a context manager: it seeds OMPL on entry and frees
+    every OMPL object on exit."""
+
+    def __init__(self, rho: float, free: Raster, seed: int, resolution: float, iterations: int):
+        self.rho, self.free, self.seed = rho, free, seed
+        self.resolution, self.iterations = resolution, iterations
+        self._ou = self._ob = self._og = None
+
+    def __enter__(self) -> DubinsPlanner:
+        from ompl import base as ob
+        from ompl import geometric as og
+        from ompl import util as ou
+
+        self._ou, self._ob, self._og = ou, ob, og
+        self._level = ou.getLogLevel()
+        ou.setLogLevel(ou.LOG_NONE)  # setSeed complains (harmlessly) once sampling has started
+        ou.RNG.setSeed(max(int(self.seed), 1))  # OMPL replaces 0 by 1 with a warning
+        ou.setLogLevel(ou.LOG_WARN)
+        space = ob.DubinsStateSpace(self.rho)
+        bounds = ob.RealVectorBounds(2)
+        (x0, y0), (ny, nx) = self.free.origin, self.free.mask.shape
+        bounds.setLow(0, float(x0))
+        bounds.setLow(1, float(y0))
+        bounds.setHigh(0, float(x0 + nx * self.free.h))
+        bounds.setHigh(1, float(y0 + ny * self.free.h))
+        space.setBounds(bounds)
+        si = ob.SpaceInformation(space)
+        si.setStateValidityChecker(_checker(self.free))
+        si.setStateValidityCheckingResolution(self.resolution / space.getMaximumExtent())
+        si.setup()
+        self.space, self.si, self._bounds = space, si, bounds
+        self._a, self._b, self._out = space.allocState(), space.allocState(), space.allocState()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._ou.setLogLevel(self._level)
+        self.space = self.si = self._bounds = self._a = self._b = self._out = None
+        self._ou = self._ob = self._og = None
+        gc.collect()
+
+    def _set(self, state, pose: Pose):
+        state.setX(float(pose[0]))
+        state.setY(float(pose[1]))
+        state.setYaw(float(pose[2]))
+        return state
+
+    def length(self, a: Pose, b: Pose) -> float:
+        """Length of the shortest Dubins path from pose ``a`` to pose ``b`` (obstacles ignored)."""
+        return self.space.distance(self._set(self._a, a), self._set(self._b, b))
+
+    def lengths(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        """Dubins lengths for pairs of poses (rows of (n, 3) arrays)."""
+        out = np.empty(len(starts))
+        dist, a, b, set_ = self.space.distance, self._a, self._b, self._set
+        for k, (p, q) in enumerate(zip(starts, ends)):
+            out[k] = dist(set_(a, p), set_(b, q))
+        return out
+
+    def pair_lengths(self, starts: np.ndarray, ends: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """Dubins lengths from ``starts[i]`` to ``ends[j]`` (index arrays of equal length)."""
+        a = [self._set(self.space.allocState(), p) for p in starts]
+        b = [self._set(self.space.allocState(), q) for q in ends]
+        dist = self.space.distance
+        return np.array([dist(a[p], b[q]) for p, q in zip(i.tolist(), j.tolist())], dtype=float)
+
+    def sample(self, a: Pose, b: Pose, ds: float) -> tuple[np.ndarray, float]:
+        """Poses along the shortest Dubins path from ``a`` to ``b`` at equal arc-length
+        spacing <= ``ds`` ((n + 1, 3), ends included), and its length."""
+        sa, sb, o = self._set(self._a, a), self._set(self._b, b), self._out
+        length = self.space.distance(sa, sb)
+        n = max(int(np.ceil(length / ds)), 1)
+        out = np.empty((n + 1, 3))
+        for k in range(n + 1):
+            self.space.interpolate(sa, sb, k / n, o)
+            out[k] = o.getX(), o.getY(), o.getYaw()
+        return out, length
+
+    def valid(self, poses: np.ndarray) -> bool:
+        """Whether every pose lies in the free space."""
+        return bool(self.free(poses[:, 0], poses[:, 1]).all())
+
+    def detour(self, a: Pose, b: Pose, ds: float) -> tuple[np.ndarray, float] | None:
+        """An obstacle-avoiding Dubins path from ``a`` to ``b`` found by RRT* within
+        ``iterations`` iterations, sampled at spacing <= ``ds``, and its length; None if it
+        found none."""
+        ob, og = self._ob, self._og
+        start, goal = self.space.allocState(), self.space.allocState()
+        self._set(start, a)
+        self._set(goal, b)
+        if not (self.si.isValid(start) and self.si.isValid(goal)):
+            return None
+        pdef = ob.ProblemDefinition(self.si)
+        pdef.setStartAndGoalStates(start, goal, 1e-6)
+        planner = og.RRTstar(self.si)
+        planner.setProblemDefinition(pdef)
+        planner.setup()
+        count = [0]
+
+        def done() -> bool:  # an iteration budget, so the result does not depend on the machine
+            count[0] += 1
+            return count[0] > self.iterations
+
+        self._ou.setLogLevel(self._ou.LOG_ERROR)  # RRT* warns that Dubins distances are asymmetric
+        planner.solve(ob.PlannerTerminationCondition(done))
+        self._ou.setLogLevel(self._ou.LOG_WARN)
+        if not pdef.hasExactSolution():
+            return None
+        path = pdef.getSolutionPath()
+        states = [path.getState(i) for i in range(path.getStateCount())]
+        poses = [(s.getX(), s.getY(), s.getYaw()) for s in states]
+        parts = [self.sample(p, q, ds) for p, q in zip(poses[:-1], poses[1:])]
+        out = np.concatenate([parts[0][0]] + [p[1:] for p, _ in parts[1:]])
+        return (out, sum(L for _, L in parts)) if self.valid(out) else None

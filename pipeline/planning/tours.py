@@ -1,0 +1,518 @@
+"""Exploration tours: the dwell-time-aware coverage planner, a nearest-frontier planner
+with the same dwell constraints, and a lawnmower sweep that ignores them.
+
+A dwell-aware tour alternates *visits* and *excursions*. A visit runs inside the feedback
+region shrunk by the tracking margin (so the vehicle, within that margin of the reference,
+has feedback): from its entry pose on the shrunk boundary it joins a loiter circle, turns
+on it for as long as the (3-78) minimum for the predicted arrival error requires, and
+leaves through an exit pose on the shrunk boundary. An excursion is a Dubins path exit ->
+viewpoint -> entry of the same or another region, outside every shrunk region (and clear
+of every other region's band), shorter than the (3-72) maximum for its predicted departure
+error (:mod:`pipeline.planning.dwell`). Both conditions keep ``margin_s`` of slack.
+
+The two dwell-aware policies differ only in which feasible excursion they take next:
+``coverage`` maximises newly covered denied area per unit time over a shortlist of
+candidates; ``frontier`` goes to the viewpoint nearest the nearest uncovered reachable
+cell by the quickest feasible excursion (Yamauchi-style frontier exploration).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pipeline.planning import dwell as dw
+from pipeline.planning.dubins import DubinsPlanner
+from pipeline.planning.world import Raster, World
+
+POLICIES = ("coverage", "frontier")
+TWO_PI = 2 * np.pi
+
+
+@dataclass(frozen=True)
+class Spec:
+    """What every planner shares: limits, margins, sampling and the time budget."""
+
+    speed: float  # m/s, v_d1 (constant, Dubins car)
+    omega_max: float  # rad/s, |v_d2| limit; turning radius rho = speed / omega_max
+    margin: float  # m, tracking margin: regions shrunk, obstacles grown by it
+    margin_s: float  # s, slack kept on (3-72) and (3-78)
+    ds: float  # m, pose spacing along paths
+    sensing_radius: float  # m
+    horizon: float  # s, time budget
+    start_region: int
+    initial_error: tuple[float, float, float]
+    loiter_radius: float  # m, radius of the loiter circles inside the shrunk regions
+    angles: int  # entry/exit stations per region boundary
+    offsets: tuple[float, ...]  # rad, heading offsets of stations from the radial direction
+    loiter_angles: int  # loiter poses per circle and direction
+    viewpoint_spacing: float  # m
+    headings: int  # viewpoint headings
+    shortlist: int  # candidates evaluated exactly per step (coverage policy)
+    heading_limits: tuple[float, float]  # rad, the unwrapped heading stays inside (projection set of (3-11))
+
+    @property
+    def rho(self) -> float:
+        return self.speed / self.omega_max
+
+
+@dataclass
+class Plan:
+    """Poses along the tour (spacing <= ds, consecutive pieces share their end pose), the
+    arc length of each pose, and the visits/excursions with their predicted bounds."""
+
+    poses: np.ndarray
+    s: np.ndarray
+    steps: list[dict] = field(default_factory=list)
+
+
+def _circle_poses(center: np.ndarray, radius: float, angles: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    return np.stack(
+        [center[0] + radius * np.cos(angles), center[1] + radius * np.sin(angles), heading], axis=1
+    )
+
+
+def _arc(center: np.ndarray, radius: float, start: float, sweep: float, sigma: int, ds: float) -> np.ndarray:
+    """Poses along a loiter arc of ``sweep`` rad (direction sigma = +1 CCW, -1 CW)."""
+    n = max(int(np.ceil(radius * sweep / ds)), 1)
+    ang = start + sigma * sweep * np.arange(n + 1) / n
+    return _circle_poses(center, radius, ang, ang + sigma * np.pi / 2)
+
+
+class _Pieces:
+    """A growing path: pose arrays and their lengths."""
+
+    def __init__(self) -> None:
+        self.parts: list[np.ndarray] = []
+        self.lengths: list[float] = []
+
+    def add(self, poses: np.ndarray, length: float) -> None:
+        self.parts.append(poses)
+        self.lengths.append(length)
+
+    def plan(self, steps: list[dict]) -> Plan:
+        poses, s, base = [], [], 0.0
+        for i, (p, L) in enumerate(zip(self.parts, self.lengths)):
+            frac = np.linspace(0.0, 1.0, len(p))
+            keep = slice(0 if i == 0 else 1, None)
+            poses.append(p[keep])
+            s.append(base + L * frac[keep])
+            base += L
+        return Plan(poses=np.concatenate(poses), s=np.concatenate(s), steps=steps)
+
+
+class Stations:
+    """Entry, exit and loiter poses of every region, the viewpoints, and the Dubins
+    lengths between them (computed once per plan through OMPL)."""
+
+    def __init__(self, world: World, spec: Spec, free: Raster, dub: DubinsPlanner, model: dw.SwitchModel):
+        self.world, self.spec, self.free, self.dub = world, spec, free, dub
+        c, n = world.centers, len(world.centers)
+        self.r_in = world.radius - spec.margin  # shrunk region: feedback guaranteed
+        self.r_out = world.radius + spec.margin  # grown region: no feedback guaranteed
+        beta = np.arange(spec.angles) * TWO_PI / spec.angles
+        off = np.asarray(spec.offsets, float)
+        b, o = np.repeat(beta, len(off)), np.tile(off, len(beta))
+        self.exits = np.stack([_circle_poses(c[j], self.r_in, b, b + o) for j in range(n)])  # (N, X, 3)
+        self.entries = np.stack([_circle_poses(c[j], self.r_in, b, b + np.pi + o) for j in range(n)])
+        gam = np.arange(spec.loiter_angles) * TWO_PI / spec.loiter_angles
+        self.loiter_sigma = np.repeat([1, -1], len(gam))
+        self.loiter_angle = np.tile(gam, 2)
+        self.loiter = np.stack(
+            [
+                _circle_poses(
+                    c[j],
+                    spec.loiter_radius,
+                    self.loiter_angle,
+                    self.loiter_angle + self.loiter_sigma * np.pi / 2,
+                )
+                for j in range(n)
+            ]
+        )
+        # the longest excursion any departure could be granted: (3-72) for the least departure error
+        self.reach = spec.speed * dw.longest_excursion(model)
+        self.viewpoints = self._viewpoints()
+        flat_x, flat_e = self.exits.reshape(-1, 3), self.entries.reshape(-1, 3)
+        self.d_out = self._pair_lengths(
+            flat_x, self.viewpoints, self._gap(self.viewpoints)[None, :]
+        )  # (N X, V)
+        self.d_in = self._pair_lengths(
+            self.viewpoints, flat_e, self._gap(self.viewpoints)[:, None]
+        )  # (V, N E)
+        per_region = self.d_in.reshape(len(self.viewpoints), n, -1)
+        self.in_arg = (
+            per_region.argmin(axis=2) + np.arange(n)[None] * per_region.shape[2]
+        )  # (V, N) flat entry
+        self.in_min = per_region.min(axis=2)  # (V, N)
+        self.loiter_exit = np.stack(
+            [self._all_lengths(self.loiter[j], self.exits[j]) for j in range(n)]
+        )  # (N, L, X)
+        self.nx = self.exits.shape[1]
+
+    def _gap(self, poses: np.ndarray) -> np.ndarray:
+        """Distance from each pose to the nearest shrunk region: a lower bound on either leg."""
+        d = np.linalg.norm(poses[:, None, :2] - self.world.centers[None], axis=-1)
+        return d.min(axis=1) - self.r_in
+
+    def _viewpoints(self) -> np.ndarray:
+        s = self.spec
+        grid = Raster.of(self.world.free(s.margin), self.world.area.bounds, s.viewpoint_spacing).centres()
+        gap = self._gap(grid)
+        pts = grid[(gap >= 2 * s.margin) & (2 * gap <= self.reach)]
+        yaw = np.arange(s.headings) * TWO_PI / s.headings - np.pi
+        return np.concatenate([np.column_stack([pts, np.full(len(pts), a)]) for a in yaw])
+
+    def _all_lengths(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        i, j = np.divmod(np.arange(len(starts) * len(ends)), len(ends))
+        return self.dub.pair_lengths(starts, ends, i, j).reshape(len(starts), len(ends))
+
+    def _pair_lengths(self, starts: np.ndarray, ends: np.ndarray, other_leg: np.ndarray) -> np.ndarray:
+        """Dubins lengths where the straight-line distance plus the least length of the other
+        leg fits the reach (inf elsewhere)."""
+        euclid = np.linalg.norm(starts[:, None, :2] - ends[None, :, :2], axis=-1)
+        out = np.full(euclid.shape, np.inf)
+        i, j = np.nonzero(euclid + other_leg <= self.reach)
+        out[i, j] = self.dub.pair_lengths(starts, ends, i, j)
+        return out
+
+    def region_of_entry(self, flat: np.ndarray) -> np.ndarray:
+        return flat // self.entries.shape[1]
+
+
+class _Engine:
+    """Greedy construction of a dwell-aware tour (shared by both policies)."""
+
+    def __init__(self, st: Stations, model: dw.SwitchModel, policy: str):
+        self.st, self.model, self.policy = st, model, policy
+        s, w = st.spec, st.world
+        cells = Raster.of(w.denied, w.area.bounds, s.ds).centres()
+        self.cells, self.tree = cells, cKDTree(cells)
+        self.cell_area = s.ds * s.ds
+        self.uncovered = np.ones(len(cells), dtype=bool)
+        self.near_view = self.tree.query_ball_point(st.viewpoints[:, :2], s.sensing_radius)
+        self._cache: dict[tuple, tuple[np.ndarray, float] | None] = {}
+
+    # ------------------------------------------------------------------ geometry
+    def footprint(self, poses: np.ndarray) -> np.ndarray:
+        hits = self.tree.query_ball_point(poses[:, :2], self.st.spec.sensing_radius)
+        return (
+            np.unique(np.concatenate([np.asarray(h, dtype=int) for h in hits]))
+            if len(hits)
+            else np.zeros(0, int)
+        )
+
+    def segment(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float] | None:
+        """The shortest Dubins path a -> b (poses, length) if it is in the free space."""
+        key = (tuple(np.round(a, 9)), tuple(np.round(b, 9)))
+        if key not in self._cache:
+            seg = self.st.dub.sample(a, b, self.st.spec.ds)
+            self._cache[key] = seg if self.st.dub.valid(seg[0]) else None
+        return self._cache[key]
+
+    def _dist(self, poses: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(poses[:, None, :2] - self.st.world.centers[None], axis=-1)
+
+    def inside_ok(self, poses: np.ndarray, k: int) -> bool:
+        return bool((self._dist(poses)[:, k] <= self.st.r_in + 1e-6).all())
+
+    def outside_ok(self, poses: np.ndarray, k: int, m: int) -> bool:
+        """Outside every shrunk region; beyond every grown region except while leaving k
+        (distance to k rising) at the start and reaching m (distance falling) at the end."""
+        d = self._dist(poses)
+        if (d < self.st.r_in - 1e-6).any():
+            return False
+        far = (d >= self.st.r_out).all(axis=1)
+        if not far.any():
+            return False
+        i1, i2 = int(np.argmax(far)), len(far) - 1 - int(np.argmax(far[::-1]))
+        if not far[i1 : i2 + 1].all():
+            return False
+        others = np.ones(d.shape[1], dtype=bool)
+        others[[k, m]] = False
+        head, tail = d[: i1 + 1], d[i2:]
+        return bool(
+            (head[:, others] >= self.st.r_out).all()
+            and (tail[:, others] >= self.st.r_out).all()
+            and (np.diff(head[:, k]) >= -1e-9).all()
+            and (np.diff(tail[:, m]) <= 1e-9).all()
+        )
+
+    # ------------------------------------------------------------------ visits
+    def visit_options(self, pose: np.ndarray, k: int, need: float):
+        """Per exit of region k: the shortest inside path from ``pose`` of length >= ``need``,
+        through the loiter circle (la, lb, laps) or direct (la = -1)."""
+        st, R = self.st, self.st.spec.loiter_radius
+        to_loiter = st.dub.lengths(np.repeat(pose[None], len(st.loiter[k]), 0), st.loiter[k])
+        best = np.full(st.nx, np.inf)
+        choice = np.zeros((st.nx, 3), dtype=int)
+        for sigma in (1, -1):
+            idx = np.flatnonzero(st.loiter_sigma == sigma)
+            ang = st.loiter_angle[idx]
+            sweep = np.mod(sigma * (ang[None, :] - ang[:, None]), TWO_PI)  # (la, lb)
+            base = to_loiter[idx][:, None, None] + R * sweep[:, :, None] + st.loiter_exit[k][idx][None, :, :]
+            laps = np.maximum(np.ceil((need - base) / (TWO_PI * R)), 0.0)
+            total = (base + laps * TWO_PI * R).reshape(-1, st.nx)
+            arg = total.argmin(axis=0)
+            better = total[arg, np.arange(st.nx)] < best
+            best = np.where(better, total[arg, np.arange(st.nx)], best)
+            la, lb = np.unravel_index(arg, sweep.shape)
+            choice[better] = np.stack([idx[la], idx[lb], laps.reshape(-1, st.nx)[arg, np.arange(st.nx)]], 1)[
+                better
+            ]
+        direct = st.dub.lengths(np.repeat(pose[None], st.nx, 0), st.exits[k])
+        use = (direct >= need) & (direct <= best)
+        choice[use] = (-1, -1, 0)
+        return np.where(use, direct, best), choice
+
+    def visit_path(self, pose: np.ndarray, k: int, x: int, choice: np.ndarray) -> list | None:
+        """The visit from ``pose`` to exit x as (poses, length) parts, if free and inside."""
+        st, R = self.st, self.st.spec.loiter_radius
+        la, lb, laps = (int(v) for v in choice)
+        if la < 0:
+            parts = [self.segment(pose, st.exits[k, x])]
+        else:
+            sigma, a0 = int(st.loiter_sigma[la]), float(st.loiter_angle[la])
+            sweep = np.mod(sigma * (st.loiter_angle[lb] - a0), TWO_PI) + laps * TWO_PI
+            arc = _arc(st.world.centers[k], R, a0, sweep, sigma, st.spec.ds)
+            parts = [
+                self.segment(pose, st.loiter[k, la]),
+                (arc, R * sweep) if st.dub.valid(arc) else None,
+                self.segment(st.loiter[k, lb], st.exits[k, x]),
+            ]
+        if any(p is None for p in parts) or not all(self.inside_ok(p, k) for p, _ in parts):
+            return None
+        return parts
+
+    # ------------------------------------------------------------------ one step
+    def step(self, pose: np.ndarray, k: int, t: float, t_arr: float, rho2: float):
+        """The next visit + excursion from ``pose`` in region k, or None."""
+        st, s, m = self.st, self.st.spec, self.model
+        need_t = float(dw.min_dwell(rho2, m)) + s.margin_s - (t - t_arr)
+        L_in, choice = self.visit_options(pose, k, s.speed * max(need_t, 0.0))
+        dwell_a = (t - t_arr) + L_in / s.speed
+        rho2_dep = dw.departure_rho_sq(rho2, dwell_a, m)
+        L_max = s.speed * (dw.max_dwell(rho2_dep, m) - s.margin_s)
+        L_max = np.minimum(L_max, s.speed * (s.horizon - t) - L_in)
+        d_out = st.d_out[k * st.nx + np.arange(st.nx)]  # (X, V)
+        views = np.flatnonzero(np.isfinite(d_out).any(axis=0))
+        total = d_out[:, views, None] + st.in_min[views][None]  # (X, V', N)
+        xi, vi, mi = np.nonzero(total <= L_max[:, None, None])
+        if not len(xi):
+            return None
+        cand = (xi, views[vi], st.in_arg[views[vi], mi], total[xi, vi, mi])
+        # the next visit costs at least its (3-78) minimum: charge it to the excursion
+        after = dw.min_dwell(dw.arrival_rho_sq(rho2_dep[xi], cand[3] / s.speed, m), m) + s.margin_s
+        time = (L_in[xi] + cand[3]) / s.speed + after
+        best, best_rate = None, -1.0
+        for c in self._rank(cand, time, st.world.centers[k]):
+            x, v, e, length = int(cand[0][c]), int(cand[1][c]), int(cand[2][c]), float(cand[3][c])
+            res = self._evaluate(pose, k, x, v, e, choice[x], float(L_in[x]), length)
+            if res is None or res["gain"] / time[c] <= best_rate:
+                continue
+            best, best_rate = res, res["gain"] / time[c]
+            best.update(
+                dwell_a=float(dwell_a[x]),
+                rho2_dep=float(rho2_dep[x]),
+                max_dwell=float(dw.max_dwell(rho2_dep[x], m)),
+                min_dwell=float(dw.min_dwell(rho2, m)),
+            )
+            if self.policy == "frontier":  # the quickest way to the frontier: the first that works
+                break
+        return best
+
+    def _rank(self, cand, time: np.ndarray, here: np.ndarray) -> np.ndarray:
+        """Candidates in the order the policy tries them (``time``: what each one costs)."""
+        views = cand[1]
+        if self.policy == "coverage":  # uncovered cells the viewpoint sees, per second
+            proxy = np.array([self.uncovered[idx].sum() for idx in self.near_view], dtype=float)[views]
+            score = proxy / time
+            n = min(self.st.spec.shortlist, len(score))
+            top = np.argpartition(-score, n - 1)[:n]
+            return top[np.argsort(-score[top], kind="stable")]
+        # frontier: viewpoints by the distance from the current region to the nearest uncovered
+        # cell they see (the nearest frontier first), then the quickest excursion
+        dist = np.linalg.norm(self.cells - here, axis=1)
+        front = np.full(len(self.near_view), np.inf)
+        for v in np.unique(views):
+            idx = np.asarray(self.near_view[v], dtype=int)
+            idx = idx[self.uncovered[idx]]
+            if len(idx):
+                front[v] = dist[idx].min()
+        return np.lexsort((time, front[views]))
+
+    def _evaluate(self, pose, k, x, v, e, choice, L_in, L_out):
+        st = self.st
+        inside = self.visit_path(pose, k, x, choice)
+        if inside is None:
+            return None
+        a = self.segment(st.exits[k, x], st.viewpoints[v])
+        b = self.segment(st.viewpoints[v], st.entries.reshape(-1, 3)[e])
+        m = int(st.region_of_entry(e))
+        if a is None or b is None or not self.outside_ok(np.concatenate([a[0], b[0][1:]]), k, m):
+            return None
+        parts = [*inside, a, b]
+        heading = self.heading + unwrapped_turn(parts)
+        lo, hi = st.spec.heading_limits
+        if heading.min() < lo or heading.max() > hi:
+            return None
+        cells = self.footprint(np.concatenate([p for p, _ in parts]))
+        gain = int(self.uncovered[cells].sum())
+        return {
+            "parts": parts,
+            "L_in": L_in,
+            "L_out": L_out,
+            "cells": cells,
+            "gain": gain,
+            "heading": heading[-1],
+            "region": m,
+            "entry": st.entries.reshape(-1, 3)[e],
+            "viewpoint": st.viewpoints[v],
+        }
+
+    # ------------------------------------------------------------------ tour
+    def run(self, start: np.ndarray, rho2: float) -> Plan:
+        s, m = self.st.spec, self.model
+        pieces, steps = _Pieces(), []
+        pose, k, t, t_arr = start, s.start_region, 0.0, 0.0
+        self.heading = float(start[2])
+        while True:
+            res = self.step(pose, k, t, t_arr, rho2)
+            if res is None:
+                break
+            L_in, L_out = res["L_in"], res["L_out"]
+            for part in res["parts"]:
+                pieces.add(*part)
+            self.uncovered[res["cells"]] = False
+            self.heading = float(res["heading"])
+            t_dep = t + L_in / s.speed
+            steps.append(
+                {
+                    "kind": "visit",
+                    "region": k,
+                    "t_arrival": t_arr,
+                    "t_departure": t_dep,
+                    "dwell_s": res["dwell_a"],
+                    "rho_sq": rho2,
+                    "min_dwell_s": res["min_dwell"],
+                }
+            )
+            steps.append(
+                {
+                    "kind": "excursion",
+                    "from": k,
+                    "to": res["region"],
+                    "t_departure": t_dep,
+                    "duration_s": L_out / s.speed,
+                    "rho_sq": res["rho2_dep"],
+                    "max_dwell_s": res["max_dwell"],
+                    "viewpoint": [float(q) for q in res["viewpoint"]],
+                }
+            )
+            rho2 = float(dw.arrival_rho_sq(res["rho2_dep"], L_out / s.speed, m))
+            t = t_arr = t_dep + L_out / s.speed
+            pose, k = res["entry"], res["region"]
+        for part in self._linger(pose, k, s.speed * (s.horizon - t)):
+            pieces.add(*part)
+        steps.append(
+            {
+                "kind": "visit",
+                "region": k,
+                "t_arrival": t_arr,
+                "t_departure": None,
+                "dwell_s": s.horizon - t_arr,
+                "rho_sq": rho2,
+                "min_dwell_s": float(dw.min_dwell(rho2, m)),
+            }
+        )
+        return pieces.plan(steps)
+
+    def _linger(self, pose: np.ndarray, k: int, length: float) -> list[tuple[np.ndarray, float]]:
+        """Stay inside region k for ``length`` metres: join a loiter pose (the nearest whose
+        circling keeps the heading within its limits) and circle."""
+        st, R, (lo, hi) = self.st, self.st.spec.loiter_radius, self.st.spec.heading_limits
+        lengths = st.dub.lengths(np.repeat(pose[None], len(st.loiter[k]), 0), st.loiter[k])
+        for la in np.argsort(lengths, kind="stable"):
+            join = self.segment(pose, st.loiter[k, la])
+            sweep = max(length - lengths[la], 0.0) / R + st.spec.ds / R
+            arc = _arc(
+                st.world.centers[k],
+                R,
+                float(st.loiter_angle[la]),
+                sweep,
+                int(st.loiter_sigma[la]),
+                st.spec.ds,
+            )
+            if join is None or not st.dub.valid(arc):
+                continue
+            parts = [join, (arc, R * sweep)]
+            heading = self.heading + unwrapped_turn(parts)
+            if lo <= heading.min() and heading.max() <= hi:
+                return parts
+        raise ValueError(f"region {k + 1}: no loiter circle to end the tour on (obstacle in the region?)")
+
+
+def unwrapped_turn(parts: list[tuple[np.ndarray, float]]) -> np.ndarray:
+    """Heading change along consecutive parts (poses, length), unwrapped, from 0 at the first pose."""
+    yaw = np.concatenate([parts[0][0][:, 2]] + [p[1:, 2] for p, _ in parts[1:]])
+    return np.unwrap(yaw) - yaw[0]
+
+
+def start_pose(world: World, spec: Spec) -> np.ndarray:
+    """The first loiter pose (angle 0, counter-clockwise) of the start region."""
+    c = world.centers[spec.start_region]
+    return np.array([c[0] + spec.loiter_radius, c[1], np.pi / 2])
+
+
+def plan_dwell_aware(
+    world: World, spec: Spec, model: dw.SwitchModel, dub: DubinsPlanner, policy: str
+) -> Plan:
+    """A dwell-aware tour from the start region filling the time budget ``spec.horizon``."""
+    free = dub.free
+    st = Stations(world, spec, free, dub, model)
+    start = start_pose(world, spec)
+    rho2 = dw.initial_rho_sq(np.asarray(spec.initial_error), float(start[2]), model)
+    return _Engine(st, model, policy).run(start, rho2)
+
+
+def plan_lawnmower(world: World, spec: Spec, dub: DubinsPlanner) -> Plan:
+    """Boustrophedon lanes along x, ``2 * sensing_radius`` apart, over the free area, from the
+    start region's loiter pose; blind to the feedback regions and the dwell-time conditions.
+    Lanes cut by obstacles are joined by RRT* detours. Cut at the time budget."""
+    free_geom = world.free(spec.margin + spec.ds)
+    x0, y0, x1, y1 = free_geom.bounds
+    spacing = 2 * spec.sensing_radius
+    lanes = y0 + spec.sensing_radius + spacing * np.arange(max(int((y1 - y0) // spacing), 1))
+    waypoints = []
+    for i, y in enumerate(lanes):
+        span = free_geom.intersection(_hline(x0 - 1, x1 + 1, y))
+        if span.is_empty:
+            continue
+        xa, _, xb, _ = span.bounds
+        xa, xb = xa + spec.rho, xb - spec.rho  # room for the U-turns
+        ends = [(xa, y, 0.0), (xb, y, 0.0)] if i % 2 == 0 else [(xb, y, np.pi), (xa, y, np.pi)]
+        waypoints.extend(ends)
+    pieces = _Pieces()
+    pose, budget = start_pose(world, spec), spec.speed * spec.horizon
+    for wp in waypoints:
+        wp = np.asarray(wp)
+        seg = dub.sample(pose, wp, spec.ds)
+        if not dub.valid(seg[0]):
+            seg = dub.detour(pose, wp, spec.ds)
+            if seg is None:
+                continue
+        pieces.add(*seg)
+        pose = wp
+        if sum(pieces.lengths) >= budget:
+            break
+    plan = pieces.plan([{"kind": "lawnmower", "lanes": len(lanes)}])
+    if plan.s[-1] < budget:
+        raise ValueError("the lawnmower sweep ends before the time budget (area too small for it)")
+    return plan
+
+
+def _hline(xa: float, xb: float, y: float):
+    from shapely.geometry import LineString
+
+    return LineString([(xa, y), (xb, y)])

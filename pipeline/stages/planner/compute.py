@@ -1,0 +1,215 @@
+"""Stage ``planner``, compute: plan the tours, smooth them into references, certify each one
+with the nonholonomic stage's Monte Carlo, and measure their coverage.
+
+Artifacts: ``plan.npz`` (the planned tour as a :class:`~pipeline.sim.nonholonomic.Reference`,
+the contract with ``nonholonomic.reference.source = planned``), ``plan.json`` (its visits,
+excursions and predicted dwell bounds), ``references.npz`` (every planner's q_d),
+``planners.parquet`` (one row of metrics per planner), ``intervals.parquet`` (every dwell
+interval of every draw of every planner against its bound), ``coverage.parquet`` (covered
+fraction over time), ``trace.npz`` (draw 0 on the planned tour), ``metrics.json``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pipeline.planning import dwell as dw
+from pipeline.planning import tours
+from pipeline.planning.dubins import DubinsPlanner
+from pipeline.planning.reference import timeline, to_reference
+from pipeline.planning.world import Raster, World, coverage_curve, covered
+from pipeline.sim import nonholonomic as nh
+from pipeline.stage import StageContext
+from pipeline.stages import nonholonomic as loop_stage
+from pipeline.stages.planner import build
+from pipeline.stages.planner.schema import PLANNERS, PlannerConfig
+
+POLICY = {"planned": "coverage", "frontier": "frontier"}
+REFERENCE_FIELDS = ("t", "q_d", "v_d", "dv_d")
+
+
+def save_npz(path: Path, **arrays: np.ndarray) -> None:
+    """``np.savez`` with fixed zip timestamps, so equal arrays give equal bytes."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED) as zf:
+        for name, value in arrays.items():
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.asarray(value), allow_pickle=False)
+            zf.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), buf.getvalue())
+
+
+def plan_all(cfg: PlannerConfig, horizon: float, h: float, log=None) -> tuple[dict, dict, dict]:
+    """Plan every tour but the hand-built one: plans, references and planning wall times.
+    OMPL is seeded once, and the planners run in :data:`PLANNERS` order."""
+    w, model, sp = build.world(cfg), build.switch_model(cfg), build.spec(cfg, horizon)
+    free = Raster.of(w.free(sp.margin), w.area.bounds, cfg.ompl.resolution_m)
+    plans, refs, wall = {}, {}, {}
+    with DubinsPlanner(sp.rho, free, cfg.seed, cfg.ompl.resolution_m, cfg.ompl.rrt_iterations) as dub:
+        for name in PLANNERS[1:]:
+            if log:
+                log.info("planning %s", name)
+            t0 = time.perf_counter()
+            if name == "lawnmower":
+                plans[name] = tours.plan_lawnmower(w, sp, dub)
+            else:
+                plans[name] = tours.plan_dwell_aware(w, sp, model, dub, POLICY[name])
+            refs[name] = to_reference(
+                plans[name].poses, plans[name].s, sp.speed, h, horizon, cfg.limits.smoothing_s
+            )
+            wall[name] = time.perf_counter() - t0
+    return plans, refs, wall
+
+
+def certify(
+    loop: loop_stage.NonholonomicConfig, draws: int, ref: nh.Reference, progress=lambda it: it
+) -> nh.LoopResult:
+    """The nonholonomic stage's Monte Carlo (same draws, same start error) on ``ref``."""
+    q0 = np.tile(ref.q_d[0] + np.asarray(loop.initial_error, float), (draws, 1))
+    return nh.simulate(
+        ref,
+        q0,
+        loop_stage.controller_params(loop),
+        loop_stage.bound_params(loop),
+        loop_stage.plant(loop),
+        loop_stage.disturbances(loop, draws),
+        record=0,
+        progress=progress,
+    )
+
+
+def interval_table(events: pd.DataFrame, t_end: float) -> pd.DataFrame:
+    """Every dwell interval of every draw (the nonholonomic stage's per-draw table), with the
+    bound as a number (NaN where not certifiable)."""
+    parts = [loop_stage.dwell_table(ev, t_end).assign(draw=int(d)) for d, ev in events.groupby("draw")]
+    out = pd.concat(parts, ignore_index=True)
+    out["bound_s"] = pd.to_numeric(out["bound_s"], errors="coerce")
+    return out
+
+
+def predicted_intervals(ref: nh.Reference, cfg: PlannerConfig, model: dw.SwitchModel) -> pd.DataFrame:
+    """The planned reference's intervals inside / outside the shrunk regions with the
+    predicted (3-78) / (3-72) bounds chained from the start error."""
+    r_in = cfg.loop.region_radius - cfg.margins.tracking_m
+    starts, inside = timeline(ref.q_d[:, :2], ref.t, np.asarray(cfg.loop.landmarks, float), r_in)
+    if not inside[0]:
+        raise ValueError("the planned reference does not start inside a feedback region (Assumption 3.3)")
+    ends = np.append(starts[1:], ref.t[-1])
+    rho0 = dw.initial_rho_sq(np.asarray(cfg.loop.initial_error), float(ref.q_d[0, 2]), model)
+    pred = dw.predict(ends - starts, rho0, model)
+    return pd.DataFrame(
+        {
+            "feedback": pred.feedback,
+            "start_s": starts,
+            "end_s": ends,
+            "duration_s": pred.duration,
+            "rho_sq": pred.rho_sq,
+            "bound_s": pred.bound,
+            "slack_s": pred.slack,
+            "closed": np.arange(len(starts)) < len(starts) - 1,
+        }
+    )
+
+
+def summarise(
+    name: str, cfg: PlannerConfig, ref: nh.Reference, res: nh.LoopResult, world: World, wall: float
+) -> tuple[dict, pd.DataFrame, pd.DataFrame]:
+    """One planner's row of ch3_planner.csv, its events and its intervals."""
+    events = pd.DataFrame({f: res.events[f] for f in nh.EVENT_FIELDS}).astype(
+        {"draw": int, "step": int, "arrival": bool, "region": int, "certifiable": bool}
+    )
+    t_end = float(res.t[-1])
+    iv = interval_table(events, t_end)
+    loss = iv[iv["equation"].str.startswith("(3-72)")]
+    fbk = iv[iv["equation"].str.startswith("(3-78)") & (iv["status"] != "open at end")]
+    denied = world.denied
+    row = {
+        "planner": name,
+        "coverage_fraction": covered(ref.q_d[:, :2], cfg.sensing_radius, denied).area / denied.area,
+        "time_s": float(ref.t[-1]),
+        "path_length_m": float(ref.v_d[0, 0]) * float(ref.t[-1]),  # v_d1 is constant on every tour
+        "excursions": int((loss["draw"] == 0).sum()),
+        "worst_dwell_ratio_3_72": float((loss["observed_s"] / loss["bound_s"]).max()) if len(loss) else 0.0,
+        "min_dwell_slack_s_3_78": float((fbk["observed_s"] - fbk["bound_s"]).min())
+        if len(fbk)
+        else float("nan"),
+        "dwell_violations": int((iv["status"] == "violated").sum()),
+        "violating_draws": int(iv.loc[iv["status"] == "violated", "draw"].nunique()),
+        "not_certifiable_intervals": int((iv["status"] == loop_stage.NOT_CERTIFIABLE).sum()),
+        "draws": int(cfg.draws),
+        "v1_max_u": float(res.stats["v1_max_u"].max()),
+        "planning_wall_s": wall,
+    }
+    return row, events.assign(planner=name), iv.assign(planner=name)
+
+
+def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
+    loop = cfg.loop
+    tour = loop_stage.reference(loop)
+    horizon, h = float(tour.t[-1]), tour.h
+    plans, refs, wall = plan_all(cfg, horizon, h, ctx.log)
+    refs, wall = {"tour": tour, **refs}, {"tour": 0.0, **wall}
+    world, model = build.world(cfg), build.switch_model(cfg)
+    rows, events, intervals, curves = [], [], [], []
+    for name in PLANNERS:
+        ctx.log.info("certifying %s: %d draws", name, cfg.draws)
+        res = certify(
+            loop, cfg.draws, refs[name], progress=lambda it, n=name: ctx.progress(it, desc=f"planner {n}")
+        )
+        row, ev, iv = summarise(name, cfg, refs[name], res, world, wall[name])
+        rows.append(row)
+        events.append(ev)
+        intervals.append(iv)
+        t, frac = coverage_curve(
+            refs[name].t, refs[name].q_d[:, :2], cfg.sensing_radius, world.denied, cfg.coverage_points
+        )
+        curves.append(pd.DataFrame({"planner": name, "t": t, "fraction": frac}))
+        if name == "planned":
+            np.savez(ctx.out / "trace.npz", t=res.t, q_d=refs[name].q_d[::2], **res.trace)
+    ref = refs["planned"]
+    save_npz(ctx.out / "plan.npz", **{f: getattr(ref, f) for f in REFERENCE_FIELDS}, h=np.float64(ref.h))
+    save_npz(
+        ctx.out / "references.npz",
+        t=tour.t,
+        **{f"{n}_{f}": getattr(refs[n], f) for n in PLANNERS for f in ("q_d", "v_d", "dv_d")},
+    )
+    pred = predicted_intervals(ref, cfg, model)
+    pred.to_parquet(ctx.out / "predicted.parquet", index=False)
+    (ctx.out / "plan.json").write_text(
+        json.dumps(
+            {
+                "planner": "planned",
+                "policy": POLICY["planned"],
+                "seed": cfg.seed,
+                "horizon_s": horizon,
+                "speed": cfg.limits.speed,
+                "steps": plans["planned"].steps,
+                "predicted_intervals": json.loads(pred.to_json(orient="records")),
+            },
+            indent=1,
+            sort_keys=True,
+        )
+    )
+    table = pd.DataFrame(rows)
+    table.to_parquet(ctx.out / "planners.parquet", index=False)
+    pd.concat(intervals, ignore_index=True).to_parquet(ctx.out / "intervals.parquet", index=False)
+    pd.concat(events, ignore_index=True).to_parquet(ctx.out / "events.parquet", index=False)
+    pd.concat(curves, ignore_index=True).to_parquet(ctx.out / "coverage.parquet", index=False)
+    by = table.set_index("planner")
+    metrics = {
+        "coverage_planned": float(by.loc["planned", "coverage_fraction"]),
+        "coverage_tour": float(by.loc["tour", "coverage_fraction"]),
+        "coverage_ratio_planned_tour": float(
+            by.loc["planned", "coverage_fraction"] / by.loc["tour", "coverage_fraction"]
+        ),
+        **{f"violations_{n}": float(by.loc[n, "dwell_violations"]) for n in PLANNERS},
+        "planning_wall_s": float(by.loc["planned", "planning_wall_s"]),
+        "predicted_min_slack_s": float(pred.loc[pred["closed"], "slack_s"].min()),
+    }
+    (ctx.out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
+    return metrics

@@ -1,0 +1,94 @@
+"""Config schema of the ``planner`` stage (stdlib, dataclasses and light project modules only).
+
+``loop`` is the whole ``nonholonomic`` node: the planner derives its constraints from the
+loop's gains, disturbance bound and dwell-time parameters, certifies every tour with the
+loop's Monte Carlo, and its cache key follows every one of them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+from pipeline.config import param
+from pipeline.stages.nonholonomic import NonholonomicConfig
+
+PLANNERS = ("tour", "planned", "frontier", "lawnmower")  # rows of ch3_planner.csv, in this order
+LOOP_BLOCK = 250 * 40  # floats per draw the switched loop holds at once (250-step blocks, ~40 per step)
+
+
+@dataclass
+class LimitsConfig:
+    speed: float = param(0.6, gt=0, doc="m/s, v_d1 of the planned tours; below c of (3-74) (Assumption 3.6)")
+    omega_max: float = param(
+        1.5, gt=0, doc="rad/s, |v_d2| limit (Assumption 3.5); turning radius speed/omega_max"
+    )
+    smoothing_s: float = param(
+        1.0, gt=0, le=5, doc="s, raised-cosine smoothing of v_d2 (bounds v_d', Assumption 3.5)"
+    )
+
+
+@dataclass
+class MarginsConfig:
+    tracking_m: float = param(
+        0.1, gt=0, doc="m, regions shrunk / obstacles grown by it (||q - q_d|| stays below)"
+    )
+    time_s: float = param(0.1, ge=0, doc="s, slack kept on (3-72) and (3-78)")
+    loiter_inset_m: float = param(0.1, ge=0, doc="m, loiter circle this far inside the shrunk region")
+
+
+@dataclass
+class SearchConfig:
+    sample_m: float = param(0.05, gt=0, le=0.5, doc="m, pose spacing along paths and coverage-raster cell")
+    stations: int = param(12, ge=3, le=72, doc="entry/exit poses per region boundary")
+    offsets_deg: list[float] = param(
+        [-35.0, 0.0, 35.0], gt=-90, lt=90, doc="station headings relative to the radial direction"
+    )
+    loiter_angles: int = param(16, ge=4, le=72, doc="loiter poses per circle and direction")
+    viewpoint_spacing_m: float = param(0.3, gt=0.05, doc="m, grid of excursion viewpoints")
+    headings: int = param(8, ge=1, le=36, doc="viewpoint headings")
+    shortlist: int = param(48, ge=1, le=2000, doc="candidate excursions evaluated exactly per step")
+
+
+@dataclass
+class OmplConfig:
+    rrt_iterations: int = param(200, ge=10, le=5000, doc="RRT* iterations per obstacle detour")
+    resolution_m: float = param(
+        0.02, gt=0, le=0.2, doc="m, validity-checking resolution and free-space raster"
+    )
+
+
+@dataclass
+class PlannerConfig:
+    seed: int = 0
+    area: list[list[float]] = param(
+        [[-1.5, -1.5], [7.5, -1.5], [7.5, 4.1], [-1.5, 4.1]], doc="exploration area polygon [[x, y], ...] (m)"
+    )
+    obstacles: list[list[list[float]]] = param([], doc="obstacle polygons (m)")
+    start_region: int = param(0, ge=0, doc="index of the feedback region the tours start in (Assumption 3.3)")
+    sensing_radius: float = param(0.5, gt=0, doc="m, footprint of the sensor (a disc about the vehicle)")
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
+    margins: MarginsConfig = field(default_factory=MarginsConfig)
+    search: SearchConfig = field(default_factory=SearchConfig)
+    ompl: OmplConfig = field(default_factory=OmplConfig)
+    draws: int = param(
+        200, ge=1, le=20000, doc="Monte Carlo draws certifying every tour (held-out: loop.seed)"
+    )
+    coverage_points: int = param(60, ge=2, le=2000, doc="times at which coverage-over-time is evaluated")
+    loop: NonholonomicConfig = field(default_factory=NonholonomicConfig)
+
+    def problems(self) -> Iterator[tuple[str, str]]:
+        from pipeline.stages.planner.build import problems
+
+        yield from problems(self)
+
+    def footprint(self) -> Iterator[tuple[str, float]]:
+        """Peak bytes: the loop's per-draw blocks and the viewpoint-to-station Dubins tables."""
+        yield "draws", self.draws * LOOP_BLOCK * 8.0
+        x0 = min(p[0] for p in self.area)
+        x1 = max(p[0] for p in self.area)
+        y0 = min(p[1] for p in self.area)
+        y1 = max(p[1] for p in self.area)
+        views = (x1 - x0) * (y1 - y0) / self.search.viewpoint_spacing_m**2 * self.search.headings
+        stations = len(self.loop.landmarks) * self.search.stations * len(self.search.offsets_deg)
+        yield "search.viewpoint_spacing_m", 3 * views * stations * 8.0
