@@ -21,6 +21,7 @@ import numpy as np
 from pipeline.planning.world import Raster
 
 Pose = Sequence[float]
+GOAL_BIAS = 0.2  # RRT*: fraction of samples drawn at the goal (OMPL's default 0.05 is slow to hit an exact goal)
 
 
 def _checker(free: Raster) -> Callable[[object], bool]:
@@ -131,14 +132,22 @@ class DubinsPlanner:
         pdef.setStartAndGoalStates(start, goal, 1e-6)
         planner = og.RRTstar(self.si)
         planner.setProblemDefinition(pdef)
+        planner.setGoalBias(GOAL_BIAS)
+        # RRT* warns that Dubins distances are asymmetric: its tree is then not optimal, but each
+        # edge is still a forward Dubins motion, which is all we use (re-sampled and re-checked below)
+        self._ou.setLogLevel(self._ou.LOG_ERROR)
         planner.setup()
-        count = [0]
+        count, solved_at = [0], [None]
 
-        def done() -> bool:  # an iteration budget, so the result does not depend on the machine
+        def done() -> bool:
+            """An iteration budget (so the result does not depend on the machine): at most
+            ``iterations``, and a quarter of that after the first exact solution."""
             count[0] += 1
-            return count[0] > self.iterations
+            if solved_at[0] is None and pdef.hasExactSolution():
+                solved_at[0] = count[0]
+            return count[0] > self.iterations or (
+                solved_at[0] is not None and count[0] > solved_at[0] + self.iterations // 4)
 
-        self._ou.setLogLevel(self._ou.LOG_ERROR)  # RRT* warns that Dubins distances are asymmetric
         planner.solve(ob.PlannerTerminationCondition(done))
         self._ou.setLogLevel(self._ou.LOG_WARN)
         if not pdef.hasExactSolution():

@@ -20,8 +20,9 @@ from pipeline.sim.nonholonomic import Reference
 
 
 def hann(width: float, step: float) -> np.ndarray:
-    """A discrete raised-cosine kernel of ``width`` seconds on a grid of ``step`` (sum 1)."""
-    n = max(int(round(width / step)), 1)
+    """A discrete raised-cosine kernel of ``width`` seconds on a grid of ``step`` (sum 1; an
+    odd number of taps, so that it is centred)."""
+    n = max(int(round(width / step)), 1) | 1
     k = 0.5 - 0.5 * np.cos(2 * np.pi * (np.arange(n) + 0.5) / n)
     return k / k.sum()
 

@@ -11,6 +11,7 @@ fraction over time), ``trace.npz`` (draw 0 on the planned tour), ``metrics.json`
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import time
@@ -32,6 +33,8 @@ from pipeline.stages.planner import build
 from pipeline.stages.planner.schema import PLANNERS, PlannerConfig
 
 POLICY = {"planned": "coverage", "frontier": "frontier"}
+MARGIN_ROUNDS = 3
+MARGIN_STEP_S = 0.02  # s, extra margin added with each deficit
 REFERENCE_FIELDS = ("t", "q_d", "v_d", "dv_d")
 
 
@@ -57,13 +60,29 @@ def plan_all(cfg: PlannerConfig, horizon: float, h: float, log=None) -> tuple[di
             t0 = time.perf_counter()
             if name == "lawnmower":
                 plans[name] = tours.plan_lawnmower(w, sp, dub)
+                refs[name] = to_reference(plans[name].poses, plans[name].s, sp.speed, h, horizon,
+                                          cfg.limits.smoothing_s)
             else:
-                plans[name] = tours.plan_dwell_aware(w, sp, model, dub, POLICY[name])
-            refs[name] = to_reference(
-                plans[name].poses, plans[name].s, sp.speed, h, horizon, cfg.limits.smoothing_s
-            )
+                plans[name], refs[name] = plan_smoothed(cfg, w, model, sp, dub, POLICY[name], h)
             wall[name] = time.perf_counter() - t0
     return plans, refs, wall
+
+
+def plan_smoothed(cfg: PlannerConfig, w: World, model: dw.SwitchModel, sp: tours.Spec, dub: DubinsPlanner,
+                  policy: str, h: float) -> tuple[tours.Plan, nh.Reference]:
+    """A dwell-aware plan and its smoothed reference. Smoothing cuts corners, which moves the
+    region crossings a little; where that ate more than the time margin, plan again with the
+    margin raised by the deficit (at most ``MARGIN_ROUNDS`` times)."""
+    for _ in range(MARGIN_ROUNDS):
+        plan = tours.plan_dwell_aware(w, sp, model, dub, policy)
+        ref = to_reference(plan.poses, plan.s, sp.speed, h, sp.horizon, cfg.limits.smoothing_s)
+        pred = predicted_intervals(ref, cfg, model)
+        slack = float(pred.loc[pred["closed"], "slack_s"].min())
+        plan.steps.append({"kind": "margin", "margin_s": sp.margin_s, "least_slack_s": slack})
+        if slack >= 0:
+            break
+        sp = dataclasses.replace(sp, margin_s=sp.margin_s - slack + MARGIN_STEP_S)
+    return plan, ref
 
 
 def certify(

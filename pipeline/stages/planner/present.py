@@ -180,7 +180,9 @@ def audit_rows(
     obs = events[(events["planner"] == "planned")].copy()
     obs["position"] = obs.groupby("draw").cumcount()
     worst_rho = obs.groupby("position")["rho_sq"].max()
-    rho_ratio = float((worst_rho / pred["rho_sq"].reindex(worst_rho.index)).max())
+    # the first arrival's ||rho||^2 is computed exactly (ratio 1): judge the predictions after it
+    later = worst_rho.index[worst_rho.index > 0]
+    rho_ratio = float((worst_rho[later] / pred["rho_sq"].reindex(later)).max()) if len(later) else 0.0
     u = ~tr["phi"]
     dep = pred[~pred["feedback"]]
     since = np.full(len(tr["t"]), np.nan)

@@ -1,0 +1,211 @@
+"""Planning code: dwell-time predictions against the switched loop, world geometry and
+coverage, OMPL Dubins motions, smoothing into a reference (Assumption 3.5), and tours."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from shapely.geometry import Polygon
+
+from pipeline.planning import dwell as dw
+from pipeline.planning import tours
+from pipeline.planning.dubins import DubinsPlanner
+from pipeline.planning.reference import hann, timeline, to_reference
+from pipeline.planning.world import Raster, World, covered, problems
+from pipeline.sim import nonholonomic as nh
+from pipeline.sim.bounds_ch3 import BoundParams
+from pipeline.sim.disturbance import sinusoid_disturbance
+
+WP = np.array([[0.0, 0.0], [3.0, 0.0], [6.0, 0.0], [4.5, 2.6], [1.5, 2.6]])
+DBAR = np.array([0.01, 0.01, 0.01])
+CP = nh.ControllerParams(k_s=1.0, k_n2=20.0, k1_hat=1.0, k2_hat=1.0, alpha0=0.2, alpha1=1.0, eps1=0.05,
+                         alpha2=0.2, alpha3=1.0, eps2=0.05, dbar3=0.01, dbar4=0.025)
+BP = BoundParams(k_s=1.0, k_n2=20.0, k1_hat=1.0, k2_hat=1.0, alpha0=0.2, eps1=0.05, alpha2=0.2, eps2=0.05,
+                 dbar=float(np.linalg.norm(DBAR)), c=0.8, e_M=2.0, e_T=1.0)
+MODEL = dw.SwitchModel(bp=BP, alpha1=1.0, alpha3=1.0, dbar_xy=float(np.hypot(0.01, 0.01)), dbar_th=0.01)
+BOX = nh.ProjectionBox(lo=np.array([-2.0, -2.0, -6.3]), hi=np.array([8.0, 5.0, 12.6]), layer=0.2)
+ERROR0 = np.array([0.05, -0.05, 0.05])
+AREA = [[-1.5, -1.5], [7.5, -1.5], [7.5, 4.1], [-1.5, 4.1]]
+
+
+def loop(ref: nh.Reference, draws: int) -> nh.LoopResult:
+    dist = sinusoid_disturbance(np.random.default_rng(4), draws, 3, DBAR)
+    return nh.simulate(ref, np.tile(ref.q_d[0] + ERROR0, (draws, 1)), CP, BP, nh.Plant(WP, 0.8, BOX), dist)
+
+
+@pytest.fixture(scope="module")
+def tour_run():
+    ref = nh.exploration_reference(WP, speed=0.5, omega_peak=1.5, laps=1.0, h=0.01)
+    return ref, loop(ref, 8)
+
+
+def switch_table(res: nh.LoopResult, t_end: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per switch index: the largest ||rho||^2 over draws, and draw 0's interval durations."""
+    draw, t, rho = res.events["draw"], res.events["t"], res.events["rho_sq"]
+    per = [rho[draw == d] for d in range(int(draw.max()) + 1)]
+    n = min(len(p) for p in per)
+    t0 = t[draw == 0]
+    return np.max([p[:n] for p in per], axis=0), np.diff(np.append(t0, t_end))[:n], t0
+
+
+def test_predicted_switch_errors_bound_the_loops_and_the_first_is_exact(tour_run):
+    ref, res = tour_run
+    worst, durations, _ = switch_table(res, float(res.t[-1]))
+    rho0 = dw.initial_rho_sq(ERROR0, float(ref.q_d[0, 2]), MODEL)
+    assert rho0 == pytest.approx(worst[0], rel=1e-12)  # the loop's own first arrival
+    pred = dw.predict(durations, rho0, MODEL)
+    assert pred.feedback.tolist() == [i % 2 == 0 for i in range(len(durations))]
+    assert np.all(worst <= pred.rho_sq + 1e-12)
+    # hence the predicted (3-72) maxima are below the loop's and the (3-78) minima above
+    loop_bound = res.events["bound"][res.events["draw"] == 0][: len(durations)]
+    fb = pred.feedback
+    assert np.all(pred.bound[~fb] <= loop_bound[~fb]) and np.all(pred.bound[fb] >= loop_bound[fb] - 1e-12)
+
+
+def test_drift_bound_holds_on_dead_reckoning(tour_run):
+    ref, res = tour_run
+    tr, t = res.trace, res.t
+    _, _, switches = switch_table(res, float(t[-1]))
+    departures = switches[1::2]
+    since = t - departures[np.clip(np.searchsorted(departures, t, side="right") - 1, 0, None)]
+    u = ~tr["phi"] & (t >= departures[0])
+    p, th = dw.drift_bound(since[u], MODEL)
+    err = tr["q"][u] - tr["q_hat"][u]
+    assert np.all(np.linalg.norm(err[:, :2], axis=1) <= p + 1e-9)
+    assert np.all(np.abs(err[:, 2]) <= th + 1e-9)
+    # far tighter than (3-76) after a few seconds
+    assert float(np.hypot(*dw.drift_bound(3.0, MODEL))) < 0.2 * float(
+        np.sqrt(2 * BP.eps / BP.lambda_u * np.expm1(3 * BP.lambda_u)))
+
+
+def test_long_excursions_need_longer_visits_and_longest_excursion_caps_them():
+    """Past the (3-68) decay (about 2 s) the dead-reckoning drift dominates the arrival error."""
+    dep = dw.departure_rho_sq(0.05, 2.0, MODEL)
+    arr = dw.arrival_rho_sq(dep, np.array([2.0, 2.5, 3.0, 4.0]), MODEL)
+    assert np.all(np.diff(arr) > 0) and np.all(np.diff(dw.min_dwell(arr, MODEL)) > 0)
+    longest = dw.longest_excursion(MODEL)
+    assert dw.max_dwell(dep, MODEL) <= longest <= float(dw.max_dwell(0.0, MODEL))
+    uncertifiable = dataclasses.replace(MODEL, bp=dataclasses.replace(BP, e_M=0.5))
+    assert float(dw.max_dwell(0.01, uncertifiable)) == 0.0  # beta_7 >= e_M: a planner must not leave
+
+
+def test_world_denied_area_coverage_and_raster():
+    w = World.of(AREA, [[[2.6, 1.0], [3.4, 1.0], [3.4, 1.6], [2.6, 1.6]]], WP, 0.8)
+    assert w.denied.area == pytest.approx(9 * 5.6 - 5 * np.pi * 0.64 - 0.48, rel=2e-3)
+    line = np.array([[2.0, -1.0], [4.0, -1.0]])  # clear of regions and obstacles
+    assert covered(line, 0.2, w.denied).area == pytest.approx(2 * 0.2 * 2 + np.pi * 0.04, rel=1e-2)
+    free = Raster.of(w.free(0.1), w.area.bounds, 0.05)
+    assert free(np.array([3.0, 0.0]), np.array([1.3, -1.0])).tolist() == [False, True]  # obstacle, free
+    assert not free(np.array([100.0]), np.array([0.0]))[0]
+
+
+@pytest.mark.parametrize("area, obstacles, centers, key, words", [
+    ([[10, 10], [12, 10], [12, 12], [10, 12]], [], WP, "area", "no feedback region"),
+    (AREA, [], np.array([[0.0, 0.0], [1.0, 0.0]]), "landmarks", "overlap"),
+    (AREA, [[[-0.3, -0.3], [0.3, -0.3], [0.3, 0.3]]], WP, "obstacles.0", "covers a landmark"),
+])
+def test_world_problems_name_the_key(area, obstacles, centers, key, words):
+    found = list(problems(World.of(area, obstacles, centers, 0.8),
+                          {"area": "area", "obstacles": "obstacles", "landmarks": "landmarks"}))
+    assert [k for k, _ in found] == [key] and words in found[0][1]
+    adjacent = [[0.8, -1.0], [2.0, -1.0], [2.0, 1.0], [0.8, 1.0]]  # touches F_1 only at its edge
+    assert not list(problems(World.of(adjacent, [], WP, 0.8), {"area": "a", "obstacles": "o", "landmarks": "l"}))
+
+
+@pytest.fixture(scope="module")
+def free_world():
+    w = World.of(AREA, [[[2.6, 1.0], [3.4, 1.0], [3.4, 1.6], [2.6, 1.6]]], WP, 0.8)
+    return w, Raster.of(w.free(0.1), w.area.bounds, 0.02)
+
+
+def test_dubins_lengths_samples_and_rrt_detour(free_world):
+    _, free = free_world
+    with DubinsPlanner(0.4, free, seed=3, resolution=0.02, iterations=200) as dub:
+        a, b = np.array([2.0, 1.3, 0.0]), np.array([4.0, 1.3, 0.0])
+        direct, length = dub.sample(a, b, 0.05)
+        assert length == pytest.approx(2.0) and not dub.valid(direct)  # straight through the obstacle
+        np.testing.assert_allclose(direct[[0, -1]], [a, b], atol=1e-9)
+        assert dub.length(a, np.array([2.0, 2.0, np.pi])) >= 0.7  # at least the straight-line distance
+        poses, detour = dub.detour(a, b, 0.05)
+        assert dub.valid(poses) and detour > 2.0
+        np.testing.assert_allclose(poses[-1], b, atol=1e-6)
+    with DubinsPlanner(0.4, free, seed=3, resolution=0.02, iterations=200) as dub:
+        again = dub.detour(a, b, 0.05)[0]
+    np.testing.assert_array_equal(poses, again)  # one seed, one path
+
+
+def test_ompl_objects_are_released_before_exit():
+    script = ("import numpy as np\n"
+              "from pipeline.planning.dubins import DubinsPlanner\n"
+              "from pipeline.planning.world import Raster, World\n"
+              "w = World.of([[0, 0], [4, 0], [4, 4], [0, 4]], [[[1.5, 1.5], [2.5, 1.5], [2.5, 2.5]]], [[0.5, 0.5]], 0.3)\n"
+              "free = Raster.of(w.free(0.05), w.area.bounds, 0.05)\n"
+              "with DubinsPlanner(0.3, free, 1, 0.05, 50) as d:\n"
+              "    d.detour(np.array([1.0, 2.0, 0.0]), np.array([3.0, 2.0, 0.0]), 0.1)\n")
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "leaked" not in res.stderr and "Warning" not in res.stderr, res.stderr
+
+
+def test_reference_satisfies_3_6_and_assumption_3_5():
+    s = np.linspace(0.0, 4.0, 81)
+    heading = np.where(s < 2.0, 0.0, (s - 2.0) / 0.5)  # straight, then a left turn of radius 0.5
+    x = np.where(s < 2.0, s, 2.0 + 0.5 * np.sin(heading))
+    y = np.where(s < 2.0, 0.0, 0.5 * (1 - np.cos(heading)))
+    ref = to_reference(np.column_stack([x, y, heading]), s, 0.5, 0.01, 7.0, 0.6)
+    assert np.abs(ref.v_d[:, 1]).max() <= 1.0 + 1e-9  # omega = v / R
+    assert np.abs(ref.dv_d[:, 1]).max() <= 2 * 1.0 / 0.6 + 1e-6  # one jump of 1 rad/s, Hann peak 2/width
+    dq = np.gradient(ref.q_d, ref.h, axis=0)[5:-5]
+    s_v = np.stack([np.cos(ref.q_d[:, 2]) * ref.v_d[:, 0], np.sin(ref.q_d[:, 2]) * ref.v_d[:, 0], ref.v_d[:, 1]],
+                   axis=1)[5:-5]
+    np.testing.assert_allclose(dq, s_v, atol=2e-3)
+    assert abs(ref.q_d[-1, 2] - 3.0) < 1e-9 and hann(0.6, 0.005).sum() == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="shorter"):
+        to_reference(np.column_stack([x, y, heading]), s, 0.5, 0.01, 9.0, 0.6)
+
+
+def test_timeline_alternates():
+    xy = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [3.1, 0.0]])
+    starts, inside = timeline(xy, np.arange(5.0), np.array([[0.0, 0.0], [3.0, 0.0]]), 0.5)
+    assert starts.tolist() == [0.0, 1.0, 3.0] and inside.tolist() == [True, False, True]
+
+
+def small_spec(horizon: float, **kw) -> tours.Spec:
+    base = dict(speed=0.6, omega_max=1.5, margin=0.1, margin_s=0.1, ds=0.1, sensing_radius=0.5, horizon=horizon,
+                start_region=0, initial_error=tuple(ERROR0), loiter_radius=0.6, angles=8, offsets=(-0.5, 0.5),
+                loiter_angles=8, viewpoint_spacing=0.6, headings=4, shortlist=8, heading_limits=(-5.8, 12.1))
+    return tours.Spec(**{**base, **kw})
+
+
+@pytest.mark.parametrize("policy", tours.POLICIES)
+def test_dwell_aware_tours_keep_their_predicted_bounds(free_world, policy):
+    w, free = free_world
+    spec = small_spec(16.0)
+    with DubinsPlanner(spec.rho, free, seed=0, resolution=0.02, iterations=50) as dub:
+        plan = tours.plan_dwell_aware(w, spec, MODEL, dub, policy)
+    visits = [s for s in plan.steps if s["kind"] == "visit"]
+    trips = [s for s in plan.steps if s["kind"] == "excursion"]
+    assert len(trips) >= 2 and len(visits) == len(trips) + 1
+    for v in visits[:-1]:
+        assert v["dwell_s"] >= v["min_dwell_s"] + spec.margin_s - 1e-9
+    for e in trips:
+        assert e["duration_s"] <= e["max_dwell_s"] - spec.margin_s + 1e-9
+    assert plan.s[-1] >= spec.speed * spec.horizon - 1e-9
+    d_end = np.linalg.norm(plan.poses[-1, :2] - w.centers, axis=1).min()
+    assert d_end <= 0.8 - spec.margin  # ends inside a (shrunk) feedback region
+    assert free(plan.poses[:, 0], plan.poses[:, 1]).all()
+
+
+def test_lawnmower_ignores_the_regions(free_world):
+    w, free = free_world
+    spec = small_spec(20.0)
+    with DubinsPlanner(spec.rho, free, seed=0, resolution=0.02, iterations=150) as dub:
+        plan = tours.plan_lawnmower(w, spec, dub)
+    ref = to_reference(plan.poses, plan.s, spec.speed, 0.01, spec.horizon, 0.6)
+    starts, inside = timeline(ref.q_d[:, :2], ref.t, w.centers, 0.7)
+    longest_out = np.diff(np.append(starts, ref.t[-1]))[~inside].max()
+    assert longest_out > dw.longest_excursion(MODEL)  # it stays out longer than any (3-72) maximum
