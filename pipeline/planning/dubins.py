@@ -21,7 +21,9 @@ import numpy as np
 from pipeline.planning.world import Raster
 
 Pose = Sequence[float]
-GOAL_BIAS = 0.2  # RRT*: fraction of samples drawn at the goal (OMPL's default 0.05 is slow to hit an exact goal)
+GOAL_BIAS = (
+    0.2  # RRT*: fraction of samples drawn at the goal (OMPL's default 0.05 is slow to hit an exact goal)
+)
 
 
 def _checker(free: Raster) -> Callable[[object], bool]:
@@ -146,7 +148,8 @@ class DubinsPlanner:
             if solved_at[0] is None and pdef.hasExactSolution():
                 solved_at[0] = count[0]
             return count[0] > self.iterations or (
-                solved_at[0] is not None and count[0] > solved_at[0] + self.iterations // 4)
+                solved_at[0] is not None and count[0] > solved_at[0] + self.iterations // 4
+            )
 
         planner.solve(ob.PlannerTerminationCondition(done))
         self._ou.setLogLevel(self._ou.LOG_WARN)

@@ -9,7 +9,6 @@ import sys
 
 import numpy as np
 import pytest
-from shapely.geometry import Polygon
 
 from pipeline.planning import dwell as dw
 from pipeline.planning import tours
@@ -22,10 +21,34 @@ from pipeline.sim.disturbance import sinusoid_disturbance
 
 WP = np.array([[0.0, 0.0], [3.0, 0.0], [6.0, 0.0], [4.5, 2.6], [1.5, 2.6]])
 DBAR = np.array([0.01, 0.01, 0.01])
-CP = nh.ControllerParams(k_s=1.0, k_n2=20.0, k1_hat=1.0, k2_hat=1.0, alpha0=0.2, alpha1=1.0, eps1=0.05,
-                         alpha2=0.2, alpha3=1.0, eps2=0.05, dbar3=0.01, dbar4=0.025)
-BP = BoundParams(k_s=1.0, k_n2=20.0, k1_hat=1.0, k2_hat=1.0, alpha0=0.2, eps1=0.05, alpha2=0.2, eps2=0.05,
-                 dbar=float(np.linalg.norm(DBAR)), c=0.8, e_M=2.0, e_T=1.0)
+CP = nh.ControllerParams(
+    k_s=1.0,
+    k_n2=20.0,
+    k1_hat=1.0,
+    k2_hat=1.0,
+    alpha0=0.2,
+    alpha1=1.0,
+    eps1=0.05,
+    alpha2=0.2,
+    alpha3=1.0,
+    eps2=0.05,
+    dbar3=0.01,
+    dbar4=0.025,
+)
+BP = BoundParams(
+    k_s=1.0,
+    k_n2=20.0,
+    k1_hat=1.0,
+    k2_hat=1.0,
+    alpha0=0.2,
+    eps1=0.05,
+    alpha2=0.2,
+    eps2=0.05,
+    dbar=float(np.linalg.norm(DBAR)),
+    c=0.8,
+    e_M=2.0,
+    e_T=1.0,
+)
 MODEL = dw.SwitchModel(bp=BP, alpha1=1.0, alpha3=1.0, dbar_xy=float(np.hypot(0.01, 0.01)), dbar_th=0.01)
 BOX = nh.ProjectionBox(lo=np.array([-2.0, -2.0, -6.3]), hi=np.array([8.0, 5.0, 12.6]), layer=0.2)
 ERROR0 = np.array([0.05, -0.05, 0.05])
@@ -79,7 +102,8 @@ def test_drift_bound_holds_on_dead_reckoning(tour_run):
     assert np.all(np.abs(err[:, 2]) <= th + 1e-9)
     # far tighter than (3-76) after a few seconds
     assert float(np.hypot(*dw.drift_bound(3.0, MODEL))) < 0.2 * float(
-        np.sqrt(2 * BP.eps / BP.lambda_u * np.expm1(3 * BP.lambda_u)))
+        np.sqrt(2 * BP.eps / BP.lambda_u * np.expm1(3 * BP.lambda_u))
+    )
 
 
 def test_long_excursions_need_longer_visits_and_longest_excursion_caps_them():
@@ -103,17 +127,26 @@ def test_world_denied_area_coverage_and_raster():
     assert not free(np.array([100.0]), np.array([0.0]))[0]
 
 
-@pytest.mark.parametrize("area, obstacles, centers, key, words", [
-    ([[10, 10], [12, 10], [12, 12], [10, 12]], [], WP, "area", "no feedback region"),
-    (AREA, [], np.array([[0.0, 0.0], [1.0, 0.0]]), "landmarks", "overlap"),
-    (AREA, [[[-0.3, -0.3], [0.3, -0.3], [0.3, 0.3]]], WP, "obstacles.0", "covers a landmark"),
-])
+@pytest.mark.parametrize(
+    "area, obstacles, centers, key, words",
+    [
+        ([[10, 10], [12, 10], [12, 12], [10, 12]], [], WP, "area", "no feedback region"),
+        (AREA, [], np.array([[0.0, 0.0], [1.0, 0.0]]), "landmarks", "overlap"),
+        (AREA, [[[-0.3, -0.3], [0.3, -0.3], [0.3, 0.3]]], WP, "obstacles.0", "covers a landmark"),
+    ],
+)
 def test_world_problems_name_the_key(area, obstacles, centers, key, words):
-    found = list(problems(World.of(area, obstacles, centers, 0.8),
-                          {"area": "area", "obstacles": "obstacles", "landmarks": "landmarks"}))
+    found = list(
+        problems(
+            World.of(area, obstacles, centers, 0.8),
+            {"area": "area", "obstacles": "obstacles", "landmarks": "landmarks"},
+        )
+    )
     assert [k for k, _ in found] == [key] and words in found[0][1]
     adjacent = [[0.8, -1.0], [2.0, -1.0], [2.0, 1.0], [0.8, 1.0]]  # touches F_1 only at its edge
-    assert not list(problems(World.of(adjacent, [], WP, 0.8), {"area": "a", "obstacles": "o", "landmarks": "l"}))
+    assert not list(
+        problems(World.of(adjacent, [], WP, 0.8), {"area": "a", "obstacles": "o", "landmarks": "l"})
+    )
 
 
 @pytest.fixture(scope="module")
@@ -139,13 +172,16 @@ def test_dubins_lengths_samples_and_rrt_detour(free_world):
 
 
 def test_ompl_objects_are_released_before_exit():
-    script = ("import numpy as np\n"
-              "from pipeline.planning.dubins import DubinsPlanner\n"
-              "from pipeline.planning.world import Raster, World\n"
-              "w = World.of([[0, 0], [4, 0], [4, 4], [0, 4]], [[[1.5, 1.5], [2.5, 1.5], [2.5, 2.5]]], [[0.5, 0.5]], 0.3)\n"
-              "free = Raster.of(w.free(0.05), w.area.bounds, 0.05)\n"
-              "with DubinsPlanner(0.3, free, 1, 0.05, 50) as d:\n"
-              "    d.detour(np.array([1.0, 2.0, 0.0]), np.array([3.0, 2.0, 0.0]), 0.1)\n")
+    script = (
+        "import numpy as np\n"
+        "from pipeline.planning.dubins import DubinsPlanner\n"
+        "from pipeline.planning.world import Raster, World\n"
+        "box, tri = [[0, 0], [4, 0], [4, 4], [0, 4]], [[1.5, 1.5], [2.5, 1.5], [2.5, 2.5]]\n"
+        "w = World.of(box, [tri], [[0.5, 0.5]], 0.3)\n"
+        "free = Raster.of(w.free(0.05), w.area.bounds, 0.05)\n"
+        "with DubinsPlanner(0.3, free, 1, 0.05, 50) as d:\n"
+        "    d.detour(np.array([1.0, 2.0, 0.0]), np.array([3.0, 2.0, 0.0]), 0.1)\n"
+    )
     res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert "leaked" not in res.stderr and "Warning" not in res.stderr, res.stderr
@@ -160,8 +196,9 @@ def test_reference_satisfies_3_6_and_assumption_3_5():
     assert np.abs(ref.v_d[:, 1]).max() <= 1.0 + 1e-9  # omega = v / R
     assert np.abs(ref.dv_d[:, 1]).max() <= 2 * 1.0 / 0.6 + 1e-6  # one jump of 1 rad/s, Hann peak 2/width
     dq = np.gradient(ref.q_d, ref.h, axis=0)[5:-5]
-    s_v = np.stack([np.cos(ref.q_d[:, 2]) * ref.v_d[:, 0], np.sin(ref.q_d[:, 2]) * ref.v_d[:, 0], ref.v_d[:, 1]],
-                   axis=1)[5:-5]
+    s_v = np.stack(
+        [np.cos(ref.q_d[:, 2]) * ref.v_d[:, 0], np.sin(ref.q_d[:, 2]) * ref.v_d[:, 0], ref.v_d[:, 1]], axis=1
+    )[5:-5]
     np.testing.assert_allclose(dq, s_v, atol=2e-3)
     assert abs(ref.q_d[-1, 2] - 3.0) < 1e-9 and hann(0.6, 0.005).sum() == pytest.approx(1.0)
     with pytest.raises(ValueError, match="shorter"):
@@ -175,9 +212,25 @@ def test_timeline_alternates():
 
 
 def small_spec(horizon: float, **kw) -> tours.Spec:
-    base = dict(speed=0.6, omega_max=1.5, margin=0.1, margin_s=0.1, ds=0.1, sensing_radius=0.5, horizon=horizon,
-                start_region=0, initial_error=tuple(ERROR0), loiter_radius=0.6, angles=8, offsets=(-0.5, 0.5),
-                loiter_angles=8, viewpoint_spacing=0.6, headings=4, shortlist=8, heading_limits=(-5.8, 12.1))
+    base = dict(
+        speed=0.6,
+        omega_max=1.5,
+        margin=0.1,
+        margin_s=0.1,
+        ds=0.1,
+        sensing_radius=0.5,
+        horizon=horizon,
+        start_region=0,
+        initial_error=tuple(ERROR0),
+        loiter_radius=0.6,
+        angles=8,
+        offsets=(-0.5, 0.5),
+        loiter_angles=8,
+        viewpoint_spacing=0.6,
+        headings=4,
+        shortlist=8,
+        heading_limits=(-5.8, 12.1),
+    )
     return tours.Spec(**{**base, **kw})
 
 
