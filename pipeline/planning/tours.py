@@ -23,11 +23,16 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pipeline.errors import DwellError
 from pipeline.planning import dwell as dw
 from pipeline.planning.dubins import DubinsPlanner
 from pipeline.planning.world import Raster, World
 
 POLICIES = ("coverage", "frontier")
+
+
+class PlanningError(DwellError):
+    """No tour satisfies the constraints (the shell prints the one-line reason, exit 1)."""
 TWO_PI = 2 * np.pi
 
 
@@ -450,7 +455,8 @@ class _Engine:
             heading = self.heading + unwrapped_turn(parts)
             if lo <= heading.min() and heading.max() <= hi:
                 return parts
-        raise ValueError(f"region {k + 1}: no loiter circle to end the tour on (obstacle in the region?)")
+        raise PlanningError(f"the tour ends circling region {k + 1} for {length / st.spec.speed:.3g} s: no"
+                            " loiter path keeps its heading inside the projection set")
 
 
 def unwrapped_turn(parts: list[tuple[np.ndarray, float]]) -> np.ndarray:
@@ -508,7 +514,7 @@ def plan_lawnmower(world: World, spec: Spec, dub: DubinsPlanner) -> Plan:
             break
     plan = pieces.plan([{"kind": "lawnmower", "lanes": len(lanes)}])
     if plan.s[-1] < budget:
-        raise ValueError("the lawnmower sweep ends before the time budget (area too small for it)")
+        raise PlanningError("the lawnmower sweep ends before the time budget (area too small for it)")
     return plan
 
 

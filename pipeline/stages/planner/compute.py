@@ -72,17 +72,26 @@ def plan_smoothed(cfg: PlannerConfig, w: World, model: dw.SwitchModel, sp: tours
                   policy: str, h: float) -> tuple[tours.Plan, nh.Reference]:
     """A dwell-aware plan and its smoothed reference. Smoothing cuts corners, which moves the
     region crossings a little; where that ate more than the time margin, plan again with the
-    margin raised by the deficit (at most ``MARGIN_ROUNDS`` times)."""
-    for _ in range(MARGIN_ROUNDS):
-        plan = tours.plan_dwell_aware(w, sp, model, dub, policy)
+    margin raised by the deficit (at most ``MARGIN_ROUNDS`` plans; the one with the most
+    slack is kept, and the audit reports it)."""
+    best = None
+    for round_ in range(MARGIN_ROUNDS):
+        try:
+            plan = tours.plan_dwell_aware(w, sp, model, dub, policy)
+        except tours.PlanningError:
+            if round_ == 0:
+                raise
+            break  # a larger margin left no feasible tour: keep the best so far
         ref = to_reference(plan.poses, plan.s, sp.speed, h, sp.horizon, cfg.limits.smoothing_s)
         pred = predicted_intervals(ref, cfg, model)
         slack = float(pred.loc[pred["closed"], "slack_s"].min())
         plan.steps.append({"kind": "margin", "margin_s": sp.margin_s, "least_slack_s": slack})
+        if best is None or slack > best[2]:
+            best = (plan, ref, slack)
         if slack >= 0:
             break
         sp = dataclasses.replace(sp, margin_s=sp.margin_s - slack + MARGIN_STEP_S)
-    return plan, ref
+    return best[0], best[1]
 
 
 def certify(

@@ -1,0 +1,127 @@
+"""Stage `planner` on the smoke preset: tables, figures, the plan artifact (contract with
+`nonholonomic`), certification, determinism, and bad input."""
+
+from __future__ import annotations
+
+import json
+import logging
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from pipeline.artifacts import load_npz
+from pipeline.config import validate
+from pipeline.errors import ConfigError
+from pipeline.sim import nonholonomic as nh
+from pipeline.stage import AUDIT_COLUMNS, StageContext
+from pipeline.stages import nonholonomic as loop_stage
+from pipeline.stages.planner import compute, present
+from pipeline.stages.planner.schema import PLANNERS, PlannerConfig
+
+ROOT = Path(__file__).resolve().parents[2]
+TRIANGLE = "[[[-0.3,-0.3],[0.3,-0.3],[0.3,0.3]]]"  # an obstacle over landmark 1
+METRICS = ("coverage_fraction", "time_s", "path_length_m", "excursions", "worst_dwell_ratio_3_72",
+           "min_dwell_slack_s_3_78", "dwell_violations", "planning_wall_s")
+
+
+def smoke_config(*overrides: str) -> tuple[PlannerConfig, dict]:
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base=None):
+        cfg = compose("config", overrides=["experiment=smoke", *overrides])
+    return validate(PlannerConfig, cfg.planner, "planner"), OmegaConf.to_container(cfg.paper, resolve=True)
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    cfg, paper = smoke_config()
+    out = tmp_path_factory.mktemp("planner")
+    ctx = StageContext(out=out, inputs={}, log=logging.getLogger("test"), progress=lambda it, **kw: it)
+    metrics = compute.run(cfg, ctx)
+    return cfg, out, metrics, present.report(cfg, out, paper)
+
+
+def test_smoke_tables_figures_and_audit(smoke):
+    cfg, out, metrics, sec = smoke
+    table = sec.tables["ch3_planner"]
+    assert table["planner"].tolist() == list(PLANNERS) and set(METRICS) <= set(table.columns)
+    assert (table["draws"] == cfg.draws).all() and (table["time_s"] == table["time_s"].iloc[0]).all()
+    assert set(sec.figures) == {"fig_3_plan", "fig_3_plan_compare", "fig_3_plan_errors"}
+    assert list(sec.audit.columns[:6]) == list(AUDIT_COLUMNS)
+    assert sec.audit["holds"].all(), sec.audit[~sec.audit["holds"]].to_string()
+    intervals = sec.tables["ch3_plan_intervals"]
+    assert intervals["equation"].iloc[0] == "(3-78) min" and (intervals["violated"] == 0).all()
+    assert {"plan.npz", "plan.json", "references.npz", "planners.parquet", "intervals.parquet",
+            "coverage.parquet", "trace.npz", "metrics.json"} <= {p.name for p in out.iterdir()}
+
+
+def test_planned_tour_is_certified_and_the_lawnmower_is_not(smoke):
+    by = smoke[3].tables["ch3_planner"].set_index("planner")
+    assert by.loc["planned", "dwell_violations"] == 0 and by.loc["planned", "not_certifiable_intervals"] == 0
+    assert by.loc["planned", "worst_dwell_ratio_3_72"] < 1 and by.loc["planned", "min_dwell_slack_s_3_78"] > 0
+    assert by.loc["lawnmower", "dwell_violations"] > 0 and by.loc["lawnmower", "worst_dwell_ratio_3_72"] > 1
+    assert by.loc["planned", "coverage_fraction"] > by.loc["tour", "coverage_fraction"]
+    assert by.loc["tour", "dwell_violations"] == 0
+
+
+def test_plan_artifact_is_a_reference_the_loop_can_follow(smoke):
+    cfg, out, _, _ = smoke
+    z = load_npz(out / "plan.npz")
+    assert set(z) == {"t", "q_d", "v_d", "dv_d", "h"}
+    ref = nh.Reference(t=z["t"], q_d=z["q_d"], v_d=z["v_d"], dv_d=z["dv_d"], h=float(z["h"]))
+    assert ref.h == cfg.loop.dt / 2
+    np.testing.assert_allclose(np.diff(ref.t), ref.h, atol=1e-12)
+    assert ref.t[-1] == pytest.approx(loop_stage.reference(cfg.loop).t[-1])  # the hand-built tour's horizon
+    dq = np.gradient(ref.q_d, ref.h, axis=0)
+    s_v = np.column_stack([np.cos(ref.q_d[:, 2]) * ref.v_d[:, 0], np.sin(ref.q_d[:, 2]) * ref.v_d[:, 0],
+                           ref.v_d[:, 1]])
+    np.testing.assert_allclose(dq[2:-2], s_v[2:-2], atol=2e-3)  # (3-6)
+    inside, _ = nh.region_membership(ref.q_d[[0, -1], 0], ref.q_d[[0, -1], 1],
+                                     np.asarray(cfg.loop.landmarks, float), cfg.loop.region_radius)
+    assert inside.all()  # starts and ends in a feedback region
+    plan = json.loads((out / "plan.json").read_text())
+    trips = [s for s in plan["steps"] if s["kind"] == "excursion"]
+    assert trips and all(s["duration_s"] < s["max_dwell_s"] for s in trips)
+
+
+def test_plans_are_identical_for_one_seed(tmp_path):
+    cfg, _ = smoke_config()
+    tour = loop_stage.reference(cfg.loop)
+    outs = []
+    for name in ("a", "b"):
+        plans, refs, _ = compute.plan_all(cfg, float(tour.t[-1]), tour.h)
+        path = tmp_path / f"{name}.npz"
+        arrays = {f"{n}_{f}": getattr(refs[n], f) for n in refs for f in compute.REFERENCE_FIELDS}
+        compute.save_npz(path, **arrays)
+        outs.append((path.read_bytes(), json.dumps(plans["planned"].steps, sort_keys=True)))
+    assert outs[0] == outs[1]
+
+
+@pytest.mark.parametrize("override, key", [
+    ("planner.area=[[10.,10.],[12.,10.],[12.,12.],[10.,12.]]", "planner.area: contains no feedback region"),
+    ("world.landmarks=[[0.,0.],[1.,0.],[6.,0.],[4.5,2.6],[1.5,2.6]]", "planner.loop.landmarks: feedback"),
+    ("planner.limits.omega_max=0.5", "planner.limits.omega_max: too low for the (3-78) minimum"),
+    (f"planner.obstacles={TRIANGLE}", "planner.obstacles.0: covers a landmark"),
+    ("nonholonomic.disturbance.dbar=[0.2,0.2,0.2]", "planner.loop.bounds.e_M: the (3-72) maximum dwell-time"),
+    ("planner.limits.speed=0.9", "planner.limits.speed: must be below c"),
+    ("planner.area=[[-1.5,-1.5],[9.5,-1.5],[9.5,4.1],[-1.5,4.1]]", "planner.area: must lie inside"),
+])
+def test_bad_input_is_one_line_naming_the_key(override, key):
+    with pytest.raises(ConfigError) as err:
+        smoke_config(override)
+    message = str(err.value)
+    assert message.startswith(key) and "\n" not in message, message
+
+
+def test_bad_input_from_the_command_line_exits_2_and_writes_nothing(tmp_path):
+    args = [sys.executable, "-m", "pipeline", "experiment=smoke", "target=planner",
+            f"paths.data={tmp_path / 'd'}", f"paths.outputs={tmp_path / 'o'}",
+            f"planner.obstacles={TRIANGLE}"]
+    res = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [
+        "config error: planner.obstacles.0: covers a landmark (the centre of a feedback region)"]
+    assert not (tmp_path / "d").exists() and not (tmp_path / "o").exists()
