@@ -11,7 +11,8 @@ start_region: 0                 # tours start in F_1, like the hand-built tour (
 sensing_radius: 0.5             # m, sensor footprint (disc)
 limits:
   speed: 0.6                    # m/s, v_d1; |v_1| must stay below c = 0.8 of (3-74) while phi = u (audited)
-  omega_max: 1.5                # rad/s, |v_d2|; the hand-built tour's omega_peak
+  omega_max: 1.5                # rad/s, |v_d2| inside the regions; the hand-built tour's omega_peak
+  omega_u: 1.5                  # rad/s, |v_d2| on excursions (|v_1| ~ v_d1 + v_d2 x lateral error must stay < c)
   smoothing_s: 1.0              # s, Hann smoothing of v_d2 (Assumption 3.5: v_d' bounded)
 margins:
   tracking_m: 0.1               # m, regions shrunk / obstacles grown by the tracking error allowance
@@ -28,6 +29,10 @@ search:
 ompl:
   rrt_iterations: 200           # RRT* iterations per obstacle detour (an iteration budget: deterministic)
   resolution_m: 0.02
+calibration:                    # 0 draws: the planner's predictions are the chapter's bounds alone
+  draws: 0                      # > 0: scale them by observed/predicted on tuning draws of the tour
+  seed: 1000                    # tuning seed, disjoint from the reported loop.seed
+  safety: 0.25
 draws: 200                      # Monte Carlo draws per tour (the nonholonomic stage's draws 0..199)
 coverage_points: 60
 loop: ${nonholonomic}

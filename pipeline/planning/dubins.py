@@ -42,7 +42,7 @@ class DubinsPlanner:
     the reference may go). Use as a context manager: it seeds OMPL on entry and frees
     every OMPL object on exit."""
 
-    def __init__(self, rho: float, free: Raster, seed: int, resolution: float, iterations: int):
+    def __init__(self, rho: float, free: Raster, seed: int | None, resolution: float, iterations: int):
         self.rho, self.free, self.seed = rho, free, seed
         self.resolution, self.iterations = resolution, iterations
         self._ou = self._ob = self._og = None
@@ -54,8 +54,9 @@ class DubinsPlanner:
 
         self._ou, self._ob, self._og = ou, ob, og
         self._level = ou.getLogLevel()
-        ou.setLogLevel(ou.LOG_NONE)  # setSeed complains (harmlessly) once sampling has started
-        ou.RNG.setSeed(max(int(self.seed), 1))  # OMPL replaces 0 by 1 with a warning
+        if self.seed is not None:  # None: a second space drawing from the same seeded sequence
+            ou.setLogLevel(ou.LOG_NONE)  # setSeed complains (harmlessly) once sampling has started
+            ou.RNG.setSeed(max(int(self.seed), 1))  # OMPL replaces 0 by 1 with a warning
         ou.setLogLevel(ou.LOG_WARN)
         space = ob.DubinsStateSpace(self.rho)
         bounds = ob.RealVectorBounds(2)

@@ -21,6 +21,12 @@ observes about 0.05 m). The predictor (3-11) integrates v_2 exactly, so theta~' 
 (ours, valid while the projection is inactive and |v_1| <= c, both audited by the
 nonholonomic stage's checks). (3-72) and (3-78) themselves are the chapter's, evaluated by
 :mod:`pipeline.sim.bounds_ch3`.
+
+The chain is guaranteed but loose: the Monte Carlo sees about half of the predicted
+||rho||^2, mostly because (3-59) keeps its ultimate ball 1/(2 lambda_e k_n2) however small
+the error is. ``scale_departure`` / ``scale_arrival`` below 1 replace it by a calibrated
+prediction (:func:`calibration`, fitted on tuning draws); the plan is then certified by the
+Monte Carlo alone.
 """
 
 from __future__ import annotations
@@ -45,6 +51,8 @@ class SwitchModel:
     alpha3: float
     dbar_xy: float
     dbar_th: float
+    scale_departure: float = 1.0  # calibration factors on the predicted ||rho||^2 (1: the bounds alone)
+    scale_arrival: float = 1.0
 
     @property
     def delta_a0(self) -> float:
@@ -70,7 +78,7 @@ def departure_rho_sq(rho_sq_arrival: Arr, dwell: Arr, m: SwitchModel) -> Arr:
     began with ||rho_e(t_i^a)||^2 = ``rho_sq_arrival`` ((3-59), then (3-40) with (3-45))."""
     rho = bnd.rho_bound(np.asarray(rho_sq_arrival, float), np.asarray(dwell, float), m.bp)
     delta = m.bp.alpha0 * np.exp(-m.alpha1 * np.asarray(dwell, float)) + m.bp.eps1
-    return (np.abs(m.delta_u0 - delta) + rho) ** 2
+    return m.scale_departure * (np.abs(m.delta_u0 - delta) + rho) ** 2
 
 
 def arrival_rho_sq(rho_sq_departure: Arr, dwell: Arr, m: SwitchModel) -> Arr:
@@ -91,7 +99,7 @@ def arrival_rho_sq(rho_sq_departure: Arr, dwell: Arr, m: SwitchModel) -> Arr:
     w = (z_hi + th) * (z_hi + a) + 2 * (lateral + a)
     z_lo = np.maximum(delta - r - th - a, 0.0)
     z_tilde = np.maximum(m.delta_a0 - z_lo, z_hi + th + a - m.delta_a0)
-    return w * w + z_tilde * z_tilde
+    return m.scale_arrival * (w * w + z_tilde * z_tilde)
 
 
 def initial_rho_sq(error: Arr, heading: float, m: SwitchModel) -> float:
@@ -138,6 +146,22 @@ class Prediction:
     def slack(self) -> Arr:
         """duration - minimum (feedback) or maximum - duration (loss of feedback)."""
         return np.where(self.feedback, self.duration - self.bound, self.bound - self.duration)
+
+
+def calibration(
+    durations: Arr, rho_sq: Arr, rho_sq0: float, m: SwitchModel, safety: float
+) -> tuple[float, float]:
+    """Factors (departure, arrival) on the predicted ||rho||^2: the largest observed/predicted
+    ratio over draws (rows of ``rho_sq``, one column per switch of a run whose intervals last
+    ``durations``) times ``1 + safety``, never above 1 (the chain is a bound)."""
+    pred = predict(durations, rho_sq0, m).rho_sq
+    ratio = (np.asarray(rho_sq) / pred)[:, 1:]  # the first arrival is known exactly
+    arrival = np.arange(1, len(pred)) % 2 == 0
+    factor = [
+        min(float(ratio[:, ~arrival].max()) * (1 + safety), 1.0),
+        min(float(ratio[:, arrival].max()) * (1 + safety), 1.0) if arrival.any() else 1.0,
+    ]
+    return factor[0], factor[1]
 
 
 def predict(durations: Arr, rho_sq0: float, m: SwitchModel) -> Prediction:

@@ -41,7 +41,8 @@ class Spec:
     """What every planner shares: limits, margins, sampling and the time budget."""
 
     speed: float  # m/s, v_d1 (constant, Dubins car)
-    omega_max: float  # rad/s, |v_d2| limit; turning radius rho = speed / omega_max
+    omega_max: float  # rad/s, |v_d2| limit inside the regions; turning radius rho = speed / omega_max
+    omega_u: float  # rad/s, |v_d2| limit outside them (lower: |v_1| grows with v_d2 x tracking error)
     margin: float  # m, tracking margin: regions shrunk, obstacles grown by it
     margin_s: float  # s, slack kept on (3-72) and (3-78)
     ds: float  # m, pose spacing along paths
@@ -61,6 +62,10 @@ class Spec:
     @property
     def rho(self) -> float:
         return self.speed / self.omega_max
+
+    @property
+    def rho_u(self) -> float:
+        return self.speed / self.omega_u
 
 
 @dataclass
@@ -110,10 +115,12 @@ class _Pieces:
 
 class Stations:
     """Entry, exit and loiter poses of every region, the viewpoints, and the Dubins
-    lengths between them (computed once per plan through OMPL)."""
+    lengths between them (computed once per plan through OMPL): ``inside`` moves within the
+    regions (turning radius ``spec.rho``), ``outside`` along excursions (``spec.rho_u``)."""
 
-    def __init__(self, world: World, spec: Spec, free: Raster, dub: DubinsPlanner, model: dw.SwitchModel):
-        self.world, self.spec, self.free, self.dub = world, spec, free, dub
+    def __init__(self, world: World, spec: Spec, inside: DubinsPlanner, outside: DubinsPlanner,
+                 model: dw.SwitchModel):
+        self.world, self.spec, self.inside, self.outside = world, spec, inside, outside
         c, n = world.centers, len(world.centers)
         self.r_in = world.radius - spec.margin  # shrunk region: feedback guaranteed
         self.r_out = world.radius + spec.margin  # grown region: no feedback guaranteed
@@ -171,7 +178,7 @@ class Stations:
 
     def _all_lengths(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
         i, j = np.divmod(np.arange(len(starts) * len(ends)), len(ends))
-        return self.dub.pair_lengths(starts, ends, i, j).reshape(len(starts), len(ends))
+        return self.inside.pair_lengths(starts, ends, i, j).reshape(len(starts), len(ends))
 
     def _pair_lengths(self, starts: np.ndarray, ends: np.ndarray, other_leg: np.ndarray) -> np.ndarray:
         """Dubins lengths where the straight-line distance plus the least length of the other
@@ -179,7 +186,7 @@ class Stations:
         euclid = np.linalg.norm(starts[:, None, :2] - ends[None, :, :2], axis=-1)
         out = np.full(euclid.shape, np.inf)
         i, j = np.nonzero(euclid + other_leg <= self.reach)
-        out[i, j] = self.dub.pair_lengths(starts, ends, i, j)
+        out[i, j] = self.outside.pair_lengths(starts, ends, i, j)
         return out
 
     def region_of_entry(self, flat: np.ndarray) -> np.ndarray:
@@ -208,12 +215,12 @@ class _Engine:
             else np.zeros(0, int)
         )
 
-    def segment(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float] | None:
-        """The shortest Dubins path a -> b (poses, length) if it is in the free space."""
-        key = (tuple(np.round(a, 9)), tuple(np.round(b, 9)))
+    def segment(self, a: np.ndarray, b: np.ndarray, dub: DubinsPlanner) -> tuple[np.ndarray, float] | None:
+        """The shortest Dubins path a -> b (poses, length) of ``dub`` if it is in the free space."""
+        key = (id(dub), tuple(np.round(a, 9)), tuple(np.round(b, 9)))
         if key not in self._cache:
-            seg = self.st.dub.sample(a, b, self.st.spec.ds)
-            self._cache[key] = seg if self.st.dub.valid(seg[0]) else None
+            seg = dub.sample(a, b, self.st.spec.ds)
+            self._cache[key] = seg if dub.valid(seg[0]) else None
         return self._cache[key]
 
     def _dist(self, poses: np.ndarray) -> np.ndarray:
@@ -249,7 +256,7 @@ class _Engine:
         """Per exit of region k: the shortest inside path from ``pose`` of length >= ``need``,
         through the loiter circle (la, lb, laps) or direct (la = -1)."""
         st, R = self.st, self.st.spec.loiter_radius
-        to_loiter = st.dub.lengths(np.repeat(pose[None], len(st.loiter[k]), 0), st.loiter[k])
+        to_loiter = st.inside.lengths(np.repeat(pose[None], len(st.loiter[k]), 0), st.loiter[k])
         best = np.full(st.nx, np.inf)
         choice = np.zeros((st.nx, 3), dtype=int)
         for sigma in (1, -1):
@@ -266,7 +273,7 @@ class _Engine:
             choice[better] = np.stack([idx[la], idx[lb], laps.reshape(-1, st.nx)[arg, np.arange(st.nx)]], 1)[
                 better
             ]
-        direct = st.dub.lengths(np.repeat(pose[None], st.nx, 0), st.exits[k])
+        direct = st.inside.lengths(np.repeat(pose[None], st.nx, 0), st.exits[k])
         use = (direct >= need) & (direct <= best)
         choice[use] = (-1, -1, 0)
         return np.where(use, direct, best), choice
@@ -276,15 +283,15 @@ class _Engine:
         st, R = self.st, self.st.spec.loiter_radius
         la, lb, laps = (int(v) for v in choice)
         if la < 0:
-            parts = [self.segment(pose, st.exits[k, x])]
+            parts = [self.segment(pose, st.exits[k, x], st.inside)]
         else:
             sigma, a0 = int(st.loiter_sigma[la]), float(st.loiter_angle[la])
             sweep = np.mod(sigma * (st.loiter_angle[lb] - a0), TWO_PI) + laps * TWO_PI
             arc = _arc(st.world.centers[k], R, a0, sweep, sigma, st.spec.ds)
             parts = [
-                self.segment(pose, st.loiter[k, la]),
-                (arc, R * sweep) if st.dub.valid(arc) else None,
-                self.segment(st.loiter[k, lb], st.exits[k, x]),
+                self.segment(pose, st.loiter[k, la], st.inside),
+                (arc, R * sweep) if st.inside.valid(arc) else None,
+                self.segment(st.loiter[k, lb], st.exits[k, x], st.inside),
             ]
         if any(p is None for p in parts) or not all(self.inside_ok(p, k) for p, _ in parts):
             return None
@@ -352,8 +359,8 @@ class _Engine:
         inside = self.visit_path(pose, k, x, choice)
         if inside is None:
             return None
-        a = self.segment(st.exits[k, x], st.viewpoints[v])
-        b = self.segment(st.viewpoints[v], st.entries.reshape(-1, 3)[e])
+        a = self.segment(st.exits[k, x], st.viewpoints[v], st.outside)
+        b = self.segment(st.viewpoints[v], st.entries.reshape(-1, 3)[e], st.outside)
         m = int(st.region_of_entry(e))
         if a is None or b is None or not self.outside_ok(np.concatenate([a[0], b[0][1:]]), k, m):
             return None
@@ -437,9 +444,9 @@ class _Engine:
         """Stay inside region k for ``length`` metres: join a loiter pose (the nearest whose
         circling keeps the heading within its limits) and circle."""
         st, R, (lo, hi) = self.st, self.st.spec.loiter_radius, self.st.spec.heading_limits
-        lengths = st.dub.lengths(np.repeat(pose[None], len(st.loiter[k]), 0), st.loiter[k])
+        lengths = st.inside.lengths(np.repeat(pose[None], len(st.loiter[k]), 0), st.loiter[k])
         for la in np.argsort(lengths, kind="stable"):
-            join = self.segment(pose, st.loiter[k, la])
+            join = self.segment(pose, st.loiter[k, la], st.inside)
             sweep = max(length - lengths[la], 0.0) / R + st.spec.ds / R
             arc = _arc(
                 st.world.centers[k],
@@ -449,7 +456,7 @@ class _Engine:
                 int(st.loiter_sigma[la]),
                 st.spec.ds,
             )
-            if join is None or not st.dub.valid(arc):
+            if join is None or not st.inside.valid(arc):
                 continue
             parts = [join, (arc, R * sweep)]
             heading = self.heading + unwrapped_turn(parts)
@@ -471,12 +478,11 @@ def start_pose(world: World, spec: Spec) -> np.ndarray:
     return np.array([c[0] + spec.loiter_radius, c[1], np.pi / 2])
 
 
-def plan_dwell_aware(
-    world: World, spec: Spec, model: dw.SwitchModel, dub: DubinsPlanner, policy: str
-) -> Plan:
-    """A dwell-aware tour from the start region filling the time budget ``spec.horizon``."""
-    free = dub.free
-    st = Stations(world, spec, free, dub, model)
+def plan_dwell_aware(world: World, spec: Spec, model: dw.SwitchModel, inside: DubinsPlanner,
+                     outside: DubinsPlanner, policy: str) -> Plan:
+    """A dwell-aware tour from the start region filling the time budget ``spec.horizon``
+    (``inside``/``outside``: the Dubins motions within the regions and along excursions)."""
+    st = Stations(world, spec, inside, outside, model)
     start = start_pose(world, spec)
     rho2 = dw.initial_rho_sq(np.asarray(spec.initial_error), float(start[2]), model)
     return _Engine(st, model, policy).run(start, rho2)
@@ -485,7 +491,8 @@ def plan_dwell_aware(
 def plan_lawnmower(world: World, spec: Spec, dub: DubinsPlanner) -> Plan:
     """Boustrophedon lanes along x, ``2 * sensing_radius`` apart, over the free area, from the
     start region's loiter pose; blind to the feedback regions and the dwell-time conditions.
-    Lanes cut by obstacles are joined by RRT* detours. Cut at the time budget."""
+    Lanes cut by obstacles are joined by RRT* detours. Cut at the time budget. ``dub``:
+    the excursion motions (the sweep is mostly without feedback)."""
     free_geom = world.free(spec.margin + spec.ds)
     x0, y0, x1, y1 = free_geom.bounds
     spacing = 2 * spec.sensing_radius
@@ -496,7 +503,7 @@ def plan_lawnmower(world: World, spec: Spec, dub: DubinsPlanner) -> Plan:
         if span.is_empty:
             continue
         xa, _, xb, _ = span.bounds
-        xa, xb = xa + spec.rho, xb - spec.rho  # room for the U-turns
+        xa, xb = xa + spec.rho_u, xb - spec.rho_u  # room for the U-turns
         ends = [(xa, y, 0.0), (xb, y, 0.0)] if i % 2 == 0 else [(xb, y, np.pi), (xa, y, np.pi)]
         waypoints.extend(ends)
     pieces = _Pieces()

@@ -65,7 +65,8 @@ class World:
 
 def problems(w: World, keys: dict[str, str]) -> Iterator[tuple[str, str]]:
     """Geometric conditions a planning problem needs, as ``(key, rule)`` for config
-    validation; ``keys`` names the config keys of ``area``, ``obstacles`` and ``landmarks``."""
+    validation; ``keys`` names the config keys of ``area`` and ``obstacles``. (Disjoint
+    regions, Assumption 3.4, are the loop's own check.)"""
     if not w.area.is_valid or w.area.area <= 0:
         yield keys["area"], "must be a simple polygon with positive area"
         return
@@ -74,15 +75,6 @@ def problems(w: World, keys: dict[str, str]) -> Iterator[tuple[str, str]]:
         yield (
             keys["area"],
             "contains no feedback region and touches none (Assumption 3.3 needs a start inside one)",
-        )
-    gaps = np.linalg.norm(w.centers[:, None] - w.centers[None], axis=-1)[np.triu_indices(len(w.centers), 1)]
-    if gaps.size and gaps.min() <= 2 * w.radius:
-        yield (
-            keys["landmarks"],
-            (
-                f"feedback regions overlap: centres {gaps.min():.3g} m apart, need > "
-                f"{2 * w.radius:g} m (twice the region radius, Assumption 3.4)"
-            ),
         )
     for i, ob in enumerate(w.obstacles):
         if not ob.is_valid or ob.area <= 0:

@@ -117,6 +117,20 @@ def test_long_excursions_need_longer_visits_and_longest_excursion_caps_them():
     assert float(dw.max_dwell(0.01, uncertifiable)) == 0.0  # beta_7 >= e_M: a planner must not leave
 
 
+def test_calibration_factor_is_the_worst_observed_ratio_with_safety_capped_at_one():
+    durations = np.array([1.5, 2.8, 2.0, 2.9, 2.0])
+    pred = dw.predict(durations, 0.03, MODEL).rho_sq
+    # columns: first arrival (exact), departure, arrival, departure, arrival
+    observed = np.stack([pred * [1.0, 0.5, 0.4, 0.3, 0.6], pred * [1.0, 0.2, 0.5, 0.45, 0.1]])
+    dep, arr = dw.calibration(durations, observed, 0.03, MODEL, safety=0.25)
+    assert dep == pytest.approx(0.5 * 1.25) and arr == pytest.approx(0.6 * 1.25)
+    assert dw.calibration(durations, 2 * observed, 0.03, MODEL, safety=0.25) == (1.0, 1.0)  # never above 1
+    scaled = dataclasses.replace(MODEL, scale_departure=dep)
+    assert dw.departure_rho_sq(0.05, 2.0, scaled) == pytest.approx(
+        dep * dw.departure_rho_sq(0.05, 2.0, MODEL)
+    )
+
+
 def test_world_denied_area_coverage_and_raster():
     w = World.of(AREA, [[[2.6, 1.0], [3.4, 1.0], [3.4, 1.6], [2.6, 1.6]]], WP, 0.8)
     assert w.denied.area == pytest.approx(9 * 5.6 - 5 * np.pi * 0.64 - 0.48, rel=2e-3)
@@ -131,7 +145,6 @@ def test_world_denied_area_coverage_and_raster():
     "area, obstacles, centers, key, words",
     [
         ([[10, 10], [12, 10], [12, 12], [10, 12]], [], WP, "area", "no feedback region"),
-        (AREA, [], np.array([[0.0, 0.0], [1.0, 0.0]]), "landmarks", "overlap"),
         (AREA, [[[-0.3, -0.3], [0.3, -0.3], [0.3, 0.3]]], WP, "obstacles.0", "covers a landmark"),
     ],
 )
@@ -139,14 +152,12 @@ def test_world_problems_name_the_key(area, obstacles, centers, key, words):
     found = list(
         problems(
             World.of(area, obstacles, centers, 0.8),
-            {"area": "area", "obstacles": "obstacles", "landmarks": "landmarks"},
+            {"area": "area", "obstacles": "obstacles"},
         )
     )
     assert [k for k, _ in found] == [key] and words in found[0][1]
     adjacent = [[0.8, -1.0], [2.0, -1.0], [2.0, 1.0], [0.8, 1.0]]  # touches F_1 only at its edge
-    assert not list(
-        problems(World.of(adjacent, [], WP, 0.8), {"area": "a", "obstacles": "o", "landmarks": "l"})
-    )
+    assert not list(problems(World.of(adjacent, [], WP, 0.8), {"area": "a", "obstacles": "o"}))
 
 
 @pytest.fixture(scope="module")
@@ -215,6 +226,7 @@ def small_spec(horizon: float, **kw) -> tours.Spec:
     base = dict(
         speed=0.6,
         omega_max=1.5,
+        omega_u=1.5,
         margin=0.1,
         margin_s=0.1,
         ds=0.1,
@@ -238,8 +250,11 @@ def small_spec(horizon: float, **kw) -> tours.Spec:
 def test_dwell_aware_tours_keep_their_predicted_bounds(free_world, policy):
     w, free = free_world
     spec = small_spec(16.0)
-    with DubinsPlanner(spec.rho, free, seed=0, resolution=0.02, iterations=50) as dub:
-        plan = tours.plan_dwell_aware(w, spec, MODEL, dub, policy)
+    with (
+        DubinsPlanner(spec.rho, free, seed=0, resolution=0.02, iterations=50) as inside,
+        DubinsPlanner(spec.rho_u, free, seed=None, resolution=0.02, iterations=50) as outside,
+    ):
+        plan = tours.plan_dwell_aware(w, spec, MODEL, inside, outside, policy)
     visits = [s for s in plan.steps if s["kind"] == "visit"]
     trips = [s for s in plan.steps if s["kind"] == "excursion"]
     assert len(trips) >= 2 and len(visits) == len(trips) + 1
@@ -256,7 +271,7 @@ def test_dwell_aware_tours_keep_their_predicted_bounds(free_world, policy):
 def test_lawnmower_ignores_the_regions(free_world):
     w, free = free_world
     spec = small_spec(20.0)
-    with DubinsPlanner(spec.rho, free, seed=0, resolution=0.02, iterations=150) as dub:
+    with DubinsPlanner(spec.rho_u, free, seed=0, resolution=0.02, iterations=200) as dub:
         plan = tours.plan_lawnmower(w, spec, dub)
     ref = to_reference(plan.poses, plan.s, spec.speed, 0.01, spec.horizon, 0.6)
     starts, inside = timeline(ref.q_d[:, :2], ref.t, w.centers, 0.7)

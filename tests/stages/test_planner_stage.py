@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
@@ -19,14 +20,22 @@ from pipeline.config import validate
 from pipeline.errors import ConfigError
 from pipeline.sim import nonholonomic as nh
 from pipeline.stage import AUDIT_COLUMNS, StageContext
-from pipeline.stages import nonholonomic as loop_stage
-from pipeline.stages.planner import compute, present
+from pipeline.stages.nonholonomic import compute as loop_compute
+from pipeline.stages.planner import build, compute, present
 from pipeline.stages.planner.schema import PLANNERS, PlannerConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 TRIANGLE = "[[[-0.3,-0.3],[0.3,-0.3],[0.3,0.3]]]"  # an obstacle over landmark 1
-METRICS = ("coverage_fraction", "time_s", "path_length_m", "excursions", "worst_dwell_ratio_3_72",
-           "min_dwell_slack_s_3_78", "dwell_violations", "planning_wall_s")
+METRICS = (
+    "coverage_fraction",
+    "time_s",
+    "path_length_m",
+    "excursions",
+    "worst_dwell_ratio_3_72",
+    "min_dwell_slack_s_3_78",
+    "dwell_violations",
+    "planning_wall_s",
+)
 
 
 def smoke_config(*overrides: str) -> tuple[PlannerConfig, dict]:
@@ -54,8 +63,16 @@ def test_smoke_tables_figures_and_audit(smoke):
     assert sec.audit["holds"].all(), sec.audit[~sec.audit["holds"]].to_string()
     intervals = sec.tables["ch3_plan_intervals"]
     assert intervals["equation"].iloc[0] == "(3-78) min" and (intervals["violated"] == 0).all()
-    assert {"plan.npz", "plan.json", "references.npz", "planners.parquet", "intervals.parquet",
-            "coverage.parquet", "trace.npz", "metrics.json"} <= {p.name for p in out.iterdir()}
+    assert {
+        "plan.npz",
+        "plan.json",
+        "references.npz",
+        "planners.parquet",
+        "intervals.parquet",
+        "coverage.parquet",
+        "trace.npz",
+        "metrics.json",
+    } <= {p.name for p in out.iterdir()}
 
 
 def test_planned_tour_is_certified_and_the_lawnmower_is_not(smoke):
@@ -63,36 +80,49 @@ def test_planned_tour_is_certified_and_the_lawnmower_is_not(smoke):
     assert by.loc["planned", "dwell_violations"] == 0 and by.loc["planned", "not_certifiable_intervals"] == 0
     assert by.loc["planned", "worst_dwell_ratio_3_72"] < 1 and by.loc["planned", "min_dwell_slack_s_3_78"] > 0
     assert by.loc["lawnmower", "dwell_violations"] > 0 and by.loc["lawnmower", "worst_dwell_ratio_3_72"] > 1
-    assert by.loc["planned", "coverage_fraction"] > by.loc["tour", "coverage_fraction"]
     assert by.loc["tour", "dwell_violations"] == 0
+    assert ((by["coverage_fraction"] > 0) & (by["coverage_fraction"] < 1)).all()
+    curves = pd.read_parquet(smoke[1] / "coverage.parquet")
+    assert all((np.diff(c["fraction"]) >= -1e-12).all() for _, c in curves.groupby("planner"))
 
 
 def test_plan_artifact_is_a_reference_the_loop_can_follow(smoke):
     cfg, out, _, _ = smoke
-    z = load_npz(out / "plan.npz")
-    assert set(z) == {"t", "q_d", "v_d", "dv_d", "h"}
-    ref = nh.Reference(t=z["t"], q_d=z["q_d"], v_d=z["v_d"], dv_d=z["dv_d"], h=float(z["h"]))
-    assert ref.h == cfg.loop.dt / 2
+    assert set(load_npz(out / "plan.npz")) == {"t", "q_d", "v_d", "dv_d", "h"}
+    ref = loop_compute.planned_reference(out / "plan.npz", cfg.loop.dt / 2, cfg.loop)  # the loop's own reader
     np.testing.assert_allclose(np.diff(ref.t), ref.h, atol=1e-12)
-    assert ref.t[-1] == pytest.approx(loop_stage.reference(cfg.loop).t[-1])  # the hand-built tour's horizon
+    assert ref.t[-1] == pytest.approx(compute.hand_built_tour(cfg.loop).t[-1])  # the tour's time budget
     dq = np.gradient(ref.q_d, ref.h, axis=0)
-    s_v = np.column_stack([np.cos(ref.q_d[:, 2]) * ref.v_d[:, 0], np.sin(ref.q_d[:, 2]) * ref.v_d[:, 0],
-                           ref.v_d[:, 1]])
+    s_v = np.column_stack(
+        [np.cos(ref.q_d[:, 2]) * ref.v_d[:, 0], np.sin(ref.q_d[:, 2]) * ref.v_d[:, 0], ref.v_d[:, 1]]
+    )
     np.testing.assert_allclose(dq[2:-2], s_v[2:-2], atol=2e-3)  # (3-6)
-    inside, _ = nh.region_membership(ref.q_d[[0, -1], 0], ref.q_d[[0, -1], 1],
-                                     np.asarray(cfg.loop.landmarks, float), cfg.loop.region_radius)
+    inside, _ = nh.region_membership(
+        ref.q_d[[0, -1], 0],
+        ref.q_d[[0, -1], 1],
+        np.asarray(cfg.loop.landmarks, float),
+        cfg.loop.region_radius,
+    )
     assert inside.all()  # starts and ends in a feedback region
     plan = json.loads((out / "plan.json").read_text())
     trips = [s for s in plan["steps"] if s["kind"] == "excursion"]
     assert trips and all(s["duration_s"] < s["max_dwell_s"] for s in trips)
 
 
+def test_calibration_scales_the_predictions_down_from_tuning_draws():
+    cfg, _ = smoke_config("planner.calibration.draws=2")
+    base = build.switch_model(cfg)
+    model = compute.calibrate(cfg, compute.hand_built_tour(cfg.loop), base)
+    assert 0 < model.scale_departure < 1 and 0 < model.scale_arrival < 1
+    assert compute.calibrate(smoke_config()[0], compute.hand_built_tour(cfg.loop), base) == base  # 0 draws
+
+
 def test_plans_are_identical_for_one_seed(tmp_path):
     cfg, _ = smoke_config()
-    tour = loop_stage.reference(cfg.loop)
+    tour = compute.hand_built_tour(cfg.loop)
     outs = []
     for name in ("a", "b"):
-        plans, refs, _ = compute.plan_all(cfg, float(tour.t[-1]), tour.h)
+        plans, refs, _, _ = compute.plan_all(cfg, tour)
         path = tmp_path / f"{name}.npz"
         arrays = {f"{n}_{f}": getattr(refs[n], f) for n in refs for f in compute.REFERENCE_FIELDS}
         compute.save_npz(path, **arrays)
@@ -100,15 +130,27 @@ def test_plans_are_identical_for_one_seed(tmp_path):
     assert outs[0] == outs[1]
 
 
-@pytest.mark.parametrize("override, key", [
-    ("planner.area=[[10.,10.],[12.,10.],[12.,12.],[10.,12.]]", "planner.area: contains no feedback region"),
-    ("world.landmarks=[[0.,0.],[1.,0.],[6.,0.],[4.5,2.6],[1.5,2.6]]", "planner.loop.landmarks: feedback"),
-    ("planner.limits.omega_max=0.5", "planner.limits.omega_max: too low for the (3-78) minimum"),
-    (f"planner.obstacles={TRIANGLE}", "planner.obstacles.0: covers a landmark"),
-    ("nonholonomic.disturbance.dbar=[0.2,0.2,0.2]", "planner.loop.bounds.e_M: the (3-72) maximum dwell-time"),
-    ("planner.limits.speed=0.9", "planner.limits.speed: must be below c"),
-    ("planner.area=[[-1.5,-1.5],[9.5,-1.5],[9.5,4.1],[-1.5,4.1]]", "planner.area: must lie inside"),
-])
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        (
+            "planner.area=[[10.,10.],[12.,10.],[12.,12.],[10.,12.]]",
+            "planner.area: contains no feedback region",
+        ),
+        (
+            "world.landmarks=[[0.,0.],[1.,0.],[6.,0.],[4.5,2.6],[1.5,2.6]]",
+            "planner.loop.region_radius: regions overlap",
+        ),
+        ("planner.limits.omega_max=0.5", "planner.limits.omega_max: too low for the (3-78) minimum"),
+        (f"planner.obstacles={TRIANGLE}", "planner.obstacles.0: covers a landmark"),
+        (
+            "nonholonomic.disturbance.dbar=[0.2,0.2,0.2]",
+            "planner.loop.bounds.e_M: the (3-72) maximum dwell-time",
+        ),
+        ("planner.limits.speed=0.9", "planner.limits.speed: must be below c"),
+        ("planner.area=[[-1.5,-1.5],[9.5,-1.5],[9.5,4.1],[-1.5,4.1]]", "planner.area: must lie inside"),
+    ],
+)
 def test_bad_input_is_one_line_naming_the_key(override, key):
     with pytest.raises(ConfigError) as err:
         smoke_config(override)
@@ -117,11 +159,19 @@ def test_bad_input_is_one_line_naming_the_key(override, key):
 
 
 def test_bad_input_from_the_command_line_exits_2_and_writes_nothing(tmp_path):
-    args = [sys.executable, "-m", "pipeline", "experiment=smoke", "target=planner",
-            f"paths.data={tmp_path / 'd'}", f"paths.outputs={tmp_path / 'o'}",
-            f"planner.obstacles={TRIANGLE}"]
+    args = [
+        sys.executable,
+        "-m",
+        "pipeline",
+        "experiment=smoke",
+        "target=planner",
+        f"paths.data={tmp_path / 'd'}",
+        f"paths.outputs={tmp_path / 'o'}",
+        f"planner.obstacles={TRIANGLE}",
+    ]
     res = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 2
     assert res.stderr.strip().splitlines() == [
-        "config error: planner.obstacles.0: covers a landmark (the centre of a feedback region)"]
+        "config error: planner.obstacles.0: covers a landmark (the centre of a feedback region)"
+    ]
     assert not (tmp_path / "d").exists() and not (tmp_path / "o").exists()

@@ -11,7 +11,6 @@ from pipeline.planning import dwell as dw
 from pipeline.planning import tours
 from pipeline.planning.world import World
 from pipeline.planning.world import problems as world_problems
-from pipeline.stages import nonholonomic as loop_stage
 from pipeline.stages.planner.schema import PlannerConfig
 
 HEADING_MARGIN = 0.5  # rad
@@ -19,6 +18,8 @@ HEADING_MARGIN = 0.5  # rad
 
 def switch_model(cfg: PlannerConfig) -> dw.SwitchModel:
     """The prediction constants of the loop the planner serves."""
+    from pipeline.stages.nonholonomic import compute as loop_stage
+
     loop = cfg.loop
     d = loop.disturbance.dbar
     return dw.SwitchModel(
@@ -43,6 +44,7 @@ def spec(cfg: PlannerConfig, horizon: float) -> tours.Spec:
     return tours.Spec(
         speed=cfg.limits.speed,
         omega_max=cfg.limits.omega_max,
+        omega_u=cfg.limits.omega_u,
         margin=cfg.margins.tracking_m,
         margin_s=cfg.margins.time_s,
         ds=s.sample_m,
@@ -80,10 +82,15 @@ def problems(cfg: PlannerConfig) -> Iterator[tuple[str, str]]:
         yield "obstacles", "each obstacle needs at least 3 points [x, y]"
         return
     w = world(cfg)
-    found = list(world_problems(w, {"area": "area", "obstacles": "obstacles", "landmarks": "loop.landmarks"}))
+    found = list(world_problems(w, {"area": "area", "obstacles": "obstacles"}))
     yield from found
     if found:
         return
+    if cfg.calibration.draws and cfg.calibration.seed == loop.seed:
+        yield (
+            "calibration.seed",
+            f"must differ from loop.seed = {loop.seed}: the reported draws must not tune the plan",
+        )
     n = len(loop.landmarks)
     if cfg.start_region >= n:
         yield "start_region", f"must be < {n} (the number of feedback regions)"

@@ -28,7 +28,8 @@ from pipeline.planning.reference import timeline, to_reference
 from pipeline.planning.world import Raster, World, coverage_curve, covered
 from pipeline.sim import nonholonomic as nh
 from pipeline.stage import StageContext
-from pipeline.stages import nonholonomic as loop_stage
+from pipeline.stages.nonholonomic import compute as loop_stage
+from pipeline.stages.nonholonomic.schema import NonholonomicConfig
 from pipeline.stages.planner import build
 from pipeline.stages.planner.schema import PLANNERS, PlannerConfig
 
@@ -47,29 +48,62 @@ def save_npz(path: Path, **arrays: np.ndarray) -> None:
             zf.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), buf.getvalue())
 
 
-def plan_all(cfg: PlannerConfig, horizon: float, h: float, log=None) -> tuple[dict, dict, dict]:
-    """Plan every tour but the hand-built one: plans, references and planning wall times.
-    OMPL is seeded once, and the planners run in :data:`PLANNERS` order."""
-    w, model, sp = build.world(cfg), build.switch_model(cfg), build.spec(cfg, horizon)
+def calibrate(cfg: PlannerConfig, tour: nh.Reference, model: dw.SwitchModel) -> dw.SwitchModel:
+    """The switch model with factors fitted on tuning draws of the hand-built tour
+    (``calibration.seed``, disjoint from the reported ``loop.seed``); unchanged for 0 draws."""
+    c = cfg.calibration
+    if not c.draws:
+        return model
+    res = loop_stage.simulate(
+        dataclasses.replace(cfg.loop, seed=c.seed), c.draws, record=None, reference=tour
+    )[1]
+    draw, t, rho = res.events["draw"], res.events["t"], res.events["rho_sq"]
+    per = [rho[draw == d] for d in range(c.draws)]
+    n = min(len(p) for p in per)
+    durations = np.diff(np.append(t[draw == 0], res.t[-1]))[:n]
+    rho0 = dw.initial_rho_sq(np.asarray(cfg.loop.initial_error), float(tour.q_d[0, 2]), model)
+    dep, arr = dw.calibration(durations, np.array([p[:n] for p in per]), rho0, model, c.safety)
+    return dataclasses.replace(model, scale_departure=dep, scale_arrival=arr)
+
+
+def plan_all(cfg: PlannerConfig, tour: nh.Reference, log=None) -> tuple[dict, dict, dict, dw.SwitchModel]:
+    """Plan every tour but the hand-built one over its time budget: plans, references, planning
+    wall times (calibration included) and the calibrated switch model. OMPL is seeded once,
+    and the planners run in :data:`PLANNERS` order."""
+    horizon, h = float(tour.t[-1]), tour.h
+    t0 = time.perf_counter()
+    model = calibrate(cfg, tour, build.switch_model(cfg))
+    calibration_s = time.perf_counter() - t0
+    w, sp = build.world(cfg), build.spec(cfg, horizon)
     free = Raster.of(w.free(sp.margin), w.area.bounds, cfg.ompl.resolution_m)
     plans, refs, wall = {}, {}, {}
-    with DubinsPlanner(sp.rho, free, cfg.seed, cfg.ompl.resolution_m, cfg.ompl.rrt_iterations) as dub:
+    o = cfg.ompl
+    with (DubinsPlanner(sp.rho, free, cfg.seed, o.resolution_m, o.rrt_iterations) as inside,
+          DubinsPlanner(sp.rho_u, free, None, o.resolution_m, o.rrt_iterations) as outside):
         for name in PLANNERS[1:]:
             if log:
                 log.info("planning %s", name)
-            t0 = time.perf_counter()
+            t0 = time.perf_counter() - (calibration_s if name in POLICY else 0.0)
             if name == "lawnmower":
-                plans[name] = tours.plan_lawnmower(w, sp, dub)
-                refs[name] = to_reference(plans[name].poses, plans[name].s, sp.speed, h, horizon,
-                                          cfg.limits.smoothing_s)
+                plans[name] = tours.plan_lawnmower(w, sp, outside)
+                refs[name] = to_reference(
+                    plans[name].poses, plans[name].s, sp.speed, h, horizon, cfg.limits.smoothing_s
+                )
             else:
-                plans[name], refs[name] = plan_smoothed(cfg, w, model, sp, dub, POLICY[name], h)
+                plans[name], refs[name] = plan_smoothed(cfg, w, model, sp, (inside, outside), POLICY[name], h)
             wall[name] = time.perf_counter() - t0
-    return plans, refs, wall
+    return plans, refs, wall, model
 
 
-def plan_smoothed(cfg: PlannerConfig, w: World, model: dw.SwitchModel, sp: tours.Spec, dub: DubinsPlanner,
-                  policy: str, h: float) -> tuple[tours.Plan, nh.Reference]:
+def plan_smoothed(
+    cfg: PlannerConfig,
+    w: World,
+    model: dw.SwitchModel,
+    sp: tours.Spec,
+    motions: tuple[DubinsPlanner, DubinsPlanner],
+    policy: str,
+    h: float,
+) -> tuple[tours.Plan, nh.Reference]:
     """A dwell-aware plan and its smoothed reference. Smoothing cuts corners, which moves the
     region crossings a little; where that ate more than the time margin, plan again with the
     margin raised by the deficit (at most ``MARGIN_ROUNDS`` plans; the one with the most
@@ -77,7 +111,7 @@ def plan_smoothed(cfg: PlannerConfig, w: World, model: dw.SwitchModel, sp: tours
     best = None
     for round_ in range(MARGIN_ROUNDS):
         try:
-            plan = tours.plan_dwell_aware(w, sp, model, dub, policy)
+            plan = tours.plan_dwell_aware(w, sp, model, *motions, policy)
         except tours.PlanningError:
             if round_ == 0:
                 raise
@@ -94,21 +128,15 @@ def plan_smoothed(cfg: PlannerConfig, w: World, model: dw.SwitchModel, sp: tours
     return best[0], best[1]
 
 
-def certify(
-    loop: loop_stage.NonholonomicConfig, draws: int, ref: nh.Reference, progress=lambda it: it
-) -> nh.LoopResult:
-    """The nonholonomic stage's Monte Carlo (same draws, same start error) on ``ref``."""
-    q0 = np.tile(ref.q_d[0] + np.asarray(loop.initial_error, float), (draws, 1))
-    return nh.simulate(
-        ref,
-        q0,
-        loop_stage.controller_params(loop),
-        loop_stage.bound_params(loop),
-        loop_stage.plant(loop),
-        loop_stage.disturbances(loop, draws),
-        record=0,
-        progress=progress,
-    )
+def hand_built_tour(loop: NonholonomicConfig) -> nh.Reference:
+    """Today's tour of the nonholonomic stage (whatever its ``reference.source``)."""
+    tour = dataclasses.replace(loop, reference=dataclasses.replace(loop.reference, source="tour"))
+    return loop_stage.desired_reference(tour)
+
+
+def certify(loop: NonholonomicConfig, draws: int, ref: nh.Reference, progress=lambda it: it) -> nh.LoopResult:
+    """The nonholonomic stage's Monte Carlo (its draws, its start error) on ``ref``."""
+    return loop_stage.simulate(loop, draws, progress=progress, reference=ref)[1]
 
 
 def interval_table(events: pd.DataFrame, t_end: float) -> pd.DataFrame:
@@ -178,11 +206,11 @@ def summarise(
 
 def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
     loop = cfg.loop
-    tour = loop_stage.reference(loop)
-    horizon, h = float(tour.t[-1]), tour.h
-    plans, refs, wall = plan_all(cfg, horizon, h, ctx.log)
+    tour = hand_built_tour(loop)
+    horizon = float(tour.t[-1])
+    plans, refs, wall, model = plan_all(cfg, tour, ctx.log)
     refs, wall = {"tour": tour, **refs}, {"tour": 0.0, **wall}
-    world, model = build.world(cfg), build.switch_model(cfg)
+    world = build.world(cfg)
     rows, events, intervals, curves = [], [], [], []
     for name in PLANNERS:
         ctx.log.info("certifying %s: %d draws", name, cfg.draws)
@@ -216,6 +244,10 @@ def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
                 "seed": cfg.seed,
                 "horizon_s": horizon,
                 "speed": cfg.limits.speed,
+                "calibration": {
+                    "scale_departure": model.scale_departure,
+                    "scale_arrival": model.scale_arrival,
+                },
                 "steps": plans["planned"].steps,
                 "predicted_intervals": json.loads(pred.to_json(orient="records")),
             },
@@ -238,6 +270,8 @@ def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
         **{f"violations_{n}": float(by.loc[n, "dwell_violations"]) for n in PLANNERS},
         "planning_wall_s": float(by.loc["planned", "planning_wall_s"]),
         "predicted_min_slack_s": float(pred.loc[pred["closed"], "slack_s"].min()),
+        "scale_departure": model.scale_departure,
+        "scale_arrival": model.scale_arrival,
     }
     (ctx.out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
     return metrics

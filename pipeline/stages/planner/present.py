@@ -14,7 +14,7 @@ from pipeline.artifacts import load_npz, read_json, read_parquet
 from pipeline.planning import dwell as dw
 from pipeline.planning.world import covered
 from pipeline.stage import Section
-from pipeline.stages import nonholonomic as loop_stage
+from pipeline.stages.nonholonomic import present as loop_present
 from pipeline.stages.planner import build
 from pipeline.stages.planner.schema import PLANNERS, PlannerConfig
 
@@ -316,7 +316,7 @@ def report(cfg: PlannerConfig, artifact_dir: Path, paper: dict) -> Section:
     sec.figures = {
         "fig_3_plan": fig_plan(cfg, refs, pred),
         "fig_3_plan_compare": fig_compare(cfg, refs, curves, table),
-        "fig_3_plan_errors": loop_stage.fig_errors(tr, ev0["t"].to_numpy()[1:]),
+        "fig_3_plan_errors": loop_present.fig_errors(tr, ev0["t"].to_numpy()[1:]),
     }
     sec.audit = audit_rows(cfg, refs, pred, table, events, tr)
     ratio = metrics["coverage_ratio_planned_tour"]

@@ -11,7 +11,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 from pipeline.config import param
-from pipeline.stages.nonholonomic import NonholonomicConfig
+from pipeline.stages.nonholonomic.schema import NonholonomicConfig
 
 PLANNERS = ("tour", "planned", "frontier", "lawnmower")  # rows of ch3_planner.csv, in this order
 LOOP_BLOCK = 250 * 40  # floats per draw the switched loop holds at once (250-step blocks, ~40 per step)
@@ -23,6 +23,7 @@ class LimitsConfig:
     omega_max: float = param(
         1.5, gt=0, doc="rad/s, |v_d2| limit (Assumption 3.5); turning radius speed/omega_max"
     )
+    omega_u: float = param(1.5, gt=0, doc="rad/s, |v_d2| limit while phi = u: |v_1| grows with v_d2 (3-74)")
     smoothing_s: float = param(
         1.0, gt=0, le=5, doc="s, raised-cosine smoothing of v_d2 (bounds v_d', Assumption 3.5)"
     )
@@ -59,6 +60,15 @@ class OmplConfig:
 
 
 @dataclass
+class CalibrationConfig:
+    draws: int = param(0, ge=0, le=1000, doc="tuning draws of the hand-built tour (0: the bounds alone)")
+    seed: int = param(
+        1000, ge=0, doc="seed of the tuning draws; must differ from loop.seed (the reported draws)"
+    )
+    safety: float = param(0.25, ge=0, doc="factor 1 + safety on the largest observed/predicted ||rho||^2")
+
+
+@dataclass
 class PlannerConfig:
     seed: int = 0
     area: list[list[float]] = param(
@@ -71,6 +81,7 @@ class PlannerConfig:
     margins: MarginsConfig = field(default_factory=MarginsConfig)
     search: SearchConfig = field(default_factory=SearchConfig)
     ompl: OmplConfig = field(default_factory=OmplConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     draws: int = param(
         200, ge=1, le=20000, doc="Monte Carlo draws certifying every tour (held-out: loop.seed)"
     )
