@@ -245,7 +245,8 @@ def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
                 "horizon_s": horizon,
                 "speed": cfg.limits.speed,
                 "calibration": {
-                    "max_dwell_budget_s": dw.longest_excursion(model),  # (3-72) for the least predicted departure error
+                    # (3-72) at the least predicted departure error: the dwell budget of any excursion
+        "max_dwell_budget_s": dw.longest_excursion(model),
         "scale_departure": model.scale_departure,
                     "scale_arrival": model.scale_arrival,
                 },
@@ -271,7 +272,8 @@ def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
         **{f"violations_{n}": float(by.loc[n, "dwell_violations"]) for n in PLANNERS},
         "planning_wall_s": float(by.loc["planned", "planning_wall_s"]),
         "predicted_min_slack_s": float(pred.loc[pred["closed"], "slack_s"].min()),
-        "max_dwell_budget_s": dw.longest_excursion(model),  # (3-72) for the least predicted departure error
+        # (3-72) at the least predicted departure error: the dwell budget of any excursion
+        "max_dwell_budget_s": dw.longest_excursion(model),
         "scale_departure": model.scale_departure,
         "scale_arrival": model.scale_arrival,
     }
