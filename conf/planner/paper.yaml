@@ -16,6 +16,7 @@ limits:
   smoothing_s: 1.0              # s, Hann smoothing of v_d2 (Assumption 3.5: v_d' bounded)
 margins:
   tracking_m: 0.1               # m, regions shrunk / obstacles grown by the tracking error allowance
+  smoothing_m: 0.06             # m, the planned path keeps tracking_m + this; smoothing moves it less (audited)
   time_s: 0.1                   # s, slack on every (3-72) and (3-78) condition
   loiter_inset_m: 0.1           # m
 search:

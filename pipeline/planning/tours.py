@@ -29,6 +29,8 @@ from pipeline.planning.dubins import DubinsPlanner
 from pipeline.planning.world import Raster, World
 
 POLICIES = ("coverage", "frontier")
+EVALUATIONS_PER_PICK = 40  # candidates tried per feasible one wanted, at most
+LINGER_RAD = 0.5  # rad of heading kept free after every step for the loiter the tour may end on
 
 
 class PlanningError(DwellError):
@@ -56,7 +58,7 @@ class Spec:
     loiter_angles: int  # loiter poses per circle and direction
     viewpoint_spacing: float  # m
     headings: int  # viewpoint headings
-    shortlist: int  # candidates evaluated exactly per step (coverage policy)
+    shortlist: int  # feasible candidates compared exactly per step (coverage policy)
     heading_limits: tuple[float, float]  # rad, the unwrapped heading stays inside (projection set of (3-11))
 
     @property
@@ -76,6 +78,10 @@ class Plan:
     poses: np.ndarray
     s: np.ndarray
     steps: list[dict] = field(default_factory=list)
+
+    def duration(self, speed: float, h: float) -> float:
+        """The plan's duration at ``speed``, down to a whole number of steps ``h``."""
+        return float(np.floor(self.s[-1] / speed / h + 1e-9) * h)
 
 
 def _circle_poses(center: np.ndarray, radius: float, angles: np.ndarray, heading: np.ndarray) -> np.ndarray:
@@ -317,20 +323,25 @@ class _Engine:
         # the next visit costs at least its (3-78) minimum: charge it to the excursion
         after = dw.min_dwell(dw.arrival_rho_sq(rho2_dep[xi], cand[3] / s.speed, m), m) + s.margin_s
         time = (L_in[xi] + cand[3]) / s.speed + after
-        best, best_rate = None, -1.0
-        for c in self._rank(cand, time, st.world.centers[k]):
+        # the coverage policy compares the first ``shortlist`` candidates that turn out feasible
+        # (in proxy order); the frontier policy takes the first feasible one
+        wanted = 1 if self.policy == "frontier" else s.shortlist
+        best, best_rate, found = None, -1.0, 0
+        for c in self._rank(cand, time, st.world.centers[k])[: EVALUATIONS_PER_PICK * wanted]:
             x, v, e, length = int(cand[0][c]), int(cand[1][c]), int(cand[2][c]), float(cand[3][c])
             res = self._evaluate(pose, k, x, v, e, choice[x], float(L_in[x]), length)
-            if res is None or res["gain"] / time[c] <= best_rate:
+            if res is None:
                 continue
-            best, best_rate = res, res["gain"] / time[c]
-            best.update(
-                dwell_a=float(dwell_a[x]),
-                rho2_dep=float(rho2_dep[x]),
-                max_dwell=float(dw.max_dwell(rho2_dep[x], m)),
-                min_dwell=float(dw.min_dwell(rho2, m)),
-            )
-            if self.policy == "frontier":  # the quickest way to the frontier: the first that works
+            found += 1
+            if res["gain"] / time[c] > best_rate:
+                best, best_rate = res, res["gain"] / time[c]
+                best.update(
+                    dwell_a=float(dwell_a[x]),
+                    rho2_dep=float(rho2_dep[x]),
+                    max_dwell=float(dw.max_dwell(rho2_dep[x], m)),
+                    min_dwell=float(dw.min_dwell(rho2, m)),
+                )
+            if found >= wanted:
                 break
         return best
 
@@ -339,10 +350,7 @@ class _Engine:
         views = cand[1]
         if self.policy == "coverage":  # uncovered cells the viewpoint sees, per second
             proxy = np.array([self.uncovered[idx].sum() for idx in self.near_view], dtype=float)[views]
-            score = proxy / time
-            n = min(self.st.spec.shortlist, len(score))
-            top = np.argpartition(-score, n - 1)[:n]
-            return top[np.argsort(-score[top], kind="stable")]
+            return np.argsort(-(proxy / time), kind="stable")
         # frontier: viewpoints by the distance from the current region to the nearest uncovered
         # cell they see (the nearest frontier first), then the quickest excursion
         dist = np.linalg.norm(self.cells - here, axis=1)
@@ -367,8 +375,9 @@ class _Engine:
         parts = [*inside, a, b]
         heading = self.heading + unwrapped_turn(parts)
         lo, hi = st.spec.heading_limits
-        if heading.min() < lo or heading.max() > hi:
-            return None
+        end = heading[-1]
+        if heading.min() < lo or heading.max() > hi or not lo + LINGER_RAD <= end <= hi - LINGER_RAD:
+            return None  # leave heading room for the loiter the tour may end on
         cells = self.footprint(np.concatenate([p for p, _ in parts]))
         gain = int(self.uncovered[cells].sum())
         return {
@@ -425,7 +434,8 @@ class _Engine:
             rho2 = float(dw.arrival_rho_sq(res["rho2_dep"], L_out / s.speed, m))
             t = t_arr = t_dep + L_out / s.speed
             pose, k = res["entry"], res["region"]
-        for part in self._linger(pose, k, s.speed * (s.horizon - t)):
+        linger = self._linger(pose, k, s.speed * (s.horizon - t))
+        for part in linger:
             pieces.add(*part)
         steps.append(
             {
@@ -433,7 +443,7 @@ class _Engine:
                 "region": k,
                 "t_arrival": t_arr,
                 "t_departure": None,
-                "dwell_s": s.horizon - t_arr,
+                "dwell_s": sum(L for _, L in linger) / s.speed,
                 "rho_sq": rho2,
                 "min_dwell_s": float(dw.min_dwell(rho2, m)),
             }
@@ -441,29 +451,31 @@ class _Engine:
         return pieces.plan(steps)
 
     def _linger(self, pose: np.ndarray, k: int, length: float) -> list[tuple[np.ndarray, float]]:
-        """Stay inside region k for ``length`` metres: join a loiter pose (the nearest whose
-        circling keeps the heading within its limits) and circle."""
+        """End the tour inside region k: join a loiter circle and circle for ``length`` metres,
+        or for as long as the heading may still turn inside its limits (the tour then ends
+        early: a vehicle at constant speed cannot reverse its sense of rotation inside a region
+        narrower than two turning circles)."""
         st, R, (lo, hi) = self.st, self.st.spec.loiter_radius, self.st.spec.heading_limits
         lengths = st.inside.lengths(np.repeat(pose[None], len(st.loiter[k]), 0), st.loiter[k])
+        best, best_len = None, 0.0
         for la in np.argsort(lengths, kind="stable"):
+            sigma = int(st.loiter_sigma[la])
             join = self.segment(pose, st.loiter[k, la], st.inside)
-            sweep = max(length - lengths[la], 0.0) / R + st.spec.ds / R
-            arc = _arc(
-                st.world.centers[k],
-                R,
-                float(st.loiter_angle[la]),
-                sweep,
-                int(st.loiter_sigma[la]),
-                st.spec.ds,
-            )
-            if join is None or not st.inside.valid(arc):
+            if join is None or not self.inside_ok(join[0], k):
                 continue
-            parts = [join, (arc, R * sweep)]
-            heading = self.heading + unwrapped_turn(parts)
-            if lo <= heading.min() and heading.max() <= hi:
-                return parts
-        raise PlanningError(f"the tour ends circling region {k + 1} for {length / st.spec.speed:.3g} s: no"
-                            " loiter path keeps its heading inside the projection set")
+            turned = self.heading + unwrapped_turn([join])
+            room = (hi - turned[-1]) if sigma > 0 else (turned[-1] - lo)
+            if turned.min() < lo or turned.max() > hi or room <= 0:
+                continue
+            sweep = min(max(length - join[1], 0.0), R * room) / R + st.spec.ds / R
+            if join[1] + R * sweep > best_len:
+                arc = _arc(st.world.centers[k], R, float(st.loiter_angle[la]), sweep, sigma, st.spec.ds)
+                best, best_len = [join, (arc, R * sweep)], join[1] + R * sweep
+            if best_len >= length:
+                break
+        if best is None:
+            raise PlanningError(f"no path keeps the vehicle inside region {k + 1} to end the tour there")
+        return best
 
 
 def unwrapped_turn(parts: list[tuple[np.ndarray, float]]) -> np.ndarray:

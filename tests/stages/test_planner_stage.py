@@ -57,7 +57,8 @@ def test_smoke_tables_figures_and_audit(smoke):
     cfg, out, metrics, sec = smoke
     table = sec.tables["ch3_planner"]
     assert table["planner"].tolist() == list(PLANNERS) and set(METRICS) <= set(table.columns)
-    assert (table["draws"] == cfg.draws).all() and (table["time_s"] == table["time_s"].iloc[0]).all()
+    budget = table.set_index("planner").loc["tour", "time_s"]
+    assert (table["draws"] == cfg.draws).all() and (table["time_s"] <= budget).all()
     assert set(sec.figures) == {"fig_3_plan", "fig_3_plan_compare", "fig_3_plan_errors"}
     assert list(sec.audit.columns[:6]) == list(AUDIT_COLUMNS)
     assert sec.audit["holds"].all(), sec.audit[~sec.audit["holds"]].to_string()
@@ -91,7 +92,7 @@ def test_plan_artifact_is_a_reference_the_loop_can_follow(smoke):
     assert set(load_npz(out / "plan.npz")) == {"t", "q_d", "v_d", "dv_d", "h"}
     ref = loop_compute.planned_reference(out / "plan.npz", cfg.loop.dt / 2, cfg.loop)  # the loop's own reader
     np.testing.assert_allclose(np.diff(ref.t), ref.h, atol=1e-12)
-    assert ref.t[-1] == pytest.approx(compute.hand_built_tour(cfg.loop).t[-1])  # the tour's time budget
+    assert ref.t[-1] <= compute.hand_built_tour(cfg.loop).t[-1] + 1e-9  # within the tour's time budget
     dq = np.gradient(ref.q_d, ref.h, axis=0)
     s_v = np.column_stack(
         [np.cos(ref.q_d[:, 2]) * ref.v_d[:, 0], np.sin(ref.q_d[:, 2]) * ref.v_d[:, 0], ref.v_d[:, 1]]

@@ -35,8 +35,15 @@ def world(cfg: PlannerConfig) -> World:
     return World.of(cfg.area, cfg.obstacles, cfg.loop.landmarks, cfg.loop.region_radius)
 
 
+def planning_margin(cfg: PlannerConfig) -> float:
+    """How far the planned (unsmoothed) path keeps from region boundaries and obstacles: the
+    tracking margin plus the smoothing margin, so that the smoothed reference keeps the
+    tracking margin (the timeline is verified on it with the tracking margin alone)."""
+    return cfg.margins.tracking_m + cfg.margins.smoothing_m
+
+
 def loiter_radius(cfg: PlannerConfig) -> float:
-    return cfg.loop.region_radius - cfg.margins.tracking_m - cfg.margins.loiter_inset_m
+    return cfg.loop.region_radius - planning_margin(cfg) - cfg.margins.loiter_inset_m
 
 
 def spec(cfg: PlannerConfig, horizon: float) -> tours.Spec:
@@ -45,7 +52,7 @@ def spec(cfg: PlannerConfig, horizon: float) -> tours.Spec:
         speed=cfg.limits.speed,
         omega_max=cfg.limits.omega_max,
         omega_u=cfg.limits.omega_u,
-        margin=cfg.margins.tracking_m,
+        margin=planning_margin(cfg),
         margin_s=cfg.margins.time_s,
         ds=s.sample_m,
         sensing_radius=cfg.sensing_radius,
@@ -139,7 +146,7 @@ def problems(cfg: PlannerConfig) -> Iterator[tuple[str, str]]:
         return
     if n >= 2:
         gaps = np.linalg.norm(w.centers[:, None] - w.centers[None], axis=-1)[np.triu_indices(n, 1)]
-        gap = float(gaps.min()) - 2 * (loop.region_radius - cfg.margins.tracking_m)
+        gap = float(gaps.min()) - 2 * (loop.region_radius - planning_margin(cfg))
         longest = dw.longest_excursion(model) - cfg.margins.time_s
         if longest * cfg.limits.speed < gap:
             yield (

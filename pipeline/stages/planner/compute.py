@@ -116,7 +116,8 @@ def plan_smoothed(
             if round_ == 0:
                 raise
             break  # a larger margin left no feasible tour: keep the best so far
-        ref = to_reference(plan.poses, plan.s, sp.speed, h, sp.horizon, cfg.limits.smoothing_s)
+        horizon = min(sp.horizon, plan.duration(sp.speed, h))  # a tour may end early (see tours._linger)
+        ref = to_reference(plan.poses, plan.s, sp.speed, h, horizon, cfg.limits.smoothing_s)
         pred = predicted_intervals(ref, cfg, model)
         slack = float(pred.loc[pred["closed"], "slack_s"].min())
         plan.steps.append({"kind": "margin", "margin_s": sp.margin_s, "least_slack_s": slack})
@@ -172,6 +173,13 @@ def predicted_intervals(ref: nh.Reference, cfg: PlannerConfig, model: dw.SwitchM
     )
 
 
+def smoothing_deviation(plan: tours.Plan, ref: nh.Reference) -> float:
+    """Largest distance between the smoothed reference and the planned path at equal arc length."""
+    s = ref.v_d[:, 0] * ref.t
+    x, y = np.interp(s, plan.s, plan.poses[:, 0]), np.interp(s, plan.s, plan.poses[:, 1])
+    return float(np.hypot(ref.q_d[:, 0] - x, ref.q_d[:, 1] - y).max())
+
+
 def summarise(
     name: str, cfg: PlannerConfig, ref: nh.Reference, res: nh.LoopResult, world: World, wall: float
 ) -> tuple[dict, pd.DataFrame, pd.DataFrame]:
@@ -218,6 +226,7 @@ def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
             loop, cfg.draws, refs[name], progress=lambda it, n=name: ctx.progress(it, desc=f"planner {n}")
         )
         row, ev, iv = summarise(name, cfg, refs[name], res, world, wall[name])
+        row["smoothing_deviation_m"] = smoothing_deviation(plans[name], refs[name]) if name in plans else 0.0
         rows.append(row)
         events.append(ev)
         intervals.append(iv)
@@ -231,8 +240,7 @@ def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
     save_npz(ctx.out / "plan.npz", **{f: getattr(ref, f) for f in REFERENCE_FIELDS}, h=np.float64(ref.h))
     save_npz(
         ctx.out / "references.npz",
-        t=tour.t,
-        **{f"{n}_{f}": getattr(refs[n], f) for n in PLANNERS for f in ("q_d", "v_d", "dv_d")},
+        **{f"{n}_{f}": getattr(refs[n], f) for n in PLANNERS for f in REFERENCE_FIELDS},
     )
     pred = predicted_intervals(ref, cfg, model)
     pred.to_parquet(ctx.out / "predicted.parquet", index=False)

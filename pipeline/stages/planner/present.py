@@ -85,7 +85,7 @@ def fig_plan(cfg: PlannerConfig, refs: dict, pred: pd.DataFrame):
         "tab:blue",
         "covered (denied space)",
     )
-    drift = predicted_drift(refs["t"], pred, build.switch_model(cfg))
+    drift = predicted_drift(refs["planned_t"], pred, build.switch_model(cfg))
     seg = np.stack([q[:-1, :2], q[1:, :2]], axis=1)
     lc = LineCollection(seg, cmap="viridis", linewidths=1.6)
     lc.set_array(drift[:-1])
@@ -269,12 +269,21 @@ def audit_rows(
             False,
         ),
         (
+            "largest shift of the planned path by the smoothing",
+            "Assumption 3.5",
+            float(by.loc["planned", "smoothing_deviation_m"]),
+            f"<= {cfg.margins.smoothing_m:g} m (smoothing margin)",
+            float(by.loc["planned", "smoothing_deviation_m"]) <= cfg.margins.smoothing_m,
+            "the plan keeps tracking + smoothing margin, the reference the tracking margin",
+            False,
+        ),
+        (
             "planned path clearance from obstacles",
             "",
             clearance,
             f">= {cfg.margins.tracking_m:g} m (tracking margin)",
-            clearance >= cfg.margins.tracking_m - 0.02,
-            "2 cm allowance for the smoothing",
+            clearance >= cfg.margins.tracking_m,
+            "of the smoothed reference",
             False,
         ),
         (

@@ -34,6 +34,7 @@ class MarginsConfig:
     tracking_m: float = param(
         0.1, gt=0, doc="m, regions shrunk / obstacles grown by it (||q - q_d|| stays below)"
     )
+    smoothing_m: float = param(0.06, ge=0, doc="m, bound on how far smoothing moves the path (audited)")
     time_s: float = param(0.1, ge=0, doc="s, slack kept on (3-72) and (3-78)")
     loiter_inset_m: float = param(0.1, ge=0, doc="m, loiter circle this far inside the shrunk region")
 
@@ -48,7 +49,7 @@ class SearchConfig:
     loiter_angles: int = param(16, ge=4, le=72, doc="loiter poses per circle and direction")
     viewpoint_spacing_m: float = param(0.3, gt=0.05, doc="m, grid of excursion viewpoints")
     headings: int = param(8, ge=1, le=36, doc="viewpoint headings")
-    shortlist: int = param(48, ge=1, le=2000, doc="candidate excursions evaluated exactly per step")
+    shortlist: int = param(48, ge=1, le=2000, doc="feasible excursions compared exactly per step")
 
 
 @dataclass

@@ -1,0 +1,66 @@
+"""Planner benchmark: planning wall time of each planner on the paper world and in the smoke
+preset, against the goals (<= 30 s paper, <= 2 s smoke), side by side with the Monte Carlo
+that certifies the plan, and the coverage of each tour against the hand-built one.
+
+    .venv/bin/python bench/bench_planner.py [--repeat 2] [--draws 100]
+
+Planning includes the calibration draws when ``planner.calibration.draws > 0`` (0 in both
+presets). Timings are best-of-``repeat`` wall seconds on this machine (say its load).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from hydra import compose, initialize_config_dir  # noqa: E402
+
+from pipeline.config import validate  # noqa: E402
+from pipeline.planning.world import covered  # noqa: E402
+from pipeline.stages.planner import build, compute  # noqa: E402
+from pipeline.stages.planner.schema import PLANNERS, PlannerConfig  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+GOALS = {"paper": 30.0, "smoke": 2.0}
+
+
+def config(experiment: str) -> PlannerConfig:
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base=None):
+        cfg = compose("config", overrides=[f"experiment={experiment}"])
+    return validate(PlannerConfig, cfg.planner, "planner")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--draws", type=int, default=100, help="Monte Carlo draws timed beside the planning")
+    args = ap.parse_args()
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+    print(f"{'preset':7} {'planner':10} {'plan_s':>8} {'goal_s':>7} {'plan/goal':>9} {'mc_s':>7} "
+          f"{'plan/mc':>8} {'coverage':>9} {'vs tour':>8}")
+    for experiment, goal in GOALS.items():
+        cfg = config(experiment)
+        tour = compute.hand_built_tour(cfg.loop)
+        best: dict[str, float] = {}
+        for _ in range(args.repeat):
+            _, refs, wall, _ = compute.plan_all(cfg, tour)
+            best = {n: min(wall[n], best.get(n, float("inf"))) for n in wall}
+        refs = {"tour": tour, **refs}
+        denied = build.world(cfg).denied
+        cov = {n: covered(r.q_d[:, :2], cfg.sensing_radius, denied).area / denied.area for n, r in refs.items()}
+        t0 = time.perf_counter()
+        compute.certify(cfg.loop, args.draws, refs["planned"])
+        mc = time.perf_counter() - t0
+        for name in PLANNERS:
+            plan_s = best.get(name, 0.0)
+            print(f"{experiment:7} {name:10} {plan_s:8.2f} {goal:7.1f} {plan_s / goal:9.2f} {mc:7.2f} "
+                  f"{plan_s / mc:8.2f} {cov[name]:9.3f} {cov[name] / cov['tour']:8.2f}")
+
+
+if __name__ == "__main__":
+    main()
