@@ -52,7 +52,8 @@ def main() -> None:
             best = {n: min(wall[n], best.get(n, float("inf"))) for n in wall}
         refs = {"tour": tour, **refs}
         denied = build.world(cfg).denied
-        cov = {n: covered(r.q_d[:, :2], cfg.sensing_radius, denied).area / denied.area for n, r in refs.items()}
+        cov = {n: covered(r.q_d[:, :2], cfg.sensing_radius, denied).area / denied.area
+               for n, r in refs.items()}
         t0 = time.perf_counter()
         compute.certify(cfg.loop, args.draws, refs["planned"])
         mc = time.perf_counter() - t0
