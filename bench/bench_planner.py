@@ -5,7 +5,9 @@ that certifies the plan, and the coverage of each tour against the hand-built on
     .venv/bin/python bench/bench_planner.py [--repeat 2] [--draws 100]
 
 Planning includes the calibration draws when ``planner.calibration.draws > 0`` (0 in both
-presets). Timings are best-of-``repeat`` wall seconds on this machine (say its load).
+presets), and each dwell-aware planner is charged the station/viewpoint Dubins tables they
+share. Timings are best-of-``repeat`` wall seconds on this machine (say its load); the CPU
+seconds of the three plans are printed beside them.
 """
 
 from __future__ import annotations
@@ -47,8 +49,11 @@ def main() -> None:
         cfg = config(experiment)
         tour = compute.hand_built_tour(cfg.loop)
         best: dict[str, float] = {}
+        cpu = float("inf")
         for _ in range(args.repeat):
+            c0 = time.process_time()
             _, refs, wall, _ = compute.plan_all(cfg, tour)
+            cpu = min(cpu, time.process_time() - c0)
             best = {n: min(wall[n], best.get(n, float("inf"))) for n in wall}
         refs = {"tour": tour, **refs}
         denied = build.world(cfg).denied
@@ -61,6 +66,7 @@ def main() -> None:
             plan_s = best.get(name, 0.0)
             print(f"{experiment:7} {name:10} {plan_s:8.2f} {goal:7.1f} {plan_s / goal:9.2f} {mc:7.2f} "
                   f"{plan_s / mc:8.2f} {cov[name]:9.3f} {cov[name] / cov['tour']:8.2f}")
+        print(f"{experiment:7} CPU seconds of the three plans together (load-independent): {cpu:.2f}")
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ plain function of a raster, so no reference cycle runs through C++.
 
 from __future__ import annotations
 
-import gc
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -78,7 +77,6 @@ class DubinsPlanner:
         self._ou.setLogLevel(self._level)
         self.space = self.si = self._bounds = self._a = self._b = self._out = None
         self._ou = self._ob = self._og = None
-        gc.collect()
 
     def _set(self, state, pose: Pose):
         state.setX(float(pose[0]))

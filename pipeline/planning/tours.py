@@ -18,6 +18,8 @@ cell by the quickest feasible excursion (Yamauchi-style frontier exploration).
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -180,6 +182,7 @@ class Stations:
         gap = self._gap(grid)
         pts = grid[(gap >= 2 * s.margin) & (2 * gap <= self.reach)]
         yaw = np.arange(s.headings) * TWO_PI / s.headings - np.pi
+        self.view_points = pts  # viewpoint v sits at view_points[v % len(view_points)]
         return np.concatenate([np.column_stack([pts, np.full(len(pts), a)]) for a in yaw])
 
     def _all_lengths(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
@@ -209,7 +212,10 @@ class _Engine:
         self.cells, self.tree = cells, cKDTree(cells)
         self.cell_area = s.ds * s.ds
         self.uncovered = np.ones(len(cells), dtype=bool)
-        self.near_view = self.tree.query_ball_point(st.viewpoints[:, :2], s.sensing_radius)
+        # the cells each viewpoint position sees, flattened: near_cells[near_owner == p]
+        near = self.tree.query_ball_point(st.view_points, s.sensing_radius)
+        self.near_cells = np.concatenate([np.asarray(n, dtype=int) for n in near])
+        self.near_owner = np.repeat(np.arange(len(near)), [len(n) for n in near])
         self._cache: dict[tuple, tuple[np.ndarray, float] | None] = {}
 
     # ------------------------------------------------------------------ geometry
@@ -347,20 +353,18 @@ class _Engine:
 
     def _rank(self, cand, time: np.ndarray, here: np.ndarray) -> np.ndarray:
         """Candidates in the order the policy tries them (``time``: what each one costs)."""
-        views = cand[1]
+        position = cand[1] % len(self.st.view_points)
+        n = len(self.st.view_points)
+        fresh = self.uncovered[self.near_cells]
         if self.policy == "coverage":  # uncovered cells the viewpoint sees, per second
-            proxy = np.array([self.uncovered[idx].sum() for idx in self.near_view], dtype=float)[views]
-            return np.argsort(-(proxy / time), kind="stable")
+            seen = np.bincount(self.near_owner, weights=fresh, minlength=n)
+            return np.argsort(-(seen[position] / time), kind="stable")
         # frontier: viewpoints by the distance from the current region to the nearest uncovered
         # cell they see (the nearest frontier first), then the quickest excursion
-        dist = np.linalg.norm(self.cells - here, axis=1)
-        front = np.full(len(self.near_view), np.inf)
-        for v in np.unique(views):
-            idx = np.asarray(self.near_view[v], dtype=int)
-            idx = idx[self.uncovered[idx]]
-            if len(idx):
-                front[v] = dist[idx].min()
-        return np.lexsort((time, front[views]))
+        front = np.full(n, np.inf)
+        dist = np.linalg.norm(self.cells[self.near_cells[fresh]] - here, axis=1)
+        np.minimum.at(front, self.near_owner[fresh], dist)
+        return np.lexsort((time, front[position]))
 
     def _evaluate(self, pose, k, x, v, e, choice, L_in, L_out):
         st = self.st
@@ -490,13 +494,14 @@ def start_pose(world: World, spec: Spec) -> np.ndarray:
     return np.array([c[0] + spec.loiter_radius, c[1], np.pi / 2])
 
 
-def plan_dwell_aware(world: World, spec: Spec, model: dw.SwitchModel, inside: DubinsPlanner,
-                     outside: DubinsPlanner, policy: str) -> Plan:
-    """A dwell-aware tour from the start region filling the time budget ``spec.horizon``
-    (``inside``/``outside``: the Dubins motions within the regions and along excursions)."""
-    st = Stations(world, spec, inside, outside, model)
-    start = start_pose(world, spec)
-    rho2 = dw.initial_rho_sq(np.asarray(spec.initial_error), float(start[2]), model)
+def plan_dwell_aware(st: Stations, model: dw.SwitchModel, policy: str, margin_s: float | None = None) -> Plan:
+    """A dwell-aware tour from the start region filling the time budget ``st.spec.horizon``
+    (``margin_s`` replaces the spec's time margin: the stations do not depend on it)."""
+    if margin_s is not None:
+        st = copy.copy(st)
+        st.spec = dataclasses.replace(st.spec, margin_s=margin_s)
+    start = start_pose(st.world, st.spec)
+    rho2 = dw.initial_rho_sq(np.asarray(st.spec.initial_error), float(start[2]), model)
     return _Engine(st, model, policy).run(start, rho2)
 
 

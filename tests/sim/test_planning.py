@@ -254,7 +254,7 @@ def test_dwell_aware_tours_keep_their_predicted_bounds(free_world, policy):
         DubinsPlanner(spec.rho, free, seed=0, resolution=0.02, iterations=50) as inside,
         DubinsPlanner(spec.rho_u, free, seed=None, resolution=0.02, iterations=50) as outside,
     ):
-        plan = tours.plan_dwell_aware(w, spec, MODEL, inside, outside, policy)
+        plan = tours.plan_dwell_aware(tours.Stations(w, spec, inside, outside, MODEL), MODEL, policy)
     visits = [s for s in plan.steps if s["kind"] == "visit"]
     trips = [s for s in plan.steps if s["kind"] == "excursion"]
     assert len(trips) >= 2 and len(visits) == len(trips) + 1

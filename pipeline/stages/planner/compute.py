@@ -76,42 +76,40 @@ def plan_all(cfg: PlannerConfig, tour: nh.Reference, log=None) -> tuple[dict, di
     calibration_s = time.perf_counter() - t0
     w, sp = build.world(cfg), build.spec(cfg, horizon)
     free = Raster.of(w.free(sp.margin), w.area.bounds, cfg.ompl.resolution_m)
-    plans, refs, wall = {}, {}, {}
+    plans, refs, wall, stations, shared_s = {}, {}, {}, None, calibration_s
     o = cfg.ompl
     with (DubinsPlanner(sp.rho, free, cfg.seed, o.resolution_m, o.rrt_iterations) as inside,
           DubinsPlanner(sp.rho_u, free, None, o.resolution_m, o.rrt_iterations) as outside):
         for name in PLANNERS[1:]:
             if log:
                 log.info("planning %s", name)
-            t0 = time.perf_counter() - (calibration_s if name in POLICY else 0.0)
+            t0 = time.perf_counter()
             if name == "lawnmower":
                 plans[name] = tours.plan_lawnmower(w, sp, outside)
                 refs[name] = to_reference(
                     plans[name].poses, plans[name].s, sp.speed, h, horizon, cfg.limits.smoothing_s
                 )
             else:
-                plans[name], refs[name] = plan_smoothed(cfg, w, model, sp, (inside, outside), POLICY[name], h)
-            wall[name] = time.perf_counter() - t0
+                if stations is None:  # shared by the dwell-aware planners, and charged to each
+                    stations = tours.Stations(w, sp, inside, outside, model)
+                    shared_s += time.perf_counter() - t0
+                    t0 = time.perf_counter()
+                plans[name], refs[name] = plan_smoothed(cfg, stations, model, POLICY[name], h)
+            wall[name] = time.perf_counter() - t0 + (shared_s if name in POLICY else 0.0)
     return plans, refs, wall, model
 
 
 def plan_smoothed(
-    cfg: PlannerConfig,
-    w: World,
-    model: dw.SwitchModel,
-    sp: tours.Spec,
-    motions: tuple[DubinsPlanner, DubinsPlanner],
-    policy: str,
-    h: float,
+    cfg: PlannerConfig, stations: tours.Stations, model: dw.SwitchModel, policy: str, h: float
 ) -> tuple[tours.Plan, nh.Reference]:
     """A dwell-aware plan and its smoothed reference. Smoothing cuts corners, which moves the
     region crossings a little; where that ate more than the time margin, plan again with the
     margin raised by the deficit (at most ``MARGIN_ROUNDS`` plans; the one with the most
     slack is kept, and the audit reports it)."""
-    best = None
+    best, sp = None, stations.spec
     for round_ in range(MARGIN_ROUNDS):
         try:
-            plan = tours.plan_dwell_aware(w, sp, model, *motions, policy)
+            plan = tours.plan_dwell_aware(stations, model, policy, margin_s=sp.margin_s)
         except tours.PlanningError:
             if round_ == 0:
                 raise
