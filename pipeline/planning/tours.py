@@ -210,7 +210,6 @@ class _Engine:
         s, w = st.spec, st.world
         cells = Raster.of(w.denied, w.area.bounds, s.ds).centres()
         self.cells, self.tree = cells, cKDTree(cells)
-        self.cell_area = s.ds * s.ds
         self.uncovered = np.ones(len(cells), dtype=bool)
         # the cells each viewpoint position sees, flattened: near_cells[near_owner == p]
         near = self.tree.query_ball_point(st.view_points, s.sensing_radius)

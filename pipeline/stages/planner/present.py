@@ -28,28 +28,16 @@ COLORS = {"tour": "tab:gray", "planned": "tab:blue", "frontier": "tab:orange", "
 
 
 def _world(ax, cfg: PlannerConfig, shrunk: bool = True) -> None:
+    """Area, obstacles and the feedback regions (drawn as the nonholonomic report does)."""
     w = build.world(cfg)
     ax.plot(*w.area.exterior.xy, color="k", lw=0.8, label="exploration area")
-    th = np.linspace(0, 2 * np.pi, 200)
-    r_in = cfg.loop.region_radius - cfg.margins.tracking_m
-    for j, (x, y) in enumerate(w.centers):
-        ax.fill(
-            x + w.radius * np.cos(th),
-            y + w.radius * np.sin(th),
-            color="tab:green",
-            alpha=0.2,
-            label="feedback region $\\mathcal{F}_j$" if j == 0 else None,
-        )
-        if shrunk:
-            ax.plot(
-                x + r_in * np.cos(th),
-                y + r_in * np.sin(th),
-                color="tab:green",
-                lw=0.6,
-                ls=":",
-                label="shrunk by the tracking margin" if j == 0 else None,
-            )
-        ax.annotate(f"{j + 1}", (x, y), ha="center", va="center", fontsize=7)
+    loop_present._regions(ax, cfg.loop)
+    if shrunk:
+        th = np.linspace(0, 2 * np.pi, 200)
+        r_in = cfg.loop.region_radius - cfg.margins.tracking_m
+        for j, (x, y) in enumerate(w.centers):
+            ax.plot(x + r_in * np.cos(th), y + r_in * np.sin(th), color="tab:green", lw=0.6, ls=":",
+                    label="shrunk by the tracking margin" if j == 0 else None)
     for i, ob in enumerate(w.obstacles):
         ax.fill(*ob.exterior.xy, color="0.35", label="obstacle" if i == 0 else None)
     ax.set_aspect("equal")
