@@ -23,7 +23,6 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from pipeline.errors import DwellError
 from pipeline.planning import dwell as dw
@@ -206,6 +205,8 @@ class _Engine:
     """Greedy construction of a dwell-aware tour (shared by both policies)."""
 
     def __init__(self, st: Stations, model: dw.SwitchModel, policy: str):
+        from scipy.spatial import cKDTree  # only when planning (config validation imports this module)
+
         self.st, self.model, self.policy = st, model, policy
         s, w = st.spec, st.world
         cells = Raster.of(w.denied, w.area.bounds, s.ds).centres()
