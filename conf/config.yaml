@@ -14,6 +14,7 @@ defaults:
   - fidelity: paper              # set by the experiment preset
   - optional relay_explorer: ${fidelity}
   - optional nonholonomic: ${fidelity}
+  - optional planner: ${fidelity}
   - optional landmarks: ${fidelity}
   - optional localizer: ${fidelity}
   - optional drift_data: ${fidelity}
