@@ -25,10 +25,10 @@ def event_lines(ax: Any, times: Iterable[float], *, color: str = "k", label: str
         ax.axvline(float(t), color=color, ls=style, lw=lw, label=label if i == 0 else None)
 
 
-def save(fig: Figure, base: Path) -> list[Path]:
-    """Write ``base``.png and ``base``.pdf; return both paths."""
+def save(fig: Figure, base: Path, formats: Iterable[str] = ("png", "pdf")) -> list[Path]:
+    """Write ``base``.<format> for each of ``formats``; return the paths."""
     base.parent.mkdir(parents=True, exist_ok=True)
-    paths = [base.with_suffix(".png"), base.with_suffix(".pdf")]
+    paths = [base.with_suffix(f".{fmt}") for fmt in formats]
     for p in paths:
         fig.savefig(p, dpi=DPI)
     return paths

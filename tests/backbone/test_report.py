@@ -12,6 +12,7 @@ from pipeline.stage import Section
 from pipeline.stages.report import assemble, relative_diff, render_section
 from pipeline.stages.report.markdown import frame
 from pipeline.stages.report.publish import finalize
+from pipeline.stages.report.schema import ReportConfig
 
 
 def _section(chapter, table="t", figure="f", holds=True, order=0):
@@ -26,10 +27,10 @@ def _section(chapter, table="t", figure="f", holds=True, order=0):
         summary={"x": chapter}, deviations=(f"ch{chapter}.md",))
 
 
-def write_report(sections, out):
+def write_report(sections, out, formats=("png", "pdf")):
     dirs = []
     for stage, sec in sections:
-        render_section(stage, sec, out.parent / f"{out.name}-{stage}")
+        render_section(stage, sec, out.parent / f"{out.name}-{stage}", formats)
         dirs.append(out.parent / f"{out.name}-{stage}")
     return assemble(dirs, out)
 
@@ -51,6 +52,14 @@ def test_report_tree_and_comparisons(tmp_path):
     assert pvo["abs_diff"].tolist() == [0.5] * 4 and pvo["rel_diff"].tolist() == [0.25] * 4
     assert summary["theory_audit"] == {"checks": 4, "failing": ["c4"]}
     assert json.loads((out / "summary.json").read_text())["s2"] == {"x": 2}
+
+
+def test_figures_are_written_in_the_configured_formats_only(tmp_path):
+    write_report([("s2", _section(2))], tmp_path / "report", formats=["png"])
+    assert sorted(p.name for p in (tmp_path / "report" / "figures").iterdir()) == ["f.png"]
+    problems = dict(ReportConfig(figure_formats=["pdf", "png"]).problems())
+    assert "png" in problems["figure_formats"]
+    assert "'eps'" in dict(ReportConfig(figure_formats=["png", "eps"]).problems())["figure_formats"]
 
 
 def test_duplicate_names_and_missing_columns_are_rejected(tmp_path):

@@ -9,6 +9,9 @@ from __future__ import annotations
 import json
 import math
 import shutil
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +33,7 @@ from pipeline.stage import (
 )
 from pipeline.stages.report.markdown import frame as _markdown_table
 from pipeline.stages.report.schema import DEVIATIONS, SECTIONS, VERSION, ReportConfig
-from pipeline.store import MANIFEST, stage_key
+from pipeline.store import MANIFEST, Store, stage_key
 
 
 def relative_diff(paper: float, ours: float) -> float:
@@ -58,9 +61,10 @@ def _check_columns(df: pd.DataFrame, columns: tuple[str, ...], defaults: dict[st
     return df.assign(**{c: v for c, v in defaults.items() if c not in df.columns})
 
 
-def render_section(stage: str, sec: Section, out: Path) -> None:
-    """Write one Section: ``tables/``, ``figures/``, ``audit.csv``, ``paper_vs_ours.csv``
-    and ``section.json`` (everything :func:`assemble` needs, no Python objects)."""
+def render_section(stage: str, sec: Section, out: Path, formats: Sequence[str] = ("png", "pdf")) -> None:
+    """Write one Section: ``tables/``, ``figures/`` (each in ``formats``), ``audit.csv``,
+    ``paper_vs_ours.csv`` and ``section.json`` (everything :func:`assemble` needs, no
+    Python objects)."""
     (out / "tables").mkdir(parents=True, exist_ok=True)
     (out / "figures").mkdir(parents=True, exist_ok=True)
     names = list(sec.tables) + list(sec.figures)
@@ -70,7 +74,7 @@ def render_section(stage: str, sec: Section, out: Path) -> None:
         df.to_csv(out / "tables" / f"{name}.csv", index=False)
         (out / "tables" / f"{name}.md").write_text(_markdown_table(df) + "\n")
     for name, fig in sec.figures.items():
-        plotting.save(fig, out / "figures" / name)
+        plotting.save(fig, out / "figures" / name, formats)
     if sec.audit is not None and len(sec.audit):
         _check_columns(sec.audit, AUDIT_COLUMNS, AUDIT_DEFAULTS, "audit", stage).to_csv(
             out / "audit.csv", index=False)
@@ -114,8 +118,8 @@ def assemble(section_dirs: list[Path], out: Path) -> dict:
             md += [f"### `{name}`", "", meta["captions"].get(name, ""), "",
                    (d / "tables" / f"{name}.md").read_text().rstrip(), ""]
         for name in meta["figures"]:
-            for ext in (".png", ".pdf"):
-                shutil.copyfile(d / "figures" / f"{name}{ext}", figures_dir / f"{name}{ext}")
+            for src in sorted((d / "figures").glob(f"{name}.*")):
+                shutil.copyfile(src, figures_dir / src.name)
             md += [f"### `{name}`", "", meta["captions"].get(name, ""), "",
                    f"![{name}](figures/{name}.png)", ""]
         if meta["deviations"]:
@@ -146,30 +150,73 @@ def _truthy(value: object) -> bool:
     return value is True or str(value).strip().lower() in ("true", "1", "1.0")
 
 
+def _section_key(stage: Stage, path: Path, cfg: ReportConfig) -> tuple[str, str]:
+    """Store key of ``stage``'s section drawn from its artifact ``path``, and the code hash
+    in it."""
+    code = stage.report_code(run)
+    key = stage_key(SECTIONS + "/" + stage.name, {"report_version": stage.report_version, "paper": cfg.paper,
+                                                   "figure_formats": cfg.figure_formats},
+                    {stage.name: path.name}, f"{VERSION}/{code}")
+    return key, code
+
+
+def _section(store_root: Path, name: str, path: Path, cfg: ReportConfig, force: bool) -> tuple[str, Path]:
+    """Render (or fetch) the section of stage ``name`` in the store at ``store_root``.
+
+    A module-level function so a worker process can run it: the store's per-key lock
+    and atomic rename make concurrent sections safe.
+    """
+    stage = registry()[name]
+    key, code = _section_key(stage, path, cfg)
+
+    def render(tmp: Path) -> dict:
+        stage_cfg = validate(stage.schema, read_json(path / MANIFEST)["config"], name)
+        render_section(name, stage.section(stage_cfg, path, cfg.paper), tmp, cfg.figure_formats)
+        return {}
+
+    ns = f"{SECTIONS}/{name}"
+    result = Store(store_root).get_or_compute(ns, key, {"input": path.name, "code": code}, render, force=force)
+    return name, result.path
+
+
+def _import_stages() -> None:
+    """Worker initialiser: register every stage (a spawned process starts bare)."""
+    import pipeline.stages  # noqa: F401
+
+
 def run(cfg: ReportConfig, ctx: StageContext) -> dict[str, float]:
     """Render each input's section, then assemble. A section is cached in the store under
     a key of the stage's key, the code that draws it (presentation, schema and this
-    module, :meth:`Stage.report_code`), its report_version and the paper values it prints,
-    so a change to one chapter re-renders only that chapter; ``force`` naming the stage
-    (or the report) renders it again."""
+    module, :meth:`Stage.report_code`), its report_version, the figure formats and the
+    paper values it prints, so a change to one chapter re-renders only that chapter;
+    ``force`` naming the stage (or the report) renders it again. Sections to draw are
+    spread over ``runtime.workers`` spawned processes (drawing is CPU-bound matplotlib;
+    spawned, not forked, because this process may hold torch's thread pools)."""
     stages = registry()
-    section_dirs = []
-    for name in ctx.progress(list(ctx.inputs), desc="report"):
-        stage, path = stages[name], ctx.inputs[name]
-
-        def render(tmp: Path, stage: Stage = stage, path: Path = path, name: str = name) -> dict:
-            stage_cfg = validate(stage.schema, read_json(path / MANIFEST)["config"], name)
-            render_section(name, stage.section(stage_cfg, path, cfg.paper), tmp)
-            return {}
-
-        ns = f"{SECTIONS}/{name}"
-        code = stage.report_code(run)
-        key = stage_key(ns, {"report_version": stage.report_version, "paper": cfg.paper},
-                        {name: path.name}, f"{VERSION}/{code}")
-        force = name in ctx.forced or "report" in ctx.forced
-        section_dirs.append(ctx.store.get_or_compute(ns, key, {"input": path.name, "code": code}, render,
-                                                     force=force).path)
-    summary = assemble(section_dirs, ctx.out)
-    return {"sections": float(len(section_dirs)), "audit_checks": float(summary["theory_audit"]["checks"]),
+    root = ctx.store.root
+    todo = {name: ("report" in ctx.forced or name in ctx.forced) for name in ctx.inputs}
+    dirs: dict[str, Path] = {}
+    for name, force in list(todo.items()):
+        key, _ = _section_key(stages[name], ctx.inputs[name], cfg)
+        if not force and ctx.store.manifest(f"{SECTIONS}/{name}", key) is not None:
+            dirs[name] = ctx.store.path(f"{SECTIONS}/{name}", key)
+            del todo[name]
+    workers = ctx.runtime.workers_for(len(todo))
+    with ctx.progress(total=len(ctx.inputs), desc="report") as bar:
+        bar.update(len(dirs))
+        if workers == 1:
+            for name, force in todo.items():
+                dirs[name] = _section(root, name, ctx.inputs[name], cfg, force)[1]
+                bar.update(1)
+        else:
+            with ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
+                                     initializer=_import_stages) as pool:
+                futures = [pool.submit(_section, root, name, ctx.inputs[name], cfg, force)
+                           for name, force in todo.items()]
+                for future in as_completed(futures):
+                    name, path = future.result()
+                    dirs[name] = path
+                    bar.update(1)
+    summary = assemble([dirs[name] for name in ctx.inputs], ctx.out)
+    return {"sections": float(len(dirs)), "audit_checks": float(summary["theory_audit"]["checks"]),
             "audit_failing": float(len(summary["theory_audit"]["failing"]))}
-
