@@ -174,8 +174,8 @@ def _section(store_root: Path, name: str, path: Path, cfg: ReportConfig, force: 
         render_section(name, stage.section(stage_cfg, path, cfg.paper), tmp, cfg.figure_formats)
         return {}
 
-    ns = f"{SECTIONS}/{name}"
-    result = Store(store_root).get_or_compute(ns, key, {"input": path.name, "code": code}, render, force=force)
+    result = Store(store_root).get_or_compute(f"{SECTIONS}/{name}", key, {"input": path.name, "code": code},
+                                              render, force=force)
     return name, result.path
 
 
