@@ -4,6 +4,8 @@
   :func:`wrong_landmark`: the prediction lies closer to another landmark than the true one;
 - :func:`pixel_knn`: a k-nearest-neighbour lookup in downsampled, per-image normalised
   pixel space (no training at all): the mean pose of the k most similar training frames;
+- :func:`mean_pose`: one constant answer, the training poses' mean position and circular
+  mean heading (what a localizer that ignores its image scores);
 - :func:`pose_oracle`: the label of the nearest training *pose* (it knows the answer and
   looks up the closest example), the floor any lookup of the training set can reach; its
   distance is each frame's novelty (how far it lies from everything trained on);
@@ -71,6 +73,13 @@ def pixel_knn(train: np.ndarray, train_poses: np.ndarray, query: np.ndarray, k: 
         out[i:i + len(sim), :2] = p[..., :2].mean(axis=1)
         out[i:i + len(sim), 2] = np.arctan2(np.sin(p[..., 2]).mean(axis=1), np.cos(p[..., 2]).mean(axis=1))
     return out
+
+
+def mean_pose(train_poses: np.ndarray, n: int) -> np.ndarray:
+    """``n`` copies (n, 3) of the training poses' mean position and circular-mean heading."""
+    p = np.asarray(train_poses, float)
+    mean = [p[:, 0].mean(), p[:, 1].mean(), np.arctan2(np.sin(p[:, 2]).mean(), np.cos(p[:, 2]).mean())]
+    return np.tile(mean, (n, 1))
 
 
 def _pose_embedding(poses: np.ndarray, heading_length_m: float) -> np.ndarray:

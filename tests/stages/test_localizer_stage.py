@@ -105,7 +105,7 @@ def test_checkpoints_and_curves(artifact: Path) -> None:
 def test_saved_models_reproduce_the_predictions_of_in_view_test_frames(artifact: Path) -> None:
     pred = pd.read_parquet(artifact / "predictions.parquet")
     assert set(pred["condition"]) == {"iid", "tour"}
-    assert set(pred["method"]) == {"atloc", "posenet", "pixel_knn", "pose_oracle"}
+    assert set(pred["method"]) == {"atloc", "posenet", "pixel_knn", "mean_pose", "pose_oracle"}
     cnn = pred[(pred["method"] == "atloc") & (pred["seed"] == 1)]
     assert len(cnn) == 5 * 2 * 15   # two test sequences per landmark, in-view frames only
     images = np.load(artifact.parent / "landmarks" / "images.npy")[cnn["frame"].to_numpy()]
@@ -136,7 +136,7 @@ def test_tables_match_the_predictions(artifact: Path) -> None:
     assert gen.loc[("tour", "posenet"), "median_position_m"] == pytest.approx(medians.mean())
     assert gen.loc[("tour", "posenet"), "median_position_m_sd"] == pytest.approx(medians.std(ddof=1))
     assert gen.loc[("tour", "posenet"), "seeds"] == 2 and gen.loc[("tour", "pixel_knn"), "seeds"] == 1
-    assert len(per_seed) == 2 * (2 * 2 + 2)
+    assert len(per_seed) == 2 * (2 * 2 + 3)
     d = np.angle(np.exp(1j * (rows["pred_theta"] - rows["theta"])))
     np.testing.assert_allclose(rows["orientation_deg"], np.degrees(np.abs(d)))
 
@@ -146,11 +146,12 @@ def test_report_rows_verdicts_and_figures(artifact: Path) -> None:
     t = sec.tables["table_3_1"]
     assert list(t.columns[:4]) == ["method", "source", "median_position_m", "median_orientation_deg"]
     assert {"condition", "seeds", "median_position_m_sd", "median_orientation_deg_sd"} <= set(t.columns)
-    assert list(t["source"]) == ["paper", "paper", "ours", "ours", "ours", "ours"]
+    assert list(t["source"]) == ["paper", "paper"] + ["ours"] * 5
     assert t.iloc[0]["median_position_m"] == 0.21 and t.iloc[1]["median_orientation_deg"] == 10.41
     assert (t.iloc[2:]["condition"] == "iid").all() and list(t.iloc[2:4]["seeds"]) == [2, 2]
     gen = sec.tables["localizer_generalisation"]
-    assert set(gen["method"]) == {"atloc", "posenet", "pixel_knn", "pose_oracle"} and len(gen) == 8
+    assert set(gen["method"]) == {"atloc", "posenet", "pixel_knn", "mean_pose", "pose_oracle"}
+    assert len(gen) == 10
     ver = sec.tables["localizer_verdicts"].set_index(["condition", "method"])
     assert ver.loc[("tour", "atloc"), "attention"] in ("helps", "hurts", "within the seed spread")
     assert "pixel lookup" in sec.markdown or ver["beats_pixel_knn"].all()

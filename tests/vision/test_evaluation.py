@@ -33,6 +33,14 @@ def test_pixel_features_ignore_brightness_and_knn_finds_the_same_view():
     assert not np.allclose(three, poses[[4]])   # the mean of three neighbours
 
 
+def test_mean_pose_is_the_mean_position_and_circular_mean_heading():
+    train = np.array([[0.0, 1.0, np.pi - 0.1], [2.0, 3.0, -np.pi + 0.1]])
+    out = ev.mean_pose(train, 4)
+    assert out.shape == (4, 3)
+    np.testing.assert_allclose(out[:, :2], [[1.0, 2.0]] * 4)
+    np.testing.assert_allclose(np.abs(out[:, 2]), np.pi)   # across the cut, not 0
+
+
 def test_pose_oracle_returns_the_nearest_training_pose_and_its_distance():
     train = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, np.pi / 2]])
     query = np.array([[0.1, 0.0, 0.0], [0.0, 0.0, 1.4], [0.9, 0.0, np.pi]])

@@ -126,7 +126,8 @@ def train_job(job: Job, tick=None) -> dict[str, Any]:
         anchors = {}
         if m.anchors:  # the offsets' scale: their spread about the landmark each frame shows
             offsets = split["train"][1][:, :2] - ds.landmarks[rows["train"]["landmark"].to_numpy()]
-            anchors = {"anchors": tuple(map(tuple, ds.landmarks.tolist())), "offset_scale": float(offsets.std())}
+            anchors = {"anchors": tuple(map(tuple, ds.landmarks.tolist())),
+                       "offset_scale": float(offsets.std())}
         spec = LocalizerSpec(attention=VARIANTS[job.variant][0], widths=tuple(m.widths), blocks=m.blocks,
                              feat_dim=m.feat_dim, pool_grid=m.pool_grid, dropout=m.dropout, stem=m.stem,
                              xy_mean=mean, xy_scale=scale, **anchors)
@@ -196,13 +197,15 @@ def train_all(jobs: list[Job], ctx: StageContext, train_frames: int) -> list[dic
 
 def baselines(cfg: LocalizerConfig, images: np.ndarray, train: pd.DataFrame, test: pd.DataFrame
               ) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Pixel-kNN and pose-oracle poses of the test frames, and each frame's novelty (m)."""
+    """Pixel-kNN, mean-pose and pose-oracle poses of the test frames, and each frame's
+    novelty (m)."""
     train_poses, test_poses = train[POSE].to_numpy(), test[POSE].to_numpy()
     feats = {name: ev.pixel_features(images, cfg.knn_size, rows["frame"].to_numpy())
              for name, rows in (("train", train), ("test", test))}
     knn = ev.pixel_knn(feats["train"], train_poses, feats["test"], cfg.knn)
     oracle, novelty = ev.pose_oracle(train_poses, test_poses, cfg.heading_length_m)
-    return {"pixel_knn": knn, "pose_oracle": oracle}, novelty
+    mean = ev.mean_pose(train_poses, len(test))
+    return {"pixel_knn": knn, "mean_pose": mean, "pose_oracle": oracle}, novelty
 
 
 def score(test: pd.DataFrame, method: str, seed: int | None, pred: np.ndarray, centres: np.ndarray,

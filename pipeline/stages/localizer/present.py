@@ -18,8 +18,9 @@ from pipeline.stages.localizer.schema import VARIANTS, LocalizerConfig
 
 FIGURES = ("fig_3_2b", "fig_3_3a", "fig_3_3b", "fig_3_4a", "fig_3_4b")   # landmarks 1..5
 CONDITION_ORDER = ("iid", "held_out_trajectory", "held_out_appearance", "tour")
-METHOD_ORDER = ("atloc", "posenet", "pixel_knn", "pose_oracle")
-STYLE = {"atloc": "tab:red", "posenet": "tab:blue", "pixel_knn": "tab:gray", "pose_oracle": "k"}
+METHOD_ORDER = ("atloc", "posenet", "pixel_knn", "mean_pose", "pose_oracle")
+STYLE = {"atloc": "tab:red", "posenet": "tab:blue", "pixel_knn": "tab:gray", "mean_pose": "tab:olive",
+         "pose_oracle": "k"}
 KNN_FACTOR = 2.0   # issue 10: a CNN should beat the pixel lookup by this factor off iid
 T31 = ("method", "source", "median_position_m", "median_orientation_deg", "mean_position_m",
        "mean_orientation_deg", "condition", "seeds", "median_position_m_sd", "median_orientation_deg_sd")
@@ -33,6 +34,7 @@ GOALS = tuple((c, stat, bound) for c in ("held_out_trajectory", "tour")   # issu
 def _label(method: str, cfg: LocalizerConfig) -> str:
     return VARIANTS[method][1] if method in VARIANTS else {
         "pixel_knn": f"pixel {cfg.knn}-NN lookup (no training)",
+        "mean_pose": "mean training pose (ignores the image)",
         "pose_oracle": "pose oracle (nearest training pose)"}[method]
 
 
@@ -248,7 +250,7 @@ def _novelty_figure(pred: pd.DataFrame, cfg: LocalizerConfig, bins: int = 8):
     fig, ax = plotting.figure(size=(7.0, 4.0))
     edges = np.unique(np.quantile(pred["novelty_m"], np.linspace(0, 1, bins + 1)))
     centre = None
-    for m in [m for m in METHOD_ORDER if m in set(pred["method"]) and m != "pose_oracle"]:
+    for m in [m for m in METHOD_ORDER if m in set(pred["method"]) and m not in ("pose_oracle", "mean_pose")]:
         part = pred[pred["method"] == m]
         idx = np.clip(np.searchsorted(edges, part["novelty_m"], side="right") - 1, 0, len(edges) - 2)
         med = part.groupby(idx)["position_m"].median()

@@ -6,8 +6,8 @@ on a rendered ``landmarks`` artifact and print their validation errors (never a 
 
 Each candidate is a "+"-separated list of ``localizer`` overrides on the paper preset;
 every candidate trains the variants given with every seed of ``localizer.tuning_seeds``.
-The defaults in ``conf/localizer/paper.yaml`` were chosen with it
-(docs/deviations/ch3_localizer.md lists the runs).
+The non-paper defaults in ``conf/localizer/paper.yaml`` were chosen with it
+(docs/deviations/ch3_localizer.md, "Tuning").
 """
 
 from __future__ import annotations
