@@ -147,6 +147,7 @@ def test_report_rows_verdicts_and_figures(artifact: Path) -> None:
     assert list(t.columns[:4]) == ["method", "source", "median_position_m", "median_orientation_deg"]
     assert {"condition", "seeds", "median_position_m_sd", "median_orientation_deg_sd"} <= set(t.columns)
     assert list(t["source"]) == ["paper", "paper"] + ["ours"] * 5
+    assert list(t["kind"]) == ["input", "input"] + ["measured"] * 5
     assert t.iloc[0]["median_position_m"] == 0.21 and t.iloc[1]["median_orientation_deg"] == 10.41
     assert (t.iloc[2:]["condition"] == "iid").all() and list(t.iloc[2:4]["seeds"]) == [2, 2]
     gen = sec.tables["localizer_generalisation"]
@@ -159,6 +160,7 @@ def test_report_rows_verdicts_and_figures(artifact: Path) -> None:
                                 "fig_3_train", "fig_3_attention", "fig_3_generalisation",
                                 "fig_3_error_vs_novelty"}
     assert sec.paper_vs_ours["paper"].tolist() == [0.15, 10.41]
+    assert (sec.paper_vs_ours["kind"] == "measured").all()
 
 
 def test_spawned_workers_give_identical_bytes_and_log_into_the_stages_mlflow_run(

@@ -23,7 +23,8 @@ STYLE = {"atloc": "tab:red", "posenet": "tab:blue", "pixel_knn": "tab:gray", "me
          "pose_oracle": "k"}
 KNN_FACTOR = 2.0   # issue 10: a CNN should beat the pixel lookup by this factor off iid
 T31 = ("method", "source", "median_position_m", "median_orientation_deg", "mean_position_m",
-       "mean_orientation_deg", "condition", "seeds", "median_position_m_sd", "median_orientation_deg_sd")
+       "mean_orientation_deg", "condition", "seeds", "median_position_m_sd", "median_orientation_deg_sd",
+       "kind")
 GOALS = tuple((c, stat, bound) for c in ("held_out_trajectory", "tour")   # issue 10, AtLoc-style
               for stat, bound in (("median_position_m", 0.10), ("median_orientation_deg", 3.0),
                                   ("p90_position_m", 0.30), ("wrong_landmark_rate", 0.01))) + (
@@ -49,11 +50,13 @@ def table_3_1(gen: pd.DataFrame, paper: dict[str, Any], cfg: LocalizerConfig) ->
     """Table 3-1: the dissertation's two results, then ours on the ``iid`` condition (mean and
     spread over seeds; the baselines beside them)."""
     cited = paper["ch3"]["table_3_1"]
-    rows = [{"method": "AtLoc (Wang et al. 2020, as cited)", "source": "paper", **cited["AtLoc"]},
-            {"method": "Dissertation (tested AtLoc model)", "source": "paper", **cited["dissertation"]}]
+    rows = [{"method": "AtLoc (Wang et al. 2020, as cited)", "source": "paper", "kind": "input",
+             **cited["AtLoc"]},
+            {"method": "Dissertation (tested AtLoc model)", "source": "paper", "kind": "input",
+             **cited["dissertation"]}]
     for r in _ordered(gen[gen["condition"] == "iid"]).itertuples():
-        rows.append({"method": _label(r.method, cfg), "source": "ours",
-                     **{c: getattr(r, c) for c in T31[2:]}})
+        rows.append({"method": _label(r.method, cfg), "source": "ours", "kind": "measured",
+                     **{c: getattr(r, c) for c in T31[2:-1]}})
     return pd.DataFrame(rows).reindex(columns=list(T31))
 
 
@@ -315,10 +318,11 @@ def report(cfg: LocalizerConfig, artifact: Path, paper: dict[str, Any]) -> Secti
     pvo = []
     if ("iid", "atloc") in g.index:
         pvo = [{"quantity": "Table 3-1: median position error (m), AtLoc-style (iid)",
-                "paper": cited["median_position_m"], "ours": g.loc[("iid", "atloc"), "median_position_m"]},
+                "paper": cited["median_position_m"], "ours": g.loc[("iid", "atloc"), "median_position_m"],
+                "kind": "measured"},
                {"quantity": "Table 3-1: median orientation error (deg), AtLoc-style (iid)",
                 "paper": cited["median_orientation_deg"],
-                "ours": g.loc[("iid", "atloc"), "median_orientation_deg"]}]
+                "ours": g.loc[("iid", "atloc"), "median_orientation_deg"], "kind": "measured"}]
     first = {v: min(cfg.seeds) for v in variants}
     shown = pred[(pred["condition"] == "iid") & (pred["family"] == "circle")
                  & pred["method"].isin(variants) & (pred["seed"] == pred["method"].map(first))]
@@ -366,5 +370,5 @@ def report(cfg: LocalizerConfig, artifact: Path, paper: dict[str, Any]) -> Secti
                            "localizer_verdicts": ver, "localizer_goals": goal,
                            "localizer_per_landmark": per_landmark},
                    figures=figures, captions=captions,
-                   paper_vs_ours=pd.DataFrame(pvo, columns=["quantity", "paper", "ours"]),
+                   paper_vs_ours=pd.DataFrame(pvo, columns=["quantity", "paper", "ours", "kind"]),
                    summary=summary, deviations=("ch3_localizer.md",))
