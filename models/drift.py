@@ -154,27 +154,29 @@ def jacobian_scaled(
     """Residuals ``r = out - t`` (n_out*N,) and ``dr/dp`` (n_out*N, n_params) by backpropagation.
 
     Rows are output-major (all samples of output 0, then output 1, ...), columns as in
-    :func:`flatten`. The Jacobian is filled in place, layer by layer.
+    :func:`flatten`. The Jacobian is returned in Fortran order (each parameter's column
+    contiguous): it is filled in place, parameter block by parameter block, and BLAS
+    forms ``J^T J`` from it without a copy.
     """
     outs = _forward_scaled(net, net.x_scale.forward(x))
     n, n_out = x.shape[0], outs[-1].shape[1]
     resid = (outs[-1] - targets_scaled).T.ravel()
-    jac = np.empty((n_out, n, net.n_params))
-    # delta[j] = d out_j / d pre-activation of the current layer, for every output j
-    delta = np.eye(n_out)[:, None, :] * ACTIVATIONS[net.activations[-1]][1](outs[-1])[None]
+    jac_t = np.empty((net.n_params, n_out, n))  # the transpose, C order
+    # delta[o, j, s] = d out_j(s) / d pre-activation o of the current layer, for every output j
+    delta = np.eye(n_out)[:, :, None] * ACTIVATIONS[net.activations[-1]][1](outs[-1]).T[None]
     col = net.n_params
     for layer in range(len(net.weights) - 1, -1, -1):
-        a_in, fan_out = outs[layer], delta.shape[2]
+        a_in, fan_out = outs[layer], delta.shape[0]
         fan_in = a_in.shape[1]
         col -= fan_out
-        jac[:, :, col : col + fan_out] = delta
+        jac_t[col : col + fan_out] = delta
         col -= fan_in * fan_out
-        jac[:, :, col : col + fan_in * fan_out] = (a_in[None, :, :, None] * delta[:, :, None, :]).reshape(
-            n_out, n, fan_in * fan_out
-        )
+        block = jac_t[col : col + fan_in * fan_out].reshape(fan_in, fan_out, n_out, n)
+        np.multiply(a_in.T[:, None, None, :], delta[None], out=block)
         if layer:
-            delta = (delta @ net.weights[layer].T) * ACTIVATIONS[net.activations[layer - 1]][1](a_in)[None]
-    return resid, jac.reshape(n_out * n, -1)
+            deriv = ACTIVATIONS[net.activations[layer - 1]][1](a_in).T  # (fan_in, n)
+            delta = np.einsum("io,ojs->ijs", net.weights[layer], delta) * deriv[:, None, :]
+    return resid, jac_t.reshape(net.n_params, -1).T
 
 
 def net_to_arrays(net: DriftNet, prefix: str = "") -> dict[str, np.ndarray]:

@@ -8,17 +8,23 @@ otherwise ``mu`` grows by ``mu_inc`` and the step is re-solved, until ``mu`` exc
 the parameters with the best validation MSE are returned (as ``trainlm`` does).
 
 :func:`levenberg_marquardt` is generic (any residual/Jacobian function);
-:func:`train_drift_net` applies it to the drift DNN with a random 70/15/15 split.
+:func:`train_drift_net` applies it to the drift DNN with a random 70/15/15 split;
+:func:`train_jobs` runs independent trainings (seeds, cases), one BLAS thread each, in
+an optional process pool: the result never depends on the pool.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Executor, ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
+from multiprocessing import get_context
 
 import numpy as np
 from scipy.linalg.blas import dsyrk
+from threadpoolctl import threadpool_limits
 
 from models.drift import DriftNet, Scaling, flatten, jacobian_scaled, predict_scaled, unflatten
 
@@ -152,9 +158,47 @@ def train_drift_net(
     def jacobian(p: np.ndarray) -> np.ndarray:
         return jacobian_scaled(unflatten(net, p), x[i_tr], ys[i_tr])[1]
 
+    i_out = np.concatenate([i_va, i_te])
+
     def held_out(p: np.ndarray) -> tuple[float, float]:
-        out = predict_scaled(unflatten(net, p), x)
-        return (float(np.mean((out[i_va] - ys[i_va]) ** 2)), float(np.mean((out[i_te] - ys[i_te]) ** 2)))
+        err = (predict_scaled(unflatten(net, p), x[i_out]) - ys[i_out]) ** 2
+        return float(np.mean(err[: i_va.size])), float(np.mean(err[i_va.size:]))
 
     result = levenberg_marquardt(residuals, jacobian, flatten(net), options, held_out if i_va.size else None)
     return unflatten(net, result.params), result
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    """One :func:`train_drift_net` call; ``rng`` draws its split."""
+
+    net: DriftNet
+    x: np.ndarray
+    y: np.ndarray
+    rng: np.random.Generator
+    options: LMOptions
+    split: tuple[float, float, float] = (0.70, 0.15, 0.15)
+
+
+def run_job(job: TrainJob) -> tuple[DriftNet, LMResult]:
+    """Train one job on one BLAS thread (multithreaded BLAS is far slower for these sizes
+    on a shared machine, and ``LMResult.wall_s`` is then a single-core time)."""
+    with threadpool_limits(1, user_api="blas"):
+        return train_drift_net(job.net, job.x, job.y, job.rng, job.options, job.split)
+
+
+def train_jobs(jobs: Sequence[TrainJob], pool: Executor | None = None) -> list[tuple[DriftNet, LMResult]]:
+    """Every job, in ``pool`` where given (results in job order, identical either way)."""
+    if pool is None or len(jobs) < 2:
+        return [run_job(j) for j in jobs]
+    return list(pool.map(run_job, jobs))
+
+
+@contextmanager
+def job_pool(workers: int) -> Iterator[Executor | None]:
+    """``workers`` spawned processes for :func:`train_jobs` (None, i.e. in-process, below 2)."""
+    if workers < 2:
+        yield None
+        return
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        yield pool

@@ -1,5 +1,7 @@
-# Stage `adaptive`: the closed loop of section 4.5 / 4.5.1 for cases A, B, C.
-seed: ${seed}
+# Stage `adaptive`: the closed loop of section 4.5 / 4.5.1, cases A, B, C x seeds, one batch.
+seeds: ${.reported_seeds}               # the seeds simulated; tune.py sets ${.tuning_seeds}
+reported_seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]   # Table 4-1: seed 0, mean, sd, median, failures
+tuning_seeds: [100, 101, 102, 103, 104, 105, 106, 107, 108, 109]  # chose the retraining design
 cases: [A, B, C]                        # Table 4-1: A (mu = 10 data), B (mu = 1 data), C (random)
 mu: ${paper.ch4.system.mu}              # (4-18): the simulated system has mu = 10
 g: ${paper.ch4.system.g}                # (4-19): g = diag(5, 3), so theta = [5, 3], Y = diag(u)
@@ -18,17 +20,15 @@ gains:
   Gamma_theta: ${paper.ch4.gains.Gamma_theta}   # (4-10): diag(0.1, 0.05)
 retraining:
   period_s: ${paper.ch4.retraining_period_s}    # section 4.5: 25 s of data between retrainings
-  max_error: 0.2                        # ours: data rows inside transients are dropped:
-  max_error_rate: 5.0                   #   ||e|| > 0.2 or ||de/dt|| > 5 1/s
+  max_error: null                       # ours (optional data gate, null: none, as the paper):
+  max_error_rate: null                  #   drop rows with ||e|| > max_error or ||de/dt|| > max_error_rate
   count: 2                              # section 4.5: DNN2 and DNN3
   latency: paper                        # paper: its durations (12.4 s, 5.9 s); measured: our LM wall time
   reference: ${paper.ch4.retraining}    # section 4.5: 25 -> 37.4 s and 62.4 -> 68.3 s
-  lm:                                   # same trainer as drift_pretrain (trainlm conventions)
-    goal: 1.0e-4                        # ours, as drift_pretrain (paper: 1e-3, see docs/deviations/ch4.md)
-    mu: 1.0e-3
-    mu_dec: 0.1
-    mu_inc: 10.0
-    mu_max: 1.0e10
-    max_fail: 6
-    max_epochs: 1000
-    split: ${paper.ch4.training.split}
+  deployment:
+    w_hat: keep                         # keep: W_hat continuous (paper); reset: the new output layer
+    guard: false                        # ours: deploy only if the new DNN wins on the held-out window
+  lm: ${drift_pretrain.lm}              # the same trainer and goal as pre-training (section 4.5)
+evaluation:
+  settle_s: 1.0                         # ours: the initial transient (e(0) = [-10, 8]) lasts < 1 s
+  fail_error: 1.0                       # ours: a run fails if max ||e|| after settle_s exceeds 1

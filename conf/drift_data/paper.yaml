@@ -1,5 +1,5 @@
 # Stage `drift_data`: pre-training data for chapter 4 (section 4.5, 4.5.1).
-seed: ${seed}
+seeds: ${adaptive.seeds}                      # one data set per seed of the adaptive stage
 horizon_s: ${paper.ch4.pretraining_sim_s}   # section 4.5: a 600 s simulation per data set
 mu:                                         # (4-18): case A data from the simulated system,
   A: ${paper.ch4.system.mu}                 #   mu = 10 (section 4.5)

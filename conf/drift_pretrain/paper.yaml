@@ -1,11 +1,10 @@
 # Stage `drift_pretrain`: DNN1 of cases A, B (LM-trained) and C (random), section 4.5 / 4.5.1.
-seed: ${seed}
+seeds: ${adaptive.seeds}                        # one DNN1 per case and seed of the adaptive stage
 dnn:
   layers: ${paper.ch4.dnn.layers}             # Figure 4-2: 10, 5, 8, 2 neurons
   activations: ${paper.ch4.dnn.activations}   # section 4.5: tansig, logsig, tansig, linear
 lm:                                           # section 4.5: Levenberg-Marquardt, MATLAB trainlm
-  goal: 1.0e-4     # ours (docs/deviations/ch4.md): MSE < 1e-4 on [-1, 1]-scaled targets; paper: 1e-3
-                   #   (paper.ch4.training.target_mse) in MATLAB units, see the deviations file
+  goal: 1.0e-3     # section 4.5: MSE < 1e-3, on [-1, 1]-scaled targets (docs/deviations/ch4.md)
   mu: 1.0e-3                                  #   trainlm defaults: initial damping,
   mu_dec: 0.1                                 #   x0.1 after a successful step,
   mu_inc: 10.0                                #   x10 after a failed one,

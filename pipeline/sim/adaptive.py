@@ -1,20 +1,24 @@
-"""Multi-timescale DNN adaptive tracking control of chapter 4, batched over cases.
+"""Multi-timescale DNN adaptive tracking control of chapter 4, batched over runs.
+
+A run is one (seed, case) pair; every array carries the runs on its first axis, so the
+cases A/B/C of every seed are one vectorised simulation.
 
 Fast timescale (every integration step): the control law (4-8) with
 ``g_hat = diag(theta_hat)`` (so ``g_hat^+ = g_hat^-1``), the output-layer adaptation
-(4-9) and the parameter adaptation (4-10), integrated by forward Euler with a fixed
-step (the signum term is discontinuous, so a higher-order scheme buys nothing; the
-step's convergence is checked in ``tests/sim/test_adaptive.py``).
+(4-9) and the parameter adaptation (4-10): :func:`control`, :func:`weight_rate` and
+:func:`theta_rate`, which the step of :func:`run_segment` calls in place (the step's
+convergence is checked in ``tests/sim/test_adaptive.py``).
 
 Slow timescale (retraining): every ``period`` seconds after a deployment, the inner
-layers are retrained on all data measured so far while the loop keeps running with
-the old network; the new network (inner layers and output layer) replaces it at the
-deploy time ``start + latency``, a deterministic simulation-time event.
+layers are retrained on the data measured so far while the loop keeps running with the
+old network; the new network is deployed at ``start + latency``, a simulation-time
+event (:class:`Policy`). The trainings of one row are handed to the caller at once, and
+their results are only needed at the deploy row, so they may run in other processes
+while the loop goes on.
 
-Measured retraining data: per sample interval ``T_s``, the state average and the
-drift estimate ``(x(t+T_s) - x(t))/T_s - mean(Y(x,u) theta_hat)``, i.e. what a real
-system can form from its state measurements and its own control signals; never the
-true ``f``.
+Measured retraining data: per sample interval ``T_s``, the state and the drift estimate
+``(x(t+dt) - x(t))/dt - Y(x,u) theta_hat``, i.e. what a real system can form from its
+state measurements and its own control signals; never the true ``f``.
 
 ``theta_hat`` is kept at or above ``theta_min`` (componentwise projection), so
 ``g_hat`` stays invertible (Assumption 4.3); the log records whether it was active.
@@ -22,12 +26,13 @@ true ``f``.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from models.drift import ACTIVATIONS, DriftNet, output_weights
+from models.drift import ACTIVATIONS, DriftNet, features, output_weights
 
 # the plant's true drift, written into ``out``: drift(x, out) -> out
 DriftFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -45,20 +50,47 @@ class Gains:
 
 
 def control(
-    e: np.ndarray, xd_dot: np.ndarray, f_hat: np.ndarray, theta_hat: np.ndarray, k: float, k_s: float
+    e: np.ndarray,
+    xd_dot: np.ndarray,
+    f_hat: np.ndarray,
+    theta_hat: np.ndarray,
+    k: float,
+    k_s: float,
+    out: np.ndarray | None = None,
+    tmp: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(4-8): ``u = g_hat^+ (-k e - k_s sgn(e) + xd' - W_hat^T sigma)``, ``g_hat = diag(theta_hat)``."""
-    return (-k * e - k_s * np.sign(e) + xd_dot - f_hat) / theta_hat
+    """(4-8): ``u = g_hat^+ (-k e - k_s sgn(e) + xd' - W_hat^T sigma)``, ``g_hat = diag(theta_hat)``.
+
+    ``f_hat = W_hat^T sigma``; ``out`` and ``tmp`` (shaped like ``e``) avoid allocation.
+    """
+    out = np.empty_like(e) if out is None else out
+    tmp = np.empty_like(e) if tmp is None else tmp
+    np.sign(e, out=tmp)
+    tmp *= k_s
+    np.subtract(xd_dot, f_hat, out=out)
+    out -= tmp
+    np.multiply(e, k, out=tmp)
+    out -= tmp
+    out /= theta_hat
+    return out
 
 
-def weight_rate(gamma_w: float, sigma: np.ndarray, e: np.ndarray) -> np.ndarray:
+def weight_rate(
+    gamma_w: float, sigma: np.ndarray, e: np.ndarray, out: np.ndarray | None = None
+) -> np.ndarray:
     """(4-9): ``W_hat' = Gamma_W sigma e^T`` for ``sigma`` (..., L), ``e`` (..., n) -> (..., L, n)."""
-    return gamma_w * sigma[..., :, None] * e[..., None, :]
+    out = np.matmul(sigma[..., :, None], e[..., None, :], out=out)  # batched outer product
+    out *= gamma_w
+    return out
 
 
-def theta_rate(gamma_theta: np.ndarray, u: np.ndarray, e: np.ndarray) -> np.ndarray:
+def theta_rate(
+    gamma_theta: np.ndarray, u: np.ndarray, e: np.ndarray, out: np.ndarray | None = None
+) -> np.ndarray:
     """(4-10): ``theta_hat' = Gamma_theta Y^T e`` with ``Y = diag(u)``."""
-    return gamma_theta * u * e
+    out = np.multiply(u, e, out=out)
+    out *= gamma_theta
+    return out
 
 
 def desired(t: np.ndarray, radius: float, omega: float) -> tuple[np.ndarray, np.ndarray]:
@@ -84,27 +116,28 @@ class StackedNets:
         self.acts = [ACTIVATIONS[nets[0].activations[i]][0] for i in hidden]
         self.weights = [np.stack([n.weights[i] for n in nets]) for i in hidden]
         self.biases = [np.stack([n.biases[i] for n in nets])[:, None, :] for i in hidden]
-        self.x_gain = np.stack([n.x_scale.gain for n in nets])
-        self.x_offset = np.stack([n.x_scale.offset for n in nets])
+        self.x_gain = np.stack([n.x_scale.gain for n in nets])[:, None, :]
+        self.x_offset = np.stack([n.x_scale.offset for n in nets])[:, None, :]
         batch = len(nets)
-        self._xs = np.empty((batch, 1, self.x_gain.shape[1]))
+        self._xs = np.empty((batch, 1, self.x_gain.shape[2]))
         self._h = [np.empty((batch, 1, w.shape[2])) for w in self.weights]
 
-    def replace(self, case: int, net: DriftNet) -> None:
+    def replace(self, run: int, net: DriftNet) -> None:
+        """Put ``net``'s inner layers (and input scaling) in place of run ``run``'s."""
         for i in range(len(self.weights)):
-            self.weights[i][case] = net.weights[i]
-            self.biases[i][case, 0] = net.biases[i]
-        self.x_gain[case] = net.x_scale.gain
-        self.x_offset[case] = net.x_scale.offset
+            self.weights[i][run] = net.weights[i]
+            self.biases[i][run, 0] = net.biases[i]
+        self.x_gain[run, 0] = net.x_scale.gain
+        self.x_offset[run, 0] = net.x_scale.offset
 
     def features_into(self, x: np.ndarray, out: np.ndarray) -> None:
-        """The last hidden layer for each case's ``x`` (B, n) into ``out`` (B, L - 1).
+        """The last hidden layer for each run's ``x`` (B, n) into ``out`` (B, L - 1).
 
         With a trailing 1 this is ``sigma(Phi_i(x))``, as ``models.drift.features``.
         """
         h = self._xs
-        np.multiply(x[:, None, :], self.x_gain[:, None, :], out=h)
-        h += self.x_offset[:, None, :]
+        np.multiply(x[:, None, :], self.x_gain, out=h)
+        h += self.x_offset
         for w, b, act, z in zip(self.weights, self.biases, self.acts, self._h):
             np.matmul(h, w, out=z)
             z += b
@@ -151,12 +184,14 @@ class Log:
             projected=np.zeros(batch, dtype=int),
         )
 
-    def measured_drift(self, rows: int, case: int, theta_hat: np.ndarray) -> np.ndarray:
-        """Retraining targets: measured rate minus ``Y(x, u) theta_hat`` (current estimate)."""
-        return self.x_rate[:rows, case] - self.u[:rows, case] * theta_hat
+    def measured_drift(self, rows: np.ndarray | slice, run: int, theta_hat: np.ndarray) -> np.ndarray:
+        """Retraining targets at ``rows``: measured rate minus ``Y(x, u) theta_hat`` (the estimate
+        in use when the targets are formed), i.e. ``f(x) + Y(x,u) theta_tilde`` plus the
+        finite-difference error."""
+        return self.x_rate[rows, run] - self.u[rows, run] * theta_hat
 
-    def steady(self, rows: int, case: int, max_error: float, max_error_rate: float) -> np.ndarray:
-        """Rows (of the first ``rows``) with ``||e|| <= max_error`` and ``||e'|| <= max_error_rate``.
+    def steady(self, row0: int, row1: int, run: int, max_error: float, max_error_rate: float) -> np.ndarray:
+        """Rows of ``row0 .. row1-1`` with ``||e|| <= max_error`` and ``||e'|| <= max_error_rate``.
 
         Inside transients (the start, a deployment) the data are unreliable: the
         finite-difference rate is off by O(dt e''), and the target's
@@ -164,11 +199,12 @@ class Log:
         with the steady data at nearby states. ``e'`` is measured from the logged errors
         of consecutive rows; the last row has no successor and is left out.
         """
-        if rows < 2:
+        if row1 - row0 < 2:
             return np.zeros(0, dtype=int)
-        e = self.e[:rows, case]
+        e = self.e[row0:row1, run]
         rate = np.linalg.norm(np.diff(e, axis=0), axis=1) / (self.t[1] - self.t[0])
-        return np.flatnonzero((rate <= max_error_rate) & (np.linalg.norm(e[:-1], axis=1) <= max_error))
+        keep = (rate <= max_error_rate) & (np.linalg.norm(e[:-1], axis=1) <= max_error)
+        return row0 + np.flatnonzero(keep)
 
 
 def run_segment(
@@ -188,36 +224,33 @@ def run_segment(
     """Advance ``state`` over sample rows ``row0 .. row1-1`` (in place), filling ``log``.
 
     ``xd``/``xd_dot`` are on the step grid (one row past the end); ``drift(x, out)`` is the
-    true f and ``theta`` the true diag(g) of (4-19): the plant. Integrator: exponential
-    Euler for the tracking error, whose stiff part is the linear feedback ``-a e`` with
+    true f and ``theta`` the true diag(g) of (4-19): the plant. The controller is
+    :func:`control` (4-8); (4-9) and (4-10) are integrated by the trapezoid rule in the
+    fast variable ``e`` over the step (:func:`weight_rate` at the step's mean error with
+    ``sigma`` at its start; :func:`theta_rate` at both ends, ``u`` at the end differing
+    by its fast part ``-k (e(t+dt) - e(t)) / theta_hat``). The tracking error by
+    exponential Euler, whose stiff part is the linear feedback ``-a e`` with
     ``a = k theta / theta_hat`` (the plant's own gain, known to the simulator):
-    ``e(t+dt) = e + dt phi(a dt) e'``, ``phi(z) = (1 - exp(-z))/z``, exact for the
-    decay of the initial error at any step (``phi`` is refreshed once per sample row:
-    ``theta_hat`` moves slowly); (4-9) and (4-10) by the trapezoid rule in ``e`` over the
-    step (the fast variable; ``sigma`` is taken at the step's start). Every array is
-    preallocated: the step is a fixed sequence of in-place numpy calls.
+    ``e(t+dt) = e + dt phi(a dt) e'``, ``phi(z) = (1 - exp(-z))/z``, exact for the decay
+    of the initial error at any step (``phi`` is refreshed once per sample row:
+    ``theta_hat`` moves slowly). Every array is preallocated: the step is a fixed
+    sequence of in-place numpy calls.
     """
     x, w_hat, th = state.x, state.w_hat, state.theta_hat
-    k, k_s, gw, gth, th_min = gains.k, gains.k_s, gains.gamma_w, gains.gamma_theta, gains.theta_min
+    k, k_s, th_min = gains.k, gains.k_s, gains.theta_min
+    half_gw, half_gth = 0.5 * dt * gains.gamma_w, 0.5 * dt * gains.gamma_theta
     batch, n = x.shape
     sigma = np.ones((batch, 1, w_hat.shape[1]))
-    sigma_t, hidden = sigma.transpose(0, 2, 1), sigma[:, 0, :-1]
+    sigma_flat, hidden = sigma[:, 0, :], sigma[:, 0, :-1]
     f_hat, outer = np.empty((batch, 1, n)), np.empty_like(w_hat)
-    e, e0, u, x_dot, tmp, dphi, acc_e2 = (np.empty_like(x) for _ in range(7))
+    e, e0, u, x_dot, tmp, tmp2, dphi, acc_e2 = (np.empty_like(x) for _ in range(8))
     sps = steps_per_sample
     for i in range(row0 * sps, row1 * sps):
         row, first = divmod(i, sps)
         nets.features_into(x, hidden)
         np.matmul(sigma, w_hat, out=f_hat)
         np.subtract(x, xd[i], out=e)
-        # (4-8): u = (xd' - W^T sigma - k e - k_s sgn(e)) / theta_hat
-        np.sign(e, out=tmp)
-        tmp *= k_s
-        np.subtract(xd_dot[i], f_hat[:, 0], out=u)
-        u -= tmp
-        np.multiply(e, k, out=tmp)
-        u -= tmp
-        u /= th
+        control(e, xd_dot[i], f_hat[:, 0], th, k, k_s, out=u, tmp=tmp)
         drift(x, x_dot)
         np.multiply(u, theta, out=tmp)
         x_dot += tmp
@@ -242,22 +275,18 @@ def run_segment(
         tmp *= dphi
         e += tmp
         np.add(xd[i + 1], e, out=x)
-        # (4-9): W_hat += dt Gamma_W sigma e^T, e by the trapezoid rule over the step
+        # (4-9): W_hat += dt Gamma_W sigma (e(t) + e(t+dt))^T / 2
         np.add(e0, e, out=tmp)
-        tmp *= 0.5 * dt * gw
-        np.matmul(sigma_t, tmp[:, None, :], out=outer)
-        w_hat += outer
-        # (4-10): theta_hat += dt Gamma_theta diag(u) e, trapezoid rule; u at the step's end
-        # differs from u by its fast part -k (e(t+dt) - e(t)) / theta_hat
+        w_hat += weight_rate(half_gw, sigma_flat, tmp, out=outer)
+        # (4-10): theta_hat += dt (Gamma_theta Y^T e (t) + Gamma_theta Y^T e (t+dt)) / 2, with
+        # u(t+dt) = u - k (e(t+dt) - e(t)) / theta_hat
         np.subtract(e, e0, out=tmp)
         tmp *= k
         tmp /= th
         np.subtract(u, tmp, out=tmp)
-        tmp *= e
-        e0 *= u
-        tmp += e0
-        tmp *= 0.5 * dt * gth
-        th += tmp
+        theta_rate(half_gth, tmp, e, out=tmp2)
+        th += tmp2
+        th += theta_rate(half_gth, u, e0, out=tmp2)
         if th.min() < th_min:  # projection onto theta_hat >= theta_min
             log.projected += (th < th_min).any(axis=1)
             np.maximum(th, th_min, out=th)
@@ -265,28 +294,87 @@ def run_segment(
             log.e2_mean[row] = (acc_e2 + 0.5 * e * e) / sps
 
 
-def deploy(state: LoopState, nets: StackedNets, case: int, net: DriftNet) -> None:
-    """Swap in a retrained network: its inner layers and its output layer (W_hat)."""
-    nets.replace(case, net)
-    state.w_hat[case] = output_weights(net)
+@dataclass(frozen=True)
+class Policy:
+    """The slow timescale: when to retrain, on which rows, and how to deploy.
+
+    ``lag_rows[j]`` is the fixed deploy delay of retraining ``j + 1`` in sample rows
+    (latency=paper); None deploys after the measured training wall time (``info["wall_s"]``,
+    rounded up to the sample grid, at least one row). ``max_error``/``max_error_rate``
+    gate the retraining rows (:meth:`Log.steady`; inf: no gate). ``w_hat``: ``keep``
+    leaves W_hat continuous (only the inner layers change), ``reset`` sets it to the new
+    network's output layer. ``guard``: deploy only if the new network beats the running
+    one on the rows measured since the retraining started (:func:`guard_errors`).
+    """
+
+    period_rows: int
+    count: int
+    lag_rows: tuple[int, ...] | None = None
+    max_error: float = np.inf
+    max_error_rate: float = np.inf
+    w_hat: str = "reset"
+    guard: bool = False
+
+
+def deployed_w_hat(mode: str, w_hat_now: np.ndarray, net: DriftNet) -> np.ndarray:
+    """W_hat right after ``net`` is deployed: unchanged (``keep``) or its output layer (``reset``)."""
+    if mode == "keep":
+        return w_hat_now.copy()
+    if mode == "reset":
+        return output_weights(net)
+    raise ValueError(f"unknown W_hat deployment mode {mode!r} (keep | reset)")
+
+
+def guard_errors(
+    running: DriftNet,
+    w_running: np.ndarray,
+    new: DriftNet,
+    w_new: np.ndarray,
+    x: np.ndarray,
+    target: np.ndarray,
+) -> tuple[float, float]:
+    """MSE of the running and of the new drift estimate ``W^T sigma(Phi(x))`` against
+    measured targets (NaN where there are no rows)."""
+    if x.shape[0] == 0:
+        return np.nan, np.nan
+    mse = [
+        float(np.mean((features(net, x) @ w - target) ** 2))
+        for net, w in ((running, w_running), (new, w_new))
+    ]
+    return mse[0], mse[1]
+
+
+@dataclass(frozen=True)
+class Request:
+    """A retraining to run: warm start ``net``, measured ``x`` and drift targets ``f``."""
+
+    run: int
+    iteration: int
+    net: DriftNet
+    x: np.ndarray
+    f: np.ndarray
 
 
 @dataclass(frozen=True)
 class Retraining:
-    """One retraining of one case: rows are sample-grid indices."""
+    """One retraining of one run: rows are sample-grid indices; ``deployed`` is False where the
+    guard kept the running network (then ``deploy_row`` is the decision row)."""
 
-    case: int
+    run: int
     iteration: int
     start_row: int
     deploy_row: int
     samples: int
     info: dict
+    deployed: bool = True
+    guard_mse_running: float = np.nan
+    guard_mse_new: float = np.nan
 
 
-# retrain(case, iteration, current_net, x, f_meas) -> (new_net, info with "wall_s")
-RetrainFn = Callable[[int, int, DriftNet, np.ndarray, np.ndarray], tuple[DriftNet, dict]]
-# latency(iteration, wall_s) -> simulated seconds from start to deployment
-LatencyFn = Callable[[int, float], float]
+# retrain(requests) -> one thunk per request; calling it returns (new_net, info with "wall_s").
+# The loop calls a thunk only when it needs the result (at the deploy row, or at once for a
+# measured latency), so the trainings may run elsewhere meanwhile.
+RetrainFn = Callable[[list[Request]], list[Callable[[], tuple[DriftNet, dict]]]]
 
 
 def closed_loop(
@@ -299,55 +387,74 @@ def closed_loop(
     xd_dot: np.ndarray,
     dt: float,
     steps_per_sample: int,
-    period_rows: int,
-    retrainings: int,
+    policy: Policy,
     retrain: RetrainFn,
-    latency: LatencyFn,
-    max_error: float = np.inf,
-    max_error_rate: float = np.inf,
     progress: Callable = lambda it, **kw: it,
-) -> tuple[Log, list[Retraining]]:
+) -> tuple[Log, list[Retraining], list[DriftNet]]:
     """Run the batched loop over the whole step grid of ``xd`` with the retraining schedule.
 
-    Retraining ``j`` of a case starts ``period_rows`` sample rows after its previous
-    deployment (or after t = 0), trains on every steady row measured so far
-    (:meth:`Log.steady`), and deploys
-    ``latency(j, wall_s)`` seconds later (rounded up to the sample grid, at least one
-    row); until then the old network keeps running. Deployments at a row happen before
-    starts at that row.
+    Retraining ``j`` of a run starts ``period_rows`` sample rows after its previous
+    deployment (or after t = 0) and trains on every row measured so far that passes the
+    gate, with targets formed with the ``theta_hat`` of the start row
+    (:meth:`Log.measured_drift`). Until its deploy row the old network keeps running.
+    Deployments at a row happen before starts at that row. Returns the log, the
+    retrainings and the network each run ends with (the last interval's).
     """
     batch, n = state.x.shape
     rows = xd.shape[0] // steps_per_sample
     log = Log.empty(rows, batch, n, state.w_hat.shape[1])
     stacked = StackedNets(nets)
     current = list(nets)
-    next_start = [period_rows if retrainings else rows] * batch
-    pending: dict[int, tuple[int, DriftNet]] = {}
+    next_start = [policy.period_rows if policy.count else rows] * batch
+    pending: dict[
+        int, tuple[int, Request, int, int, Callable]
+    ] = {}  # run -> (deploy, req, start, samples, result)
     done: list[Retraining] = []
     row = 0
     bar = iter(progress(range(rows), total=rows, desc="closed loop"))
-    sample_dt = steps_per_sample * dt
+    gate = (policy.max_error, policy.max_error_rate)
     while row < rows:
-        nxt = min([rows, *[s for s in next_start if s > row], *[d for d, _ in pending.values()]])
+        nxt = min([rows, *[s for s in next_start if s > row], *[p[0] for p in pending.values()]])
         run_segment(state, stacked, drift, theta, gains, xd, xd_dot, dt, steps_per_sample, row, nxt, log)
         for _ in range(nxt - row):
             next(bar, None)
         row = nxt
-        for case in [c for c, (d, _) in pending.items() if d == row]:
-            _, net = pending.pop(case)
-            deploy(state, stacked, case, net)
-            current[case] = net
-            finished = sum(r.case == case for r in done)
-            next_start[case] = row + period_rows if finished < retrainings else rows
-        for case in range(batch):
-            if next_start[case] != row or row >= rows:
-                continue
-            iteration = sum(r.case == case for r in done) + 1
-            use = log.steady(row, case, max_error, max_error_rate)
-            target = log.measured_drift(row, case, state.theta_hat[case])[use]
-            net, info = retrain(case, iteration, current[case], log.x[use, case], target)
-            lag = max(1, int(np.ceil(latency(iteration, info["wall_s"]) / sample_dt - 1e-9)))
-            pending[case] = (row + lag, net)
-            next_start[case] = rows
-            done.append(Retraining(case, iteration, row, row + lag, use.size, info))
-    return log, done
+        for run in sorted(r for r, p in pending.items() if p[0] == row):
+            _, req, start, samples, result = pending.pop(run)
+            net, info = result()
+            w_new = deployed_w_hat(policy.w_hat, state.w_hat[run], net)
+            mse_run = mse_new = np.nan
+            if policy.guard:
+                window = log.steady(start, row, run, *gate)
+                mse_run, mse_new = guard_errors(
+                    current[run],
+                    state.w_hat[run],
+                    net,
+                    w_new,
+                    log.x[window, run],
+                    log.measured_drift(window, run, state.theta_hat[run]),
+                )
+            accept = not policy.guard or not mse_new >= mse_run  # no held-out rows: deploy
+            if accept:
+                stacked.replace(run, net)
+                state.w_hat[run] = w_new
+                current[run] = net
+            done.append(Retraining(run, req.iteration, start, row, samples, info, accept, mse_run, mse_new))
+            next_start[run] = row + policy.period_rows if req.iteration < policy.count else rows
+        starting = [run for run in range(batch) if next_start[run] == row < rows]
+        requests = []
+        for run in starting:
+            iteration = sum(r.run == run for r in done) + 1
+            use = log.steady(0, row, run, *gate)
+            target = log.measured_drift(use, run, state.theta_hat[run])
+            requests.append(Request(run, iteration, current[run], log.x[use, run], target))
+            next_start[run] = rows
+        for req, result in zip(requests, retrain(requests) if requests else []):
+            if policy.lag_rows is None:  # the deploy row needs the measured wall time: wait for it
+                trained = result()
+                lag = max(1, int(np.ceil(trained[1]["wall_s"] / (steps_per_sample * dt) - 1e-9)))
+                result = functools.partial(tuple, trained)
+            else:
+                lag = policy.lag_rows[req.iteration - 1]
+            pending[req.run] = (row + lag, req, row, req.x.shape[0], result)
+    return log, done, current

@@ -1,25 +1,28 @@
-"""Stage ``drift_pretrain``: DNN1 of each case (section 4.5, Figure 4-3).
+"""Stage ``drift_pretrain``: DNN1 of each case and seed (section 4.5, Figure 4-3).
 
 Cases A and B train the network of Figure 4-2 on ``drift_data``'s mu = 10 and mu = 1
-runs by Levenberg-Marquardt (``models.lm``); case C is the same architecture with
-seeded random weights and no training. Writes ``net_<case>.npz`` and, for the trained
-cases, ``curve_<case>.npz`` (train/val/test MSE per epoch, best epoch, stop reason).
+runs of each seed by Levenberg-Marquardt (``models.lm``); case C is the same
+architecture with random weights and no training. The seed fixes the initial weights and
+the 70/15/15 split. Writes ``net_<case>.npz`` (every seed's network, arrays prefixed
+``s<seed>_``) and, for the trained cases, ``curve_<case>.npz`` (train/val/test MSE per
+epoch, best epoch, stop reason, per seed). Trainings run in ``runtime.workers``
+processes, one BLAS thread each. A small stage: heavy imports live inside functions.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numpy as np
-from threadpoolctl import threadpool_limits
-
-from models.drift import Scaling, init_net, net_to_arrays
-from models.lm import LMOptions, train_drift_net
 from pipeline.config import param
 from pipeline.errors import DataError
 from pipeline.stage import Stage, StageContext, register
 
 ACTIVATION_NAMES = ("tansig", "logsig", "linear")
+
+
+def seed_prefix(seed: int) -> str:
+    """The array-name prefix of one seed's network in ``net_<case>.npz``."""
+    return f"s{seed}_"
 
 
 @dataclass
@@ -31,11 +34,14 @@ class LMConfig:
     mu_dec: float = param(0.1, gt=0, lt=1, doc="trainlm: damping factor after a successful step")
     mu_inc: float = param(10.0, gt=1, doc="trainlm: damping factor after a failed step")
     mu_max: float = param(1e10, gt=0, doc="trainlm: stop when the damping exceeds this")
-    max_fail: int = param(6, ge=1, doc="trainlm: consecutive validation failures before stopping")
-    max_epochs: int = param(1000, ge=1, doc="trainlm: epoch cap")
+    max_fail: int = param(6, ge=1, le=10**6, doc="trainlm: consecutive validation failures before stopping")
+    max_epochs: int = param(1000, ge=1, le=10**5, doc="trainlm: epoch cap")
     split: list[float] = param([0.70, 0.15, 0.15], ge=0, doc="section 4.5: train/val/test fractions")
 
-    def options(self) -> LMOptions:
+    def options(self):
+        """The :class:`models.lm.LMOptions` of this node."""
+        from models.lm import LMOptions
+
         return LMOptions(
             goal=self.goal,
             mu=self.mu,
@@ -51,11 +57,14 @@ class LMConfig:
             yield "split", f"must be three fractions summing to 1 with train > 0 (got {self.split})"
         if self.mu > self.mu_max:
             yield "mu", f"must be <= mu_max (got {self.mu})"
+        for name in ("goal", "mu", "mu_dec", "mu_inc", "mu_max"):
+            if getattr(self, name) == float("inf"):
+                yield name, f"must be finite (got {getattr(self, name)})"
 
 
 @dataclass
 class DNNConfig:
-    layers: list[int] = param([10, 5, 8, 2], ge=1, doc="Figure 4-2: 10, 5, 8, 2 neurons")
+    layers: list[int] = param([10, 5, 8, 2], ge=1, le=10**4, doc="Figure 4-2: 10, 5, 8, 2 neurons")
     activations: list[str] = field(default_factory=lambda: ["tansig", "logsig", "tansig", "linear"])
 
     def problems(self):
@@ -70,7 +79,7 @@ class DNNConfig:
 
 @dataclass
 class DriftPretrainConfig:
-    seed: int = 0
+    seeds: list[int] = param([0], ge=0, doc="one DNN1 per case and seed (interpolates adaptive.seeds)")
     dnn: DNNConfig = field(default_factory=DNNConfig)
     lm: LMConfig = field(default_factory=LMConfig)
     trained: list[str] = field(default_factory=lambda: ["A", "B"])  # cases with a data set
@@ -78,63 +87,111 @@ class DriftPretrainConfig:
     random_x_range: float = param(8.0, gt=0, doc="ours: case C input scaling |x_i| <= this")
 
     def problems(self):
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            yield "seeds", f"must be a non-empty list without repeats (got {self.seeds})"
         if self.dnn.layers and self.dnn.layers[-1] != 2:
             yield "dnn.layers", f"the last layer is the drift estimate in R^2 (got {self.dnn.layers[-1]})"
         if set(self.trained) & set(self.random):
             yield "random", "a case cannot be both trained and random"
 
 
-def _load(path, case):
-    file = path / f"data_{case}.npz"
-    if not file.exists():
-        raise DataError(f"{file}: missing (drift_data has no data set for case {case})")
-    with np.load(file) as data:
-        x, f = data["x"], data["f"]
-    if x.ndim != 2 or x.shape != f.shape or x.shape[1] != 2 or not np.isfinite(x).all():
-        raise DataError(f"{file}: expected finite x and f of shape (N, 2)")
+def _load(path, case, seeds):
+    """``x, f`` (seeds, N, 2) of ``drift_data``'s ``case``, in the order of ``seeds``."""
+    import numpy as np
+
+    from pipeline.artifacts import load_npz
+
+    data = load_npz(path / f"data_{case}.npz")
+    have = [int(s) for s in data["seeds"]]
+    missing = sorted(set(seeds) - set(have))
+    if missing:
+        raise DataError(f"{path / f'data_{case}.npz'}: no data for seeds {missing}; recompute drift_data")
+    rows = [have.index(s) for s in seeds]
+    x, f = data["x"][rows], data["f"][rows]
+    if x.ndim != 3 or x.shape != f.shape or x.shape[2] != 2 or not np.isfinite(x).all():
+        raise DataError(f"{path / f'data_{case}.npz'}: expected finite x and f of shape (seeds, N, 2)")
     return x, f
 
 
 def run(cfg: DriftPretrainConfig, ctx: StageContext) -> dict[str, float]:
-    metrics = {}
-    for i, case in enumerate(ctx.progress(cfg.trained + cfg.random, desc="pretrain")):
-        rng = np.random.default_rng([cfg.seed, i])
-        if case in cfg.random:
-            span = np.full(2, cfg.random_x_range)
-            net = init_net(
-                rng,
-                2,
-                cfg.dnn.layers,
-                cfg.dnn.activations,
-                Scaling(-span, span),
-                Scaling(-np.ones(2), np.ones(2)),
-            )
-        else:
-            x, f = _load(ctx.inputs["drift_data"], case)
+    import numpy as np
+
+    from models.drift import Scaling, init_net, net_to_arrays
+    from models.lm import TrainJob, job_pool, train_jobs
+
+    cases = cfg.trained + cfg.random
+    nets = {case: {} for case in cases}
+    jobs, keys = [], []
+    for i, case in enumerate(cases):
+        data = None if case in cfg.random else _load(ctx.inputs["drift_data"], case, cfg.seeds)
+        for j, seed in enumerate(cfg.seeds):
+            rng = np.random.default_rng([seed, i])
+            if data is None:
+                span = np.full(2, cfg.random_x_range)
+                nets[case][seed] = init_net(
+                    rng,
+                    2,
+                    cfg.dnn.layers,
+                    cfg.dnn.activations,
+                    Scaling(-span, span),
+                    Scaling(-np.ones(2), np.ones(2)),
+                )
+                continue
+            x, f = data[0][j], data[1][j]
             net0 = init_net(rng, 2, cfg.dnn.layers, cfg.dnn.activations, Scaling.fit(x), Scaling.fit(f))
-            with threadpool_limits(1, user_api="blas"):
-                net, res = train_drift_net(net0, x, f, rng, cfg.lm.options(), tuple(cfg.lm.split))
-            np.savez(
-                ctx.out / f"curve_{case}.npz",
-                curve=res.curve,
-                best_epoch=res.best_epoch,
-                epochs=res.epochs,
-                stop=res.stop,
-                wall_s=res.wall_s,
-            )
-            best = res.curve[res.best_epoch]
-            metrics.update(
+            # the split continues the stream that drew the initial weights
+            jobs.append(TrainJob(net0, x, f, rng, cfg.lm.options(), tuple(cfg.lm.split)))
+            keys.append((case, seed))
+    workers = ctx.runtime.workers_for(len(jobs)) if ctx.runtime else 1
+    ctx.log.info("pre-training %d networks (%d process(es))", len(jobs), workers)
+    with job_pool(workers) as pool:
+        results = train_jobs(jobs, pool)
+    metrics, curves = {}, {case: {} for case in cfg.trained}
+    for (case, seed), (net, res) in zip(keys, results):
+        nets[case][seed] = net
+        p = seed_prefix(seed)
+        curves[case].update(
+            {
+                f"{p}curve": res.curve,
+                f"{p}best_epoch": res.best_epoch,
+                f"{p}epochs": res.epochs,
+                f"{p}stop": res.stop,
+                f"{p}wall_s": res.wall_s,
+            }
+        )
+        for epoch, (tr, va, _) in enumerate(res.curve):
+            ctx.tracking.log_metrics(
                 {
-                    f"{case}_epochs": float(res.epochs),
-                    f"{case}_best_epoch": float(res.best_epoch),
-                    f"{case}_train_mse": float(best[0]),
-                    f"{case}_best_val_mse": float(best[1]),
-                    f"{case}_test_mse": float(best[2]),
-                    f"{case}_wall_s": res.wall_s,
-                }
+                    f"pretrain_{case}_s{seed}_train_mse": float(tr),
+                    f"pretrain_{case}_s{seed}_val_mse": float(va),
+                },
+                step=epoch,
             )
-            ctx.log.info("case %s: %s after %d epochs, val MSE %.3g", case, res.stop, res.epochs, best[1])
-        np.savez(ctx.out / f"net_{case}.npz", **net_to_arrays(net))
+        best = res.curve[res.best_epoch]
+        metrics.update(
+            {
+                f"{case}_s{seed}_epochs": float(res.epochs),
+                f"{case}_s{seed}_best_val_mse": float(best[1]),
+                f"{case}_s{seed}_wall_s": res.wall_s,
+            }
+        )
+        ctx.log.info(
+            "case %s seed %d: %s after %d epochs, val MSE %.3g", case, seed, res.stop, res.epochs, best[1]
+        )
+    for case in cfg.trained:
+        vals = [metrics[f"{case}_s{s}_best_val_mse"] for s in cfg.seeds]
+        metrics.update(
+            {
+                f"{case}_best_val_mse_median": float(np.median(vals)),
+                f"{case}_epochs_median": float(
+                    np.median([metrics[f"{case}_s{s}_epochs"] for s in cfg.seeds])
+                ),
+            }
+        )
+        np.savez(ctx.out / f"curve_{case}.npz", seeds=np.array(cfg.seeds), **curves[case])
+    for case in cases:
+        arrays = {k: v for s in cfg.seeds for k, v in net_to_arrays(nets[case][s], seed_prefix(s)).items()}
+        np.savez(ctx.out / f"net_{case}.npz", seeds=np.array(cfg.seeds), **arrays)
     return metrics
 
 
@@ -144,7 +201,7 @@ STAGE = register(
         schema=DriftPretrainConfig,
         run=run,
         inputs=("drift_data",),
-        version="1",
-        description="ch. 4 DNN1 per case: LM pre-training (A, B), random (C)",
+        version="2",
+        description="ch. 4 DNN1 per case and seed: LM pre-training (A, B), random (C)",
     )
 )

@@ -1,4 +1,5 @@
-"""Chapter 4 closed loop: (4-8)-(4-10) on hand-made inputs, exact tracking, latency, step."""
+"""Chapter 4 closed loop: (4-8)-(4-10) as the loop calls them, exact tracking, the
+retraining schedule (latency, W_hat at deployment, the guard), measured targets, step."""
 
 import numpy as np
 import pytest
@@ -21,6 +22,10 @@ def make_net(seed=0, y_span=400.0):
     )
 
 
+def plant(x, out):
+    return drift(x, 10.0, out)
+
+
 def test_control_law_4_8():
     e, xd_dot, f_hat, th = (
         np.array([0.2, -0.1]),
@@ -28,14 +33,17 @@ def test_control_law_4_8():
         np.array([3.0, -4.0]),
         np.array([2.0, 4.0]),
     )
-    u = sim.control(e, xd_dot, f_hat, th, k=75.0, k_s=0.05)
     expect = np.array([(-75 * 0.2 - 0.05 + 1.0 - 3.0) / 2.0, (75 * 0.1 + 0.05 + 2.0 + 4.0) / 4.0])
-    assert np.allclose(u, expect)
+    assert np.allclose(sim.control(e, xd_dot, f_hat, th, k=75.0, k_s=0.05), expect)
+    out = np.empty(2)
+    assert sim.control(e, xd_dot, f_hat, th, 75.0, 0.05, out=out) is out and np.allclose(out, expect)
 
 
 def test_adaptation_laws_4_9_4_10():
     sigma, e = np.array([1.0, -2.0, 0.5]), np.array([0.5, -1.0])
     assert np.allclose(sim.weight_rate(500.0, sigma, e), 500.0 * np.outer(sigma, e))
+    batch = sim.weight_rate(2.0, np.stack([sigma, -sigma]), np.stack([e, e]))
+    assert batch.shape == (2, 3, 2) and np.allclose(batch[1], -2.0 * np.outer(sigma, e))
     u, gth = np.array([3.0, -2.0]), np.array([0.1, 0.05])
     assert np.allclose(sim.theta_rate(gth, u, e), np.diag(gth) @ np.diag(u).T @ e)
 
@@ -51,17 +59,7 @@ def test_stacked_features_equal_model_features():
 
 
 def run(
-    nets,
-    plant,
-    theta_hat0,
-    horizon=3.0,
-    dt=0.002,
-    sps=5,
-    gains=None,
-    period_rows=10**9,
-    count=0,
-    retrain=None,
-    latency=None,
+    nets, theta_hat0, horizon=3.0, dt=0.002, sps=5, gains=None, policy=None, retrain=None, drift_fn=plant
 ):
     batch = len(nets)
     gains = gains or sim.Gains(75.0, 0.05, 500.0, np.array([0.1, 0.05]), 0.1)
@@ -75,17 +73,48 @@ def run(
     return sim.closed_loop(
         nets,
         state,
-        plant,
+        drift_fn,
         THETA,
         gains,
         xd,
         xd_dot,
         dt,
         sps,
-        period_rows,
-        count,
-        retrain or (lambda *a: None),
-        latency or (lambda i, w: 0.0),
+        policy or sim.Policy(period_rows=10**9, count=0),
+        retrain or (lambda reqs: []),
+    )
+
+
+def fixed(net, info=None):
+    """A retrain callback answering every request with ``net``; records the requests."""
+    calls = []
+
+    def retrain(requests):
+        calls.extend(requests)
+        return [lambda: (net, dict(info or {"wall_s": 0.123})) for _ in requests]
+
+    return retrain, calls
+
+
+def test_loop_calls_the_tested_laws(monkeypatch):
+    """run_segment's step is control (4-8), weight_rate (4-9) and theta_rate (4-10) themselves:
+    replacing each changes the loop (no inlined copy)."""
+    counts = {"control": 0, "weight_rate": 0, "theta_rate": 0}
+    for name in counts:
+        original = getattr(sim, name)
+
+        def spy(*a, _name=name, _f=original, **kw):
+            counts[_name] += 1
+            return _f(*a, **kw)
+
+        monkeypatch.setattr(sim, name, spy)
+    log, _, _ = run([make_net(0)], np.array([6.0, 6.0]), horizon=0.1, dt=0.002, sps=5)
+    steps = 50
+    assert counts == {"control": steps, "weight_rate": steps, "theta_rate": 2 * steps}
+    monkeypatch.setattr(sim, "weight_rate", lambda g, s, e, out: np.multiply(out, 0.0, out=out))
+    frozen, _, _ = run([make_net(0)], np.array([6.0, 6.0]), horizon=0.1, dt=0.002, sps=5)
+    assert np.array_equal(frozen.w_hat[-1], frozen.w_hat[0]) and not np.array_equal(
+        log.w_hat[-1], log.w_hat[0]
     )
 
 
@@ -93,105 +122,161 @@ def test_true_drift_as_features_and_exact_g_track_to_zero():
     """If f is exactly W^T sigma of the network and g_hat = g, (4-11) is e' = -k e - k_s sgn(e)."""
     net = make_net(1)
 
-    def plant(x, out):
+    def teacher(x, out):
         out[:] = predict(net, x)
         return out
 
     frozen = sim.Gains(75.0, 0.05, 0.0, np.array([0.0, 0.0]), 0.1)
-    log, _ = run([net], plant, THETA.copy(), horizon=2.0, gains=frozen)
+    log, _, _ = run([net], THETA.copy(), horizon=2.0, gains=frozen, drift_fn=teacher)
     late = log.t > 0.5
     assert np.abs(log.e[late]).max() < 1e-4  # only the k_s sgn(e) chatter of O(k_s dt) is left
     assert np.abs(log.e[0]).max() > 5.0
     # with the paper's adaptation on, the transient perturbs W_hat; tracking stays close
-    log, _ = run([net], plant, THETA.copy(), horizon=2.0)
+    log, _, _ = run([net], THETA.copy(), horizon=2.0, drift_fn=teacher)
     assert np.abs(log.e[late]).max() < 1e-2
 
 
-def test_latency_paper_swaps_at_paper_times():
+@pytest.mark.parametrize("mode", ["reset", "keep"])
+def test_latency_paper_swaps_at_paper_times(mode):
     nets = [make_net(0), make_net(1)]
     new = make_net(7)
-    calls = []
-
-    def retrain(case, iteration, net, x, f):
-        calls.append((case, iteration, x.shape[0]))
-        return new, {"wall_s": 0.123}
-
-    durations = [12.4, 5.9]
-    log, done = run(
-        nets,
-        lambda x, out: drift(x, 10.0, out),
-        np.array([6.0, 6.0]),
-        horizon=80.0,
-        dt=0.005,
-        sps=2,
-        period_rows=2500,
-        count=2,
-        retrain=retrain,
-        latency=lambda i, w: durations[i - 1],
+    retrain, calls = fixed(new)
+    policy = sim.Policy(period_rows=2500, count=2, lag_rows=(1240, 590), w_hat=mode)
+    log, done, final = run(
+        nets, np.array([6.0, 6.0]), horizon=80.0, dt=0.005, sps=2, policy=policy, retrain=retrain
     )
-    times = [(r.case, r.iteration, round(r.start_row * 0.01, 6), round(r.deploy_row * 0.01, 6)) for r in done]
+    times = [(r.run, r.iteration, round(r.start_row * 0.01, 6), round(r.deploy_row * 0.01, 6)) for r in done]
     assert sorted(times) == [(0, 1, 25.0, 37.4), (0, 2, 62.4, 68.3), (1, 1, 25.0, 37.4), (1, 2, 62.4, 68.3)]
-    assert sorted(calls) == [(0, 1, 2499), (0, 2, 6239), (1, 1, 2499), (1, 2, 6239)]
-    row = done[0].deploy_row  # the swap: at deployment W_hat is the new network's output layer
-    assert np.allclose(log.w_hat[row, 0], output_weights(new))
+    assert sorted((c.run, c.iteration, c.x.shape[0]) for c in calls) == [
+        (0, 1, 2499),
+        (0, 2, 6239),
+        (1, 1, 2499),
+        (1, 2, 6239),
+    ]
+    assert all(r.deployed for r in done) and final == [new, new]
+    row = done[0].deploy_row
+    if mode == "reset":  # W_hat becomes the new network's output layer
+        assert np.allclose(log.w_hat[row, 0], output_weights(new))
+    else:  # W_hat is continuous: one sample interval of (4-9) apart
+        assert (
+            np.abs(log.w_hat[row, 0] - log.w_hat[row - 1, 0]).max()
+            < 0.05 * np.abs(log.w_hat[row - 1, 0]).max()
+        )
     assert not np.allclose(log.w_hat[row - 1, 0], output_weights(new))
 
 
 def test_latency_measured_rounds_wall_time_up_to_the_sample_grid():
     net = make_net(0)
-    log, done = run(
+    retrain, _ = fixed(net, {"wall_s": 0.123})
+    _, done, _ = run(
         [net],
-        lambda x, out: drift(x, 10.0, out),
         np.array([6.0, 6.0]),
         horizon=2.0,
         dt=0.005,
         sps=2,
-        period_rows=50,
-        count=1,
-        retrain=lambda *a: (net, {"wall_s": 0.123}),
-        latency=lambda i, w: w,
+        policy=sim.Policy(period_rows=50, count=1),
+        retrain=retrain,
     )
     assert [(r.start_row, r.deploy_row) for r in done] == [(50, 63)]
 
 
+def test_retraining_targets_are_measured_not_the_true_drift():
+    """The targets handed to retraining are (x(t+dt) - x(t))/dt - Y(x,u) theta_hat: the true f
+    plus Y(x,u) theta_tilde. With theta_hat(0) = [6, 6] != theta = [5, 3] they must differ from
+    f(x) by that term; targets equal to f(x) fail here."""
+    net = make_net(2)
+    retrain, calls = fixed(net)
+    log, done, _ = run(
+        [net, make_net(3)],
+        np.array([6.0, 6.0]),
+        horizon=3.0,
+        dt=0.002,
+        sps=5,
+        policy=sim.Policy(period_rows=250, count=1, lag_rows=(10,)),
+        retrain=retrain,
+    )
+    for req in calls:
+        rows = np.flatnonzero(np.isin(log.x[:, req.run, 0], req.x[:, 0]))
+        theta_hat = log.theta_hat[done[0].start_row, req.run]
+        expect = drift(req.x, 10.0) + log.u[rows, req.run] * (THETA - theta_hat)
+        late = log.t[rows] > 0.3  # after the initial transient the finite difference is accurate
+        err = np.abs(req.f[late] - expect[late]).max()
+        gap = np.abs(req.f[late] - drift(req.x[late], 10.0)).mean()
+        assert err < 0.02 * np.abs(expect[late]).max()
+        assert gap > 10 * err  # the Y theta_tilde term is there: the targets are not f
+
+
 def test_measured_drift_is_close_to_f_when_theta_hat_is_exact():
     net = make_net(2)
-    log, _ = run(
-        [net],
-        lambda x, out: drift(x, 10.0, out),
-        THETA.copy(),
-        horizon=2.0,
-        gains=sim.Gains(75.0, 0.05, 500.0, np.array([0.0, 0.0]), 0.1),
+    log, _, _ = run(
+        [net], THETA.copy(), horizon=2.0, gains=sim.Gains(75.0, 0.05, 500.0, np.array([0.0, 0.0]), 0.1)
     )
-    rows = log.t.size
-    meas = log.measured_drift(rows, 0, THETA)
-    true = drift(log.x[:rows, 0], 10.0)
+    rows = slice(0, log.t.size)
+    meas, true = log.measured_drift(rows, 0, THETA), drift(log.x[:, 0], 10.0)
     late = log.t > 0.2
     assert np.abs(meas[late] - true[late]).max() < 0.02 * np.abs(true[late]).max()
 
 
+def test_guard_keeps_the_running_network_when_the_new_one_is_worse():
+    """A retrained network whose output is 100x off loses on the held-out window and is not
+    deployed (W_hat stays continuous); a tie is not a win either."""
+    net = make_net(0)
+    bad = make_net(9, y_span=4e4)
+    retrain, _ = fixed(bad)
+    policy = sim.Policy(period_rows=200, count=1, lag_rows=(50,), w_hat="reset", guard=True)
+    log, done, final = run(
+        [net], np.array([6.0, 6.0]), horizon=4.0, dt=0.002, sps=5, policy=policy, retrain=retrain
+    )
+    (r,) = done
+    assert not r.deployed and r.guard_mse_new > r.guard_mse_running and final == [net]
+    assert np.abs(log.w_hat[r.deploy_row, 0] - log.w_hat[r.deploy_row - 1, 0]).max() < 1.0
+    # the new network must beat the running one: the running one itself with W_hat kept ties
+    same, _ = fixed(make_net(0))
+    _, done, _ = run(
+        [net],
+        np.array([6.0, 6.0]),
+        horizon=4.0,
+        dt=0.002,
+        sps=5,
+        retrain=same,
+        policy=sim.Policy(period_rows=200, count=1, lag_rows=(50,), w_hat="keep", guard=True),
+    )
+    assert not done[0].deployed and done[0].guard_mse_new == done[0].guard_mse_running
+
+
+def test_guard_errors_compare_both_estimates():
+    net, other = make_net(0), make_net(1)
+    x = np.random.default_rng(0).uniform(-5, 5, size=(40, 2))
+    target = predict(net, x)
+    run_mse, new_mse = sim.guard_errors(net, output_weights(net), other, output_weights(other), x, target)
+    assert run_mse < 1e-20 and new_mse > 1.0
+    assert np.isnan(
+        sim.guard_errors(net, output_weights(net), other, output_weights(other), x[:0], target[:0])[0]
+    )
+
+
 def test_theta_projection_keeps_g_hat_invertible():
-    net = make_net(3)
     gains = sim.Gains(75.0, 0.05, 500.0, np.array([50.0, 50.0]), 0.5)
-    log, _ = run([net], lambda x, out: drift(x, 10.0, out), np.array([0.6, 0.6]), horizon=1.0, gains=gains)
+    log, _, _ = run([make_net(3)], np.array([0.6, 0.6]), horizon=1.0, gains=gains)
     assert log.theta_hat.min() >= 0.5
     assert log.projected[0] > 0
 
 
-@pytest.mark.parametrize("case_seed", [4])
-def test_step_convergence(case_seed):
+def test_runs_are_independent_in_the_batch():
+    """A run alone gives bit-identical results to the same run inside a batch."""
+    nets = [make_net(s) for s in (4, 5, 6)]
+    batch, _, _ = run(nets, np.array([6.0, 6.0]), horizon=1.0)
+    alone, _, _ = run(nets[1:2], np.array([6.0, 6.0]), horizon=1.0)
+    assert np.array_equal(batch.e[:, 1], alone.e[:, 0]) and np.array_equal(
+        batch.w_hat[:, 1], alone.w_hat[:, 0]
+    )
+
+
+def test_step_convergence():
     """RMSE of e over 3 s (no retraining) converges as dt halves (first order or better)."""
-    net = make_net(case_seed)
     rmse = []
     for dt in (0.004, 0.002, 0.001):
-        log, _ = run(
-            [net],
-            lambda x, out: drift(x, 10.0, out),
-            np.array([6.0, 6.0]),
-            horizon=3.0,
-            dt=dt,
-            sps=int(round(0.02 / dt)),
-        )
+        log, _, _ = run([make_net(4)], np.array([6.0, 6.0]), horizon=3.0, dt=dt, sps=int(round(0.02 / dt)))
         rmse.append(np.sqrt(log.e2_mean[:, 0].sum(axis=1).mean()))
     d1, d2 = abs(rmse[0] - rmse[1]), abs(rmse[1] - rmse[2])
     assert d2 < 0.7 * d1 and d2 < 0.01 * rmse[2]
@@ -201,6 +286,7 @@ def test_steady_rows_drop_fast_transients():
     log = sim.Log.empty(6, 1, 2, 3)
     log.t[:] = np.arange(6) * 0.01
     log.e[:, 0, 0] = [5.0, 1.0, 0.5, 0.5, 0.51, 0.52]  # |de/dt| = 400, 50, 0, 1, 1 per second
-    assert log.steady(6, 0, np.inf, 5.0).tolist() == [2, 3, 4]
-    assert log.steady(6, 0, np.inf, np.inf).tolist() == [0, 1, 2, 3, 4]
-    assert log.steady(6, 0, 0.505, np.inf).tolist() == [2, 3]
+    assert log.steady(0, 6, 0, np.inf, 5.0).tolist() == [2, 3, 4]
+    assert log.steady(0, 6, 0, np.inf, np.inf).tolist() == [0, 1, 2, 3, 4]
+    assert log.steady(0, 6, 0, 0.505, np.inf).tolist() == [2, 3]
+    assert log.steady(3, 6, 0, np.inf, np.inf).tolist() == [3, 4]

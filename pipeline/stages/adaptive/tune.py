@@ -1,0 +1,194 @@
+"""The held-out-seed comparison that chose chapter 4's retraining design.
+
+Runs stage ``adaptive`` (and its inputs, through the stage store) on the TUNING seeds
+(``adaptive.tuning_seeds``, disjoint from the reported ones) for every design of the
+grid: data gate (none | ||e|| <= 0.2 and ||de/dt|| <= 5), LM goal (1e-3, the paper's |
+1e-4), W_hat at deployment (keep, the paper's | reset) and the deployment guard (off |
+on). Prints one markdown row per design and the chosen one:
+
+    .venv/bin/python -m pipeline.stages.adaptive.tune            # the table in docs/deviations/ch4.md
+    .venv/bin/python -m pipeline.stages.adaptive.tune experiment=smoke --only paper
+
+The choice (:func:`choose`): fewest failed runs, then fewest runs where the DNN
+ordering DNN1 > DNN2 > DNN3 fails, then fewest departures from the paper's settings,
+then the lowest mean RMSE e of DNN3. Extra arguments are Hydra overrides applied to
+every design.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+CONF = Path(__file__).resolve().parents[3] / "conf"
+GATES = {"none": (None, None), "0.2/5": (0.2, 5.0)}  # max ||e||, max ||de/dt|| (1/s)
+GOALS = (1e-3, 1e-4)
+W_HAT = ("keep", "reset")
+GUARD = (False, True)
+PAPER = ("none", 1e-3, "keep", False)  # section 4.5: no gate, goal 1e-3, W_hat continuous, no guard
+
+
+@dataclass(frozen=True)
+class Design:
+    gate: str
+    goal: float
+    w_hat: str
+    guard: bool
+
+    @property
+    def name(self) -> str:
+        return (
+            "paper"
+            if self.departures == 0
+            else (
+                f"gate {self.gate}, goal {self.goal:g}, {self.w_hat}, guard {'on' if self.guard else 'off'}"
+            )
+        )
+
+    @property
+    def departures(self) -> int:
+        """How many of the four settings differ from the paper's."""
+        return sum(a != b for a, b in zip((self.gate, self.goal, self.w_hat, self.guard), PAPER))
+
+    def overrides(self) -> list[str]:
+        err, rate = GATES[self.gate]
+        null = lambda v: "null" if v is None else repr(v)  # noqa: E731
+        return [
+            f"adaptive.retraining.max_error={null(err)}",
+            f"adaptive.retraining.max_error_rate={null(rate)}",
+            f"drift_pretrain.lm.goal={self.goal!r}",
+            f"adaptive.retraining.deployment.w_hat={self.w_hat}",
+            f"adaptive.retraining.deployment.guard={str(self.guard).lower()}",
+        ]
+
+
+def grid() -> list[Design]:
+    return [Design(*d) for d in itertools.product(GATES, GOALS, W_HAT, GUARD)]
+
+
+def score(
+    rows: list[dict[str, Any]], retrain: list[dict[str, Any]], fail_error: float, paper: dict[str, Any]
+) -> dict[str, Any]:
+    """One design's numbers over the tuning seeds (per case: failed and ordered runs)."""
+    import pandas as pd
+
+    from pipeline.stages.adaptive.present import per_seed, table_4_1
+
+    df = pd.DataFrame(rows)
+    seeds = per_seed(df, paper, fail_error)
+    table = table_4_1(df, paper, fail_error)
+    out: dict[str, Any] = {"runs": len(seeds)}
+    for case, g in seeds.groupby("case"):
+        out[f"failed_{case}"] = int(g["failed"].sum())
+        out[f"ordered_{case}"] = int(g["ordered"].sum())
+    out["failed"] = int(seeds["failed"].sum())
+    out["unordered"] = int((~seeds["ordered"]).sum())
+    for dnn, g in df.groupby("dnn"):
+        out[f"mean_{dnn}"] = float(g["rmse_e"].mean())
+    out["median_abs_log"] = float(table["abs_log_ratio"].median())
+    out["guard_kept"] = sum(not r["deployed"] for r in retrain)
+    out["retrainings"] = len(retrain)
+    return out
+
+
+def choose(results: list[tuple[Design, dict[str, Any]]]) -> Design:
+    """Fewest failures, then fewest unordered runs, then closest to the paper's settings,
+    then the lowest mean RMSE e of the last DNN."""
+
+    def key(item):
+        d, s = item
+        last = s.get("mean_DNN3", math.inf)
+        return (s["failed"], s["unordered"], d.departures, last if math.isfinite(last) else math.inf)
+
+    return min(results, key=key)[0]
+
+
+def markdown(results: list[tuple[Design, dict[str, Any]]], chosen: Design, cases: list[str]) -> str:
+    head = [
+        "design",
+        "departures",
+        *[f"failed {c}" for c in cases],
+        *[f"ordered {c}" for c in cases],
+        "guard kept",
+        "mean RMSE e DNN1 / DNN2 / DNN3",
+        "median abs log(ours/paper)",
+        "wall s",
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for d, s in results:
+        runs = s["runs"] // len(cases)
+        name = f"**{d.name}** (chosen)" if d == chosen else d.name
+        cells = [
+            name,
+            str(d.departures),
+            *[f"{s[f'failed_{c}']}/{runs}" for c in cases],
+            *[f"{s[f'ordered_{c}']}/{runs}" for c in cases],
+            f"{s['guard_kept']}/{s['retrainings']}" if d.guard else "-",
+            " / ".join(f"{s.get(f'mean_DNN{j}', math.nan):.3g}" for j in (1, 2, 3)),
+            f"{s['median_abs_log']:.2f}",
+            f"{s['wall_s']:.0f}",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument(
+        "--only", nargs="*", default=None, help="design names to run (e.g. paper); default: the grid"
+    )
+    ap.add_argument("overrides", nargs="*", help="Hydra overrides applied to every design")
+    args = ap.parse_args(argv)
+
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from pipeline.artifacts import read_json
+    from pipeline.config import validate
+    from pipeline.runner import run
+    from pipeline.stages.adaptive.schema import AdaptiveConfig
+
+    designs = [d for d in grid() if args.only is None or d.name in args.only]
+    results = []
+    for d in designs:
+        overrides = [
+            "target=adaptive",
+            "tracking=none",
+            "adaptive.seeds=${adaptive.tuning_seeds}",
+            *d.overrides(),
+            *args.overrides,
+        ]
+        with initialize_config_dir(config_dir=str(CONF), version_base=None):
+            cfg = compose("config", overrides=overrides)
+        experiment = OmegaConf.select(cfg, "hydra.runtime.choices.experiment", default=None) or "paper"
+        start = time.perf_counter()
+        res = run(cfg, experiment)["adaptive"]
+        ad = validate(AdaptiveConfig, cfg.adaptive, "adaptive")
+        paper = OmegaConf.to_container(cfg.paper, resolve=True)
+        s = score(
+            read_json(res.path / "rmse.json"),
+            read_json(res.path / "retraining.json"),
+            ad.evaluation.fail_error,
+            paper,
+        )
+        s["wall_s"] = time.perf_counter() - start if not res.cached else res.wall_s
+        results.append((d, s))
+        print(
+            f"{d.name}: failed {s['failed']}, unordered {s['unordered']} of {s['runs']} runs",
+            file=sys.stderr,
+            flush=True,
+        )
+    chosen = choose(results)
+    print(f"\nTuning seeds {ad.tuning_seeds}; chosen: {chosen.name}\n")
+    print(markdown(results, chosen, ad.cases))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
