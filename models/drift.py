@@ -140,6 +140,18 @@ def features(net: DriftNet, x: np.ndarray) -> np.ndarray:
     return np.concatenate([hidden, np.ones((hidden.shape[0], 1))], axis=1)
 
 
+def estimate_jacobian(net: DriftNet, w: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``d(W^T sigma(Phi_i(x)))/dx`` (N, n_out, n_in): the state Jacobian of the drift estimate
+    with inner layers ``net`` and output weights ``w`` (L x n_out), by the chain rule."""
+    outs = _forward_scaled(net, net.x_scale.forward(x))
+    # d h / d x for the current layer h, (N, width, n_in); the input scaling first
+    grad = np.broadcast_to(np.diag(net.x_scale.gain), (x.shape[0], x.shape[1], x.shape[1]))
+    for layer in range(len(net.weights) - 1):
+        deriv = ACTIVATIONS[net.activations[layer]][1](outs[layer + 1])  # (N, width)
+        grad = deriv[:, :, None] * np.einsum("io,nij->noj", net.weights[layer], grad)
+    return np.einsum("lo,nlj->noj", w[:-1], grad)  # the bias feature has no slope
+
+
 def output_weights(net: DriftNet) -> np.ndarray:
     """``W`` (L x n) with ``W^T sigma(Phi_i(x)) == predict(net, x)``: the initial W-hat."""
     gain = net.y_scale.gain

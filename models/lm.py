@@ -51,6 +51,7 @@ class LMResult:
     curve: np.ndarray  # (epochs + 1, 3): train, val, test MSE per epoch (epoch 0 = start)
     mu: np.ndarray  # (epochs + 1,): damping after each epoch
     wall_s: float
+    cpu_s: float  # CPU time of this process during the fit
 
 
 VectorFn = Callable[[np.ndarray], np.ndarray]
@@ -68,7 +69,7 @@ def levenberg_marquardt(
 
     ``jacobian(p)`` is ``dr/dp``; it is evaluated once per accepted step only.
     """
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     p = np.asarray(p0, dtype=float).copy()
     r = residuals(p)
     perf = float(r @ r) / r.size
@@ -116,6 +117,7 @@ def levenberg_marquardt(
         curve=np.array(curve),
         mu=np.array(mus),
         wall_s=time.perf_counter() - start,
+        cpu_s=time.process_time() - cpu,
     )
 
 
@@ -162,7 +164,7 @@ def train_drift_net(
 
     def held_out(p: np.ndarray) -> tuple[float, float]:
         err = (predict_scaled(unflatten(net, p), x[i_out]) - ys[i_out]) ** 2
-        return float(np.mean(err[: i_va.size])), float(np.mean(err[i_va.size:]))
+        return float(np.mean(err[: i_va.size])), float(np.mean(err[i_va.size :]))
 
     result = levenberg_marquardt(residuals, jacobian, flatten(net), options, held_out if i_va.size else None)
     return unflatten(net, result.params), result

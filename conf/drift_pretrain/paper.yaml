@@ -4,7 +4,8 @@ dnn:
   layers: ${paper.ch4.dnn.layers}             # Figure 4-2: 10, 5, 8, 2 neurons
   activations: ${paper.ch4.dnn.activations}   # section 4.5: tansig, logsig, tansig, linear
 lm:                                           # section 4.5: Levenberg-Marquardt, MATLAB trainlm
-  goal: 1.0e-3     # section 4.5: MSE < 1e-3, on [-1, 1]-scaled targets (docs/deviations/ch4.md)
+  goal: 1.0e-4     # ours [section 4.5: 1e-3], on [-1, 1]-scaled targets; chosen on the tuning seeds
+                   #   with adaptive's retraining design (also its goal; docs/deviations/ch4.md)
   mu: 1.0e-3                                  #   trainlm defaults: initial damping,
   mu_dec: 0.1                                 #   x0.1 after a successful step,
   mu_inc: 10.0                                #   x10 after a failed one,

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.drift import ACTIVATIONS, DriftNet, features, output_weights
+from models.drift import ACTIVATIONS, DriftNet, estimate_jacobian, features, output_weights
 
 # the plant's true drift, written into ``out``: drift(x, out) -> out
 DriftFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -303,8 +303,11 @@ class Policy:
     rounded up to the sample grid, at least one row). ``max_error``/``max_error_rate``
     gate the retraining rows (:meth:`Log.steady`; inf: no gate). ``w_hat``: ``keep``
     leaves W_hat continuous (only the inner layers change), ``reset`` sets it to the new
-    network's output layer. ``guard``: deploy only if the new network beats the running
-    one on the rows measured since the retraining started (:func:`guard_errors`).
+    network's output layer. ``guard`` (ours) judges the new network on the rows measured
+    since its retraining started, data it never saw (:func:`guard_accepts`): ``none``
+    deploys it always, ``error`` only if its drift estimate beats the running one there,
+    ``slope`` only if it changes the error system's state Jacobian there by less than the
+    feedback gain k.
     """
 
     period_rows: int
@@ -313,7 +316,7 @@ class Policy:
     max_error: float = np.inf
     max_error_rate: float = np.inf
     w_hat: str = "reset"
-    guard: bool = False
+    guard: str = "none"
 
 
 def deployed_w_hat(mode: str, w_hat_now: np.ndarray, net: DriftNet) -> np.ndarray:
@@ -344,6 +347,34 @@ def guard_errors(
     return mse[0], mse[1]
 
 
+def slope_change(
+    running: DriftNet, w_running: np.ndarray, new: DriftNet, w_new: np.ndarray, x: np.ndarray
+) -> float:
+    """``max_x lambda_max(sym(J_running(x) - J_new(x)))`` with ``J`` the state Jacobian of the
+    drift estimate (NaN where there are no rows).
+
+    Linearised, (4-11) reads ``e' = (df/dx - J - k g g_hat^-1) e``: swapping the estimate
+    adds ``J_running - J_new`` to a matrix that the gain k keeps stable. A change whose
+    symmetric part exceeds k can make the loop locally unstable although the new network
+    fits the data better: data along the tracked circle pin the estimate only along it.
+    """
+    if x.shape[0] == 0:
+        return np.nan
+    d = estimate_jacobian(running, w_running, x) - estimate_jacobian(new, w_new, x)
+    return float(np.linalg.eigvalsh(0.5 * (d + d.transpose(0, 2, 1))).max())
+
+
+def guard_accepts(guard: str, k: float, mse_running: float, mse_new: float, slope: float) -> bool:
+    """The deployment decision of :class:`Policy` ``guard`` (NaN, i.e. no held-out rows: deploy)."""
+    if guard == "none":
+        return True
+    if guard == "error":
+        return not mse_new >= mse_running
+    if guard == "slope":
+        return not slope >= k
+    raise ValueError(f"unknown guard {guard!r} (none | error | slope)")
+
+
 @dataclass(frozen=True)
 class Request:
     """A retraining to run: warm start ``net``, measured ``x`` and drift targets ``f``."""
@@ -369,6 +400,7 @@ class Retraining:
     deployed: bool = True
     guard_mse_running: float = np.nan
     guard_mse_new: float = np.nan
+    guard_slope_change: float = np.nan
 
 
 # retrain(requests) -> one thunk per request; calling it returns (new_net, info with "wall_s").
@@ -423,23 +455,19 @@ def closed_loop(
             _, req, start, samples, result = pending.pop(run)
             net, info = result()
             w_new = deployed_w_hat(policy.w_hat, state.w_hat[run], net)
-            mse_run = mse_new = np.nan
-            if policy.guard:
+            checks = (np.nan, np.nan, np.nan)  # running MSE, new MSE, slope change
+            if policy.guard != "none":
                 window = log.steady(start, row, run, *gate)
-                mse_run, mse_new = guard_errors(
-                    current[run],
-                    state.w_hat[run],
-                    net,
-                    w_new,
-                    log.x[window, run],
-                    log.measured_drift(window, run, state.theta_hat[run]),
-                )
-            accept = not policy.guard or not mse_new >= mse_run  # no held-out rows: deploy
+                x_w = log.x[window, run]
+                target = log.measured_drift(window, run, state.theta_hat[run])
+                held = (current[run], state.w_hat[run], net, w_new, x_w)
+                checks = (*guard_errors(*held, target), slope_change(*held))
+            accept = guard_accepts(policy.guard, gains.k, *checks)
             if accept:
                 stacked.replace(run, net)
                 state.w_hat[run] = w_new
                 current[run] = net
-            done.append(Retraining(run, req.iteration, start, row, samples, info, accept, mse_run, mse_new))
+            done.append(Retraining(run, req.iteration, start, row, samples, info, accept, *checks))
             next_start[run] = row + policy.period_rows if req.iteration < policy.count else rows
         starting = [run for run in range(batch) if next_start[run] == row < rows]
         requests = []

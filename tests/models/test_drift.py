@@ -5,6 +5,7 @@ import pytest
 
 from models.drift import (
     Scaling,
+    estimate_jacobian,
     features,
     flatten,
     init_net,
@@ -66,3 +67,14 @@ def test_arrays_round_trip(net):
     back = net_from_arrays(net_to_arrays(net))
     assert back.layers == net.layers and back.activations == net.activations
     assert np.array_equal(predict(back, x), predict(net, x))
+
+
+def test_estimate_jacobian_matches_finite_differences(net):
+    net, x = net
+    w = output_weights(net) * np.array([1.0, -3.0])  # any output weights, not only the trained ones
+    jac = estimate_jacobian(net, w, x)
+    h = 1e-6
+    fd = np.stack(
+        [(features(net, x + h * d) @ w - features(net, x - h * d) @ w) / (2 * h) for d in np.eye(2)], axis=2
+    )
+    assert jac.shape == (50, 2, 2) and np.allclose(jac, fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())

@@ -4,7 +4,7 @@ retraining schedule (latency, W_hat at deployment, the guard), measured targets,
 import numpy as np
 import pytest
 
-from models.drift import Scaling, features, init_net, output_weights, predict
+from models.drift import Scaling, estimate_jacobian, features, init_net, output_weights, predict
 from pipeline.sim import adaptive as sim
 from pipeline.sim.vdp import THETA, drift
 
@@ -223,7 +223,7 @@ def test_guard_keeps_the_running_network_when_the_new_one_is_worse():
     net = make_net(0)
     bad = make_net(9, y_span=4e4)
     retrain, _ = fixed(bad)
-    policy = sim.Policy(period_rows=200, count=1, lag_rows=(50,), w_hat="reset", guard=True)
+    policy = sim.Policy(period_rows=200, count=1, lag_rows=(50,), w_hat="reset", guard="error")
     log, done, final = run(
         [net], np.array([6.0, 6.0]), horizon=4.0, dt=0.002, sps=5, policy=policy, retrain=retrain
     )
@@ -239,7 +239,7 @@ def test_guard_keeps_the_running_network_when_the_new_one_is_worse():
         dt=0.002,
         sps=5,
         retrain=same,
-        policy=sim.Policy(period_rows=200, count=1, lag_rows=(50,), w_hat="keep", guard=True),
+        policy=sim.Policy(period_rows=200, count=1, lag_rows=(50,), w_hat="keep", guard="error"),
     )
     assert not done[0].deployed and done[0].guard_mse_new == done[0].guard_mse_running
 
@@ -252,6 +252,38 @@ def test_guard_errors_compare_both_estimates():
     assert run_mse < 1e-20 and new_mse > 1.0
     assert np.isnan(
         sim.guard_errors(net, output_weights(net), other, output_weights(other), x[:0], target[:0])[0]
+    )
+
+
+def test_slope_guard_rejects_a_jacobian_change_above_k():
+    """The 100x-off network changes the estimate's state Jacobian by far more than k = 75 on
+    the held-out rows: the slope guard keeps the running one and records the change."""
+    net, bad = make_net(0), make_net(9, y_span=4e4)
+    retrain, _ = fixed(bad)
+    policy = sim.Policy(period_rows=200, count=1, lag_rows=(50,), w_hat="reset", guard="slope")
+    _, done, final = run(
+        [net], np.array([6.0, 6.0]), horizon=4.0, dt=0.002, sps=5, policy=policy, retrain=retrain
+    )
+    assert not done[0].deployed and done[0].guard_slope_change > 75.0 and final == [net]
+
+
+def test_slope_change_is_the_largest_eigenvalue_of_the_jacobian_difference():
+    net = make_net(0)
+    w = output_weights(net)
+    x = np.random.default_rng(1).uniform(-5, 5, size=(30, 2))
+    assert sim.slope_change(net, w, net, w, x) == 0.0
+    jac = estimate_jacobian(net, w, x)
+    expect = np.linalg.eigvalsh(0.5 * (jac + jac.transpose(0, 2, 1))).max()
+    assert np.isclose(sim.slope_change(net, w, net, 0 * w, x), expect)
+    assert np.isnan(sim.slope_change(net, w, net, w, x[:0]))
+    assert sim.guard_accepts("slope", 75.0, 1.0, 2.0, 10.0) and not sim.guard_accepts(
+        "slope", 75.0, 2.0, 1.0, 80.0
+    )
+    assert sim.guard_accepts("error", 75.0, 2.0, 1.0, 80.0) and not sim.guard_accepts(
+        "error", 75.0, 1.0, 1.0, 0.0
+    )
+    assert sim.guard_accepts("none", 75.0, 1.0, 2.0, 1e9) and sim.guard_accepts(
+        "slope", 75.0, 1.0, 2.0, np.nan
     )
 
 

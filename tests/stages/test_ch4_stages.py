@@ -187,17 +187,8 @@ def test_report_builds_table_4_1_and_figures(smoke):
     assert np.isclose(table.iloc[0]["rmse_e"], np.mean(a1)) and np.isclose(
         table.iloc[0]["rmse_e_sd"], np.std(a1, ddof=1)
     )
-    assert {
-        "case",
-        "iteration",
-        "start_s",
-        "end_s",
-        "samples",
-        "final_mse",
-        "wall_s",
-        "seed",
-        "deployed",
-    } <= set(sec.tables["ch4_retraining"].columns)
+    contract = "case iteration start_s end_s samples final_mse wall_s".split()  # DESIGN.md
+    assert {*contract, "seed", "deployed"} <= set(sec.tables["ch4_retraining"].columns)
     assert {
         "fig_4_3",
         "fig_4_4",
@@ -285,6 +276,7 @@ def paper_cfg():
         ("drift_pretrain.dnn.layers", [10, 5, 2], "drift_pretrain.dnn.activations"),
         ("adaptive.retraining.latency", "sometimes", None),
         ("adaptive.retraining.deployment.w_hat", "blend", None),
+        ("adaptive.retraining.deployment.guard", "sometimes", None),
         ("adaptive.retraining.count", 1000, None),
         ("adaptive.retraining.max_error", -1, None),
         ("adaptive.sample_dt", 0.003, None),
@@ -331,14 +323,14 @@ def test_missing_network_or_seed_is_a_data_error(smoke, tmp_path):
         )
 
 
-def test_tuning_prefers_the_paper_unless_a_design_fails_less():
+def test_tuning_prefers_the_paper_unless_a_design_misses_fewer_goals():
     designs = {d.name: d for d in tune.grid()}
-    assert len(designs) == 16 and designs["paper"].departures == 0
+    assert len(designs) == 24 and designs["paper"].departures == 0
     paper, other = designs["paper"], tune.grid()[-1]
-    ok = {"failed": 0, "unordered": 1, "mean_DNN3": 0.02}
-    better_rmse = {"failed": 0, "unordered": 1, "mean_DNN3": 0.001}
+    ok = {"missed": 1, "mean_DNN3": 0.02}
+    better_rmse = {"missed": 1, "mean_DNN3": 0.001}
     assert tune.choose([(other, better_rmse), (paper, ok)]) == paper
-    assert tune.choose([(other, better_rmse), (paper, {**ok, "failed": 1})]) == other
+    assert tune.choose([(other, better_rmse), (paper, {**ok, "missed": 2})]) == other
     assert "drift_pretrain.lm.goal=0.001" in paper.overrides()
 
 

@@ -99,6 +99,7 @@ def _retrainer(cfg: AdaptiveConfig, runs: list[tuple[int, str]], pool, tracking)
                 best = res.curve[res.best_epoch]
                 return net, {
                     "wall_s": res.wall_s,
+                    "cpu_s": res.cpu_s,
                     "epochs": res.epochs,
                     "stop": res.stop,
                     "final_mse": float(best[0]),
@@ -112,8 +113,10 @@ def _retrainer(cfg: AdaptiveConfig, runs: list[tuple[int, str]], pool, tracking)
     return retrain
 
 
-def simulate(cfg: AdaptiveConfig, nets: list[DriftNet], ctx: StageContext):
-    """The batched loop of ``cfg`` from DNN1 ``nets`` (one per run): (log, retrainings, final nets)."""
+def simulate(cfg: AdaptiveConfig, nets: list[DriftNet], ctx: StageContext, workers: int = 1):
+    """The batched loop of ``cfg`` from DNN1 ``nets`` (one per run): the log, the retrainings,
+    the network each run ends with, and ``x_d`` on the sample rows. Trainings run in
+    ``workers`` processes (in-process for 1)."""
     runs = runs_of(cfg)
     batch = len(runs)
     gains = sim.Gains(
@@ -132,7 +135,6 @@ def simulate(cfg: AdaptiveConfig, nets: list[DriftNet], ctx: StageContext):
         theta_hat=np.tile(np.asarray(cfg.theta_hat0, dtype=float), (batch, 1)),
     )
     theta = np.diag(np.asarray(cfg.g, dtype=float)).copy()
-    workers = ctx.runtime.workers_for(batch) if ctx.runtime and cfg.retraining.count else 1
     ctx.log.info(
         "closed loop: %d seeds x %d cases, retraining in %d process(es)",
         len(cfg.seeds),
@@ -140,7 +142,7 @@ def simulate(cfg: AdaptiveConfig, nets: list[DriftNet], ctx: StageContext):
         workers,
     )
     with job_pool(workers) as pool:
-        return sim.closed_loop(
+        log, done, final = sim.closed_loop(
             nets,
             state,
             lambda x, out: drift(x, cfg.mu, out),
@@ -153,7 +155,8 @@ def simulate(cfg: AdaptiveConfig, nets: list[DriftNet], ctx: StageContext):
             policy_of(cfg),
             _retrainer(cfg, runs, pool, ctx.tracking),
             ctx.progress,
-        ), xd[::sps]
+        )
+    return log, done, final, xd[::sps]
 
 
 def _pretrain_curve(path: Path, seeds: list[int], out: Path) -> None:
@@ -177,9 +180,10 @@ def _pretrain_curve(path: Path, seeds: list[int], out: Path) -> None:
 def run(cfg: AdaptiveConfig, ctx: StageContext) -> dict[str, float]:
     runs = runs_of(cfg)
     nets = load_nets(ctx.inputs["drift_pretrain"], runs)
-    started = time.perf_counter()
-    (log, done, final), xd = simulate(cfg, nets, ctx)
-    wall = time.perf_counter() - started
+    workers = ctx.runtime.workers_for(len(runs)) if ctx.runtime and cfg.retraining.count else 1
+    started, cpu = time.perf_counter(), time.process_time()
+    log, done, final, xd = simulate(cfg, nets, ctx, workers)
+    wall, main_cpu = time.perf_counter() - started, time.process_time() - cpu
     rows = dnn_rows(log, done, runs, cfg.evaluation.settle_s)
     retrain_rows = [
         {
@@ -193,6 +197,7 @@ def run(cfg: AdaptiveConfig, ctx: StageContext) -> dict[str, float]:
             "deployed": r.deployed,
             "guard_mse_running": r.guard_mse_running,
             "guard_mse_new": r.guard_mse_new,
+            "guard_slope_change": r.guard_slope_change,
         }
         for r in sorted(done, key=lambda r: (r.run, r.iteration))
     ]
@@ -215,17 +220,22 @@ def run(cfg: AdaptiveConfig, ctx: StageContext) -> dict[str, float]:
     _pretrain_curve(ctx.inputs["drift_pretrain"], cfg.seeds, ctx.out)
     for name, data in (("rmse", rows), ("retraining", retrain_rows), ("theory", th)):
         (ctx.out / f"{name}.json").write_text(json.dumps(data, indent=2, sort_keys=True))
-    train_wall = sum(r["wall_s"] for r in retrain_rows)
+    train_cpu = sum(r["cpu_s"] for r in retrain_rows)
+    # CPU of the whole computation: this process, plus the trainings where they ran in workers
+    total_cpu = main_cpu + (train_cpu if workers > 1 else 0.0)
     ctx.log.info(
-        "closed loop: %g s x %d runs in %.1f s (retraining: %.1f s of single-core LM)",
+        "closed loop: %g s x %d runs in %.1f s wall, %.1f s CPU (%.1f s of it LM retraining, %d process(es))",
         cfg.horizon_s,
         len(runs),
         wall,
-        train_wall,
+        total_cpu,
+        train_cpu,
+        workers,
     )
     return {
         **summary_metrics(rows, retrain_rows, cfg),
         "stage_loop_wall_s": wall,
-        "retrain_cpu_s": train_wall,
+        "stage_cpu_s": total_cpu,
+        "retrain_cpu_s": train_cpu,
         "realtime_factor": cfg.horizon_s * len(runs) / max(wall, 1e-9),
     }

@@ -30,6 +30,7 @@ RETRAIN_COLUMNS = [
     "samples",
     "final_mse",
     "wall_s",
+    "cpu_s",
     "epochs",
     "stop",
     "val_mse",
@@ -38,6 +39,7 @@ RETRAIN_COLUMNS = [
     "deployed",
     "guard_mse_running",
     "guard_mse_new",
+    "guard_slope_change",
 ]
 METRICS = ("rmse_e1", "rmse_e2", "rmse_e")
 CASE_TITLES = {
@@ -334,12 +336,13 @@ def _fig_error(t, e, starts, ends, title, settle_s):
     lim = 3.0 * max(float(np.abs(e[late]).max()), 1e-3) if late.any() else 1.0
     ax.set_ylim(-lim, lim)  # data within lim / 3: the top band is free for the inset
     ax.set(xlabel="time (s)", ylabel="tracking error", title=title)
-    inset = ax.inset_axes([0.56, 0.68, 0.4, 0.28])
+    # the inset sits above the data (y > lim / 3) and right of the last event (68.3 s of 100 s)
+    inset = ax.inset_axes([0.72, 0.7, 0.26, 0.27])
     early = t <= 2.0 * max(settle_s, 0.5)
     inset.plot(t[early], e[early, 0], lw=0.8)
     inset.plot(t[early], e[early, 1], lw=0.8)
-    inset.set_title("initial transient", fontsize=7)
-    inset.set_xlabel("time (s)", fontsize=6)
+    inset.text(0.96, 0.92, "initial transient", transform=inset.transAxes, ha="right", va="top", fontsize=6)
+    inset.set_xlabel("time (s)", fontsize=6, labelpad=1)
     inset.tick_params(labelsize=6)
     _event_legend(fig, ax)
     return fig
@@ -383,18 +386,12 @@ def _fig_seeds(rows: pd.DataFrame, loop: dict[str, Any], paper: dict[str, Any], 
         dnns = sorted(g["dnn"].unique())
         for j, dnn in enumerate(dnns):
             v = g[g["dnn"] == dnn]
+            at = j + rng.uniform(-0.15, 0.15, len(v))
+            ax.scatter(at, v["rmse_e"], s=12, color="C0", alpha=0.7, label="seeds" if j == 0 else None)
+            mine = (v["seed"] == first).to_numpy()
             ax.scatter(
-                j + rng.uniform(-0.15, 0.15, len(v)),
-                v["rmse_e"],
-                s=12,
-                color="C0",
-                alpha=0.7,
-                label="seeds" if j == 0 else None,
-            )
-            f = v[v["seed"] == first]["rmse_e"]
-            ax.scatter(
-                [j] * len(f),
-                f,
+                at[mine],
+                v["rmse_e"][mine],
                 s=60,
                 facecolors="none",
                 edgecolors="k",
@@ -436,8 +433,8 @@ def _narrative(cfg: AdaptiveConfig, seeds, table, retrain, fails, order, kept, b
         if rt.max_error is None and rt.max_error_rate is None
         else f"||e|| <= {rt.max_error}, ||de/dt|| <= {rt.max_error_rate}"
     )
-    guard = "on" if rt.deployment.guard else "off"
-    if rt.deployment.guard:
+    guard = f"`{rt.deployment.guard}`"
+    if rt.deployment.guard != "none":
         guard += f" (kept the running DNN in {sum(kept.values())} of {len(retrain)} retrainings)"
     settled = ", ".join(
         f"{r.case} {r.rmse_e_settled:.3g}" for r in table[table["dnn"] == "DNN1"].itertuples()

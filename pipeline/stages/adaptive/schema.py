@@ -21,6 +21,10 @@ LATENCIES = ("paper", "measured")
 # what W_hat becomes when a retrained DNN is deployed: keep (paper-literal, W_hat is a
 # continuous state of Theorem 4.1) or reset (the retrained network's output layer)
 W_HAT_MODES = ("keep", "reset")
+# ours: judge a retrained DNN on the rows measured since its retraining started (never
+# trained on): none | error (its estimate must beat the running one there) | slope (it must
+# change the error system's state Jacobian there by less than the gain k)
+GUARDS = ("none", "error", "slope")
 STATES = 2  # n of (4-18)
 FEATURES = 9  # L of Figure 4-2 (last hidden layer + bias): used for size estimates only
 MAX_SEEDS = 1000
@@ -64,9 +68,7 @@ class DeploymentConfig:
     """What happens when a retrained DNN is ready (docs/deviations/ch4.md, "Deployment")."""
 
     w_hat: str = "keep"  # one of W_HAT_MODES
-    # ours: deploy only if the new DNN's drift estimate beats the running one's on the rows
-    # measured since the retraining started (data the training never saw)
-    guard: bool = False
+    guard: str = "none"  # one of GUARDS
 
 
 @dataclass
@@ -100,6 +102,8 @@ class RetrainingConfig:
                 yield f"reference.{i}", f"end must be after start (got {r.start} -> {r.end})"
         if self.deployment.w_hat not in W_HAT_MODES:
             yield "deployment.w_hat", f"must be one of {W_HAT_MODES} (got {self.deployment.w_hat!r})"
+        if self.deployment.guard not in GUARDS:
+            yield "deployment.guard", f"must be one of {GUARDS} (got {self.deployment.guard!r})"
 
 
 @dataclass

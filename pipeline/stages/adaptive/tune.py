@@ -3,25 +3,27 @@
 Runs stage ``adaptive`` (and its inputs, through the stage store) on the TUNING seeds
 (``adaptive.tuning_seeds``, disjoint from the reported ones) for every design of the
 grid: data gate (none | ||e|| <= 0.2 and ||de/dt|| <= 5), LM goal (1e-3, the paper's |
-1e-4), W_hat at deployment (keep, the paper's | reset) and the deployment guard (off |
-on). Prints one markdown row per design and the chosen one:
+1e-4), W_hat at deployment (keep, the paper's | reset) and the deployment guard (none, as
+the paper | error | slope, see ``pipeline.sim.adaptive.Policy``). Prints one markdown row
+per design and the chosen one:
 
     .venv/bin/python -m pipeline.stages.adaptive.tune            # the table in docs/deviations/ch4.md
     .venv/bin/python -m pipeline.stages.adaptive.tune experiment=smoke --only paper
 
-The choice (:func:`choose`): fewest failed runs, then fewest runs where the DNN
-ordering DNN1 > DNN2 > DNN3 fails, then fewest departures from the paper's settings,
-then the lowest mean RMSE e of DNN3. Extra arguments are Hydra overrides applied to
-every design.
+The choice (:func:`choose`): fewest runs (seed x case) that miss a goal of the issue,
+i.e. that fail (max ||e|| after the settle time above the threshold) or where the
+ordering DNN1 > DNN2 > DNN3 does not hold; then fewest departures from the paper's
+settings; then the lowest mean RMSE e of DNN3. Extra arguments are Hydra overrides
+applied to every design.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import math
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,8 +32,8 @@ CONF = Path(__file__).resolve().parents[3] / "conf"
 GATES = {"none": (None, None), "0.2/5": (0.2, 5.0)}  # max ||e||, max ||de/dt|| (1/s)
 GOALS = (1e-3, 1e-4)
 W_HAT = ("keep", "reset")
-GUARD = (False, True)
-PAPER = ("none", 1e-3, "keep", False)  # section 4.5: no gate, goal 1e-3, W_hat continuous, no guard
+GUARD = ("none", "error", "slope")
+PAPER = ("none", 1e-3, "keep", "none")  # section 4.5: no gate, goal 1e-3, W_hat continuous, no guard
 
 
 @dataclass(frozen=True)
@@ -39,16 +41,14 @@ class Design:
     gate: str
     goal: float
     w_hat: str
-    guard: bool
+    guard: str
 
     @property
     def name(self) -> str:
         return (
             "paper"
             if self.departures == 0
-            else (
-                f"gate {self.gate}, goal {self.goal:g}, {self.w_hat}, guard {'on' if self.guard else 'off'}"
-            )
+            else (f"gate {self.gate}, goal {self.goal:g}, {self.w_hat}, guard {self.guard}")
         )
 
     @property
@@ -64,7 +64,7 @@ class Design:
             f"adaptive.retraining.max_error_rate={null(rate)}",
             f"drift_pretrain.lm.goal={self.goal!r}",
             f"adaptive.retraining.deployment.w_hat={self.w_hat}",
-            f"adaptive.retraining.deployment.guard={str(self.guard).lower()}",
+            f"adaptive.retraining.deployment.guard={self.guard}",
         ]
 
 
@@ -89,6 +89,7 @@ def score(
         out[f"ordered_{case}"] = int(g["ordered"].sum())
     out["failed"] = int(seeds["failed"].sum())
     out["unordered"] = int((~seeds["ordered"]).sum())
+    out["missed"] = int((seeds["failed"] | ~seeds["ordered"]).sum())
     for dnn, g in df.groupby("dnn"):
         out[f"mean_{dnn}"] = float(g["rmse_e"].mean())
     out["median_abs_log"] = float(table["abs_log_ratio"].median())
@@ -98,13 +99,13 @@ def score(
 
 
 def choose(results: list[tuple[Design, dict[str, Any]]]) -> Design:
-    """Fewest failures, then fewest unordered runs, then closest to the paper's settings,
+    """Fewest runs that fail or miss the DNN ordering, then closest to the paper's settings,
     then the lowest mean RMSE e of the last DNN."""
 
     def key(item):
         d, s = item
         last = s.get("mean_DNN3", math.inf)
-        return (s["failed"], s["unordered"], d.departures, last if math.isfinite(last) else math.inf)
+        return (s["missed"], d.departures, last if math.isfinite(last) else math.inf)
 
     return min(results, key=key)[0]
 
@@ -113,12 +114,13 @@ def markdown(results: list[tuple[Design, dict[str, Any]]], chosen: Design, cases
     head = [
         "design",
         "departures",
+        "runs missing a goal",
         *[f"failed {c}" for c in cases],
         *[f"ordered {c}" for c in cases],
         "guard kept",
         "mean RMSE e DNN1 / DNN2 / DNN3",
         "median abs log(ours/paper)",
-        "wall s",
+        "stage wall s",
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for d, s in results:
@@ -127,9 +129,10 @@ def markdown(results: list[tuple[Design, dict[str, Any]]], chosen: Design, cases
         cells = [
             name,
             str(d.departures),
+            f"{s['missed']}/{s['runs']}",
             *[f"{s[f'failed_{c}']}/{runs}" for c in cases],
             *[f"{s[f'ordered_{c}']}/{runs}" for c in cases],
-            f"{s['guard_kept']}/{s['retrainings']}" if d.guard else "-",
+            f"{s['guard_kept']}/{s['retrainings']}" if d.guard != "none" else "-",
             " / ".join(f"{s.get(f'mean_DNN{j}', math.nan):.3g}" for j in (1, 2, 3)),
             f"{s['median_abs_log']:.2f}",
             f"{s['wall_s']:.0f}",
@@ -167,8 +170,8 @@ def main(argv: list[str] | None = None) -> int:
         with initialize_config_dir(config_dir=str(CONF), version_base=None):
             cfg = compose("config", overrides=overrides)
         experiment = OmegaConf.select(cfg, "hydra.runtime.choices.experiment", default=None) or "paper"
-        start = time.perf_counter()
-        res = run(cfg, experiment)["adaptive"]
+        with contextlib.redirect_stdout(sys.stderr):  # the runner's timing table
+            res = run(cfg, experiment)["adaptive"]
         ad = validate(AdaptiveConfig, cfg.adaptive, "adaptive")
         paper = OmegaConf.to_container(cfg.paper, resolve=True)
         s = score(
@@ -177,10 +180,10 @@ def main(argv: list[str] | None = None) -> int:
             ad.evaluation.fail_error,
             paper,
         )
-        s["wall_s"] = time.perf_counter() - start if not res.cached else res.wall_s
+        s["wall_s"] = res.wall_s if not res.cached else res.manifest.get("wall_s", math.nan)
         results.append((d, s))
         print(
-            f"{d.name}: failed {s['failed']}, unordered {s['unordered']} of {s['runs']} runs",
+            f"{d.name}: failed {s['failed']}, unordered {s['unordered']}, missed {s['missed']}/{s['runs']}",
             file=sys.stderr,
             flush=True,
         )
