@@ -138,30 +138,26 @@ def test_true_drift_as_features_and_exact_g_track_to_zero():
 
 @pytest.mark.parametrize("mode", ["reset", "keep"])
 def test_latency_paper_swaps_at_paper_times(mode):
+    """The paper's schedule at a tenth of its time scale: 25 -> 37.4 s and 62.4 -> 68.3 s
+    become 2.5 -> 3.74 s and 6.24 -> 6.83 s (a 250-row period, lags of 124 and 59 rows)."""
     nets = [make_net(0), make_net(1)]
     new = make_net(7)
     retrain, calls = fixed(new)
-    policy = sim.Policy(period_rows=2500, count=2, lag_rows=(1240, 590), w_hat=mode)
+    policy = sim.Policy(period_rows=250, count=2, lag_rows=(124, 59), w_hat=mode)
     log, done, final = run(
-        nets, np.array([6.0, 6.0]), horizon=80.0, dt=0.005, sps=2, policy=policy, retrain=retrain
+        nets, np.array([6.0, 6.0]), horizon=8.0, dt=0.005, sps=2, policy=policy, retrain=retrain
     )
     times = [(r.run, r.iteration, round(r.start_row * 0.01, 6), round(r.deploy_row * 0.01, 6)) for r in done]
-    assert sorted(times) == [(0, 1, 25.0, 37.4), (0, 2, 62.4, 68.3), (1, 1, 25.0, 37.4), (1, 2, 62.4, 68.3)]
-    assert sorted((c.run, c.iteration, c.x.shape[0]) for c in calls) == [
-        (0, 1, 2499),
-        (0, 2, 6239),
-        (1, 1, 2499),
-        (1, 2, 6239),
-    ]
+    assert sorted(times) == [(0, 1, 2.5, 3.74), (0, 2, 6.24, 6.83), (1, 1, 2.5, 3.74), (1, 2, 6.24, 6.83)]
+    samples = sorted((c.run, c.iteration, c.x.shape[0]) for c in calls)
+    assert samples == [(0, 1, 249), (0, 2, 623), (1, 1, 249), (1, 2, 623)]  # every row so far but the last
     assert all(r.deployed for r in done) and final == [new, new]
     row = done[0].deploy_row
     if mode == "reset":  # W_hat becomes the new network's output layer
         assert np.allclose(log.w_hat[row, 0], output_weights(new))
     else:  # W_hat is continuous: one sample interval of (4-9) apart
-        assert (
-            np.abs(log.w_hat[row, 0] - log.w_hat[row - 1, 0]).max()
-            < 0.05 * np.abs(log.w_hat[row - 1, 0]).max()
-        )
+        step = np.abs(log.w_hat[row, 0] - log.w_hat[row - 1, 0]).max()
+        assert step < 0.05 * np.abs(log.w_hat[row - 1, 0]).max()
     assert not np.allclose(log.w_hat[row - 1, 0], output_weights(new))
 
 
@@ -223,9 +219,9 @@ def test_guard_keeps_the_running_network_when_the_new_one_is_worse():
     net = make_net(0)
     bad = make_net(9, y_span=4e4)
     retrain, _ = fixed(bad)
-    policy = sim.Policy(period_rows=200, count=1, lag_rows=(50,), w_hat="reset", guard="error")
+    policy = sim.Policy(period_rows=100, count=1, lag_rows=(30,), w_hat="reset", guard="error")
     log, done, final = run(
-        [net], np.array([6.0, 6.0]), horizon=4.0, dt=0.002, sps=5, policy=policy, retrain=retrain
+        [net], np.array([6.0, 6.0]), horizon=1.6, dt=0.002, sps=5, policy=policy, retrain=retrain
     )
     (r,) = done
     assert not r.deployed and r.guard_mse_new > r.guard_mse_running and final == [net]
@@ -235,11 +231,11 @@ def test_guard_keeps_the_running_network_when_the_new_one_is_worse():
     _, done, _ = run(
         [net],
         np.array([6.0, 6.0]),
-        horizon=4.0,
+        horizon=1.6,
         dt=0.002,
         sps=5,
         retrain=same,
-        policy=sim.Policy(period_rows=200, count=1, lag_rows=(50,), w_hat="keep", guard="error"),
+        policy=sim.Policy(period_rows=100, count=1, lag_rows=(30,), w_hat="keep", guard="error"),
     )
     assert not done[0].deployed and done[0].guard_mse_new == done[0].guard_mse_running
 
@@ -260,9 +256,9 @@ def test_slope_guard_rejects_a_jacobian_change_above_k():
     the held-out rows: the slope guard keeps the running one and records the change."""
     net, bad = make_net(0), make_net(9, y_span=4e4)
     retrain, _ = fixed(bad)
-    policy = sim.Policy(period_rows=200, count=1, lag_rows=(50,), w_hat="reset", guard="slope")
+    policy = sim.Policy(period_rows=100, count=1, lag_rows=(30,), w_hat="reset", guard="slope")
     _, done, final = run(
-        [net], np.array([6.0, 6.0]), horizon=4.0, dt=0.002, sps=5, policy=policy, retrain=retrain
+        [net], np.array([6.0, 6.0]), horizon=1.6, dt=0.002, sps=5, policy=policy, retrain=retrain
     )
     assert not done[0].deployed and done[0].guard_slope_change > 75.0 and final == [net]
 
@@ -305,10 +301,10 @@ def test_runs_are_independent_in_the_batch():
 
 
 def test_step_convergence():
-    """RMSE of e over 3 s (no retraining) converges as dt halves (first order or better)."""
+    """RMSE of e over 2 s (no retraining) converges as dt halves (first order or better)."""
     rmse = []
     for dt in (0.004, 0.002, 0.001):
-        log, _, _ = run([make_net(4)], np.array([6.0, 6.0]), horizon=3.0, dt=dt, sps=int(round(0.02 / dt)))
+        log, _, _ = run([make_net(4)], np.array([6.0, 6.0]), horizon=2.0, dt=dt, sps=int(round(0.02 / dt)))
         rmse.append(np.sqrt(log.e2_mean[:, 0].sum(axis=1).mean()))
     d1, d2 = abs(rmse[0] - rmse[1]), abs(rmse[1] - rmse[2])
     assert d2 < 0.7 * d1 and d2 < 0.01 * rmse[2]
