@@ -1,0 +1,8 @@
+# Seconds-long preset: a shorter exact shortlist and fewer draws (same world, same time budget).
+defaults: [paper, _self_]
+search:
+  shortlist: 12
+ompl:
+  rrt_iterations: 100
+draws: 20
+coverage_points: 20
