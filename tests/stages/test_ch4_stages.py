@@ -341,3 +341,13 @@ def test_heavy_libraries_stay_out_of_registration():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_tuning_table_replaces_only_the_marked_lines(tmp_path):
+    doc = tmp_path / "ch4.md"
+    doc.write_text("intro\n<!-- tune: begin -->\nold\n<!-- tune: end -->\noutro\n")
+    tune.write_between(doc, "| new |")
+    assert doc.read_text() == "intro\n<!-- tune: begin -->\n| new |\n<!-- tune: end -->\noutro\n"
+    (tmp_path / "bare.md").write_text("no markers")
+    with pytest.raises(SystemExit, match="markers"):
+        tune.write_between(tmp_path / "bare.md", "x")

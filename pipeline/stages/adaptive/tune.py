@@ -7,7 +7,7 @@ grid: data gate (none | ||e|| <= 0.2 and ||de/dt|| <= 5), LM goal (1e-3, the pap
 the paper | error | slope, see ``pipeline.sim.adaptive.Policy``). Prints one markdown row
 per design and the chosen one:
 
-    .venv/bin/python -m pipeline.stages.adaptive.tune            # the table in docs/deviations/ch4.md
+    .venv/bin/python -m pipeline.stages.adaptive.tune --reported --write docs/deviations/ch4.md
     .venv/bin/python -m pipeline.stages.adaptive.tune experiment=smoke --only paper
 
 The choice (:func:`choose`): fewest runs (seed x case) that miss a goal of the issue,
@@ -141,14 +141,9 @@ def markdown(results: list[tuple[Design, dict[str, Any]]], chosen: Design, cases
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument(
-        "--only", nargs="*", default=None, help="design names to run (e.g. paper); default: the grid"
-    )
-    ap.add_argument("overrides", nargs="*", help="Hydra overrides applied to every design")
-    args = ap.parse_args(argv)
-
+def evaluate(design: Design, seeds: str, extra: list[str]) -> tuple[dict[str, Any], list[int], list[str]]:
+    """Run stage ``adaptive`` (inputs through the store) for ``design`` on the seed list
+    ``seeds`` (``tuning_seeds`` or ``reported_seeds``); its score, the seeds and the cases."""
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
@@ -157,39 +152,78 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.runner import run
     from pipeline.stages.adaptive.schema import AdaptiveConfig
 
-    designs = [d for d in grid() if args.only is None or d.name in args.only]
+    overrides = ["target=adaptive", "tracking=none", f"adaptive.seeds=${{adaptive.{seeds}}}"]
+    with initialize_config_dir(config_dir=str(CONF), version_base=None):
+        cfg = compose("config", overrides=[*overrides, *design.overrides(), *extra])
+    experiment = OmegaConf.select(cfg, "hydra.runtime.choices.experiment", default=None) or "paper"
+    with contextlib.redirect_stdout(sys.stderr):  # the runner's timing table
+        res = run(cfg, experiment)["adaptive"]
+    ad = validate(AdaptiveConfig, cfg.adaptive, "adaptive")
+    s = score(
+        read_json(res.path / "rmse.json"),
+        read_json(res.path / "retraining.json"),
+        ad.evaluation.fail_error,
+        OmegaConf.to_container(cfg.paper, resolve=True),
+    )
+    s["wall_s"] = res.wall_s if not res.cached else res.manifest.get("wall_s", math.nan)
+    print(
+        f"{design.name} on {seeds}: failed {s['failed']}, unordered {s['unordered']}, "
+        f"missed {s['missed']}/{s['runs']}",
+        file=sys.stderr,
+        flush=True,
+    )
+    return s, list(ad.seeds), list(ad.cases)
+
+
+def write_between(doc: Path, text: str, tag: str = "tune") -> None:
+    """Replace the lines between ``<!-- {tag}: begin -->`` and ``<!-- {tag}: end -->`` of ``doc``."""
+    begin, end = f"<!-- {tag}: begin -->", f"<!-- {tag}: end -->"
+    old = doc.read_text()
+    if begin not in old or end not in old:
+        raise SystemExit(f"{doc}: no {begin} ... {end} markers")
+    head, rest = old.split(begin, 1)
+    doc.write_text(f"{head}{begin}\n{text}\n{end}{rest.split(end, 1)[1]}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument(
+        "--only", nargs="*", default=None, help="design names to run (e.g. paper); default: the grid"
+    )
+    ap.add_argument(
+        "--reported",
+        action="store_true",
+        help="then run the chosen and the paper's design on the reported seeds (a check, never a choice)",
+    )
+    ap.add_argument(
+        "--write", type=Path, default=None, help="put the tables between the markers of this file"
+    )
+    ap.add_argument("overrides", nargs="*", help="Hydra overrides applied to every design")
+    args = ap.parse_args(argv)
+
     results = []
-    for d in designs:
-        overrides = [
-            "target=adaptive",
-            "tracking=none",
-            "adaptive.seeds=${adaptive.tuning_seeds}",
-            *d.overrides(),
-            *args.overrides,
-        ]
-        with initialize_config_dir(config_dir=str(CONF), version_base=None):
-            cfg = compose("config", overrides=overrides)
-        experiment = OmegaConf.select(cfg, "hydra.runtime.choices.experiment", default=None) or "paper"
-        with contextlib.redirect_stdout(sys.stderr):  # the runner's timing table
-            res = run(cfg, experiment)["adaptive"]
-        ad = validate(AdaptiveConfig, cfg.adaptive, "adaptive")
-        paper = OmegaConf.to_container(cfg.paper, resolve=True)
-        s = score(
-            read_json(res.path / "rmse.json"),
-            read_json(res.path / "retraining.json"),
-            ad.evaluation.fail_error,
-            paper,
-        )
-        s["wall_s"] = res.wall_s if not res.cached else res.manifest.get("wall_s", math.nan)
+    for d in (d for d in grid() if args.only is None or d.name in args.only):
+        s, tuning, cases = evaluate(d, "tuning_seeds", args.overrides)
         results.append((d, s))
-        print(
-            f"{d.name}: failed {s['failed']}, unordered {s['unordered']}, missed {s['missed']}/{s['runs']}",
-            file=sys.stderr,
-            flush=True,
-        )
     chosen = choose(results)
-    print(f"\nTuning seeds {ad.tuning_seeds}; chosen: {chosen.name}\n")
-    print(markdown(results, chosen, ad.cases))
+    out = [f"Tuning seeds {tuning}; chosen: **{chosen.name}**.", "", markdown(results, chosen, cases)]
+    if args.reported:
+        paper = next(d for d in grid() if d.departures == 0)
+        check = []
+        for d in dict.fromkeys([chosen, paper]):
+            s, reported, cases = evaluate(d, "reported_seeds", args.overrides)
+            check.append((d, s))
+        out += [
+            "",
+            f"The same columns on the reported seeds {reported} (computed after the choice, "
+            "never used for it):",
+            "",
+            markdown(check, chosen, cases),
+        ]
+    text = "\n".join(out)
+    print(text)
+    if args.write:
+        write_between(args.write, text)
     return 0
 
 
