@@ -374,7 +374,7 @@ def _fig_phase(x, xd, bounds, title):
 
 def _fig_seeds(rows: pd.DataFrame, loop: dict[str, Any], paper: dict[str, Any], fail_error: float):
     """Top: RMSE e per DNN for every seed (first seed ringed), the paper's value; bottom:
-    ||e||(t) over the seeds (median and worst) with the failure threshold."""
+    ||e||(t) over the seeds (median and pointwise max) with the failure threshold."""
     ref = paper_table(paper)
     cases = [str(c) for c in loop["cases"]]
     fig, axes = plotting.figure(2, len(cases), size=(3.2 * len(cases), 6.0), squeeze=False)
@@ -407,7 +407,7 @@ def _fig_seeds(rows: pd.DataFrame, loop: dict[str, Any], paper: dict[str, Any], 
         ax2 = axes[1, c]
         en = loop["e_norm"][:, :, c]
         ax2.semilogy(loop["t"], np.median(en, axis=1), lw=0.8, color="C0", label="median over seeds")
-        ax2.semilogy(loop["t"], en.max(axis=1), lw=0.6, color="C3", label="worst seed")
+        ax2.semilogy(loop["t"], en.max(axis=1), lw=0.6, color="C3", label="max over seeds")
         ax2.axhline(fail_error, color="k", ls=":", lw=0.8, label="failure threshold")
         ax2.set(xlabel="time (s)", ylabel="||e||" if c == 0 else None)
     handles = {lab: h for ax in axes.ravel() for h, lab in zip(*ax.get_legend_handles_labels())}
@@ -537,8 +537,8 @@ def report(cfg: AdaptiveConfig, artifact: Path, paper: dict[str, Any]) -> Sectio
     figures["fig_4_seeds"] = _fig_seeds(rows, loop, paper, fail)
     captions["fig_4_seeds"] = (
         f"Table 4-1 over {len(loop['seeds'])} seeds: RMSE e per DNN (dots; seed {first} "
-        "ringed; red x: the paper), and ||e|| over time (median and worst seed) against the "
-        f"failure threshold {fail:g}."
+        "ringed; red x: the paper), and ||e|| over time (median and pointwise max over the "
+        f"seeds) against the failure threshold {fail:g}."
     )
     retrain_table = retrain.reindex(columns=RETRAIN_COLUMNS)
     n_seeds = len(loop["seeds"])
