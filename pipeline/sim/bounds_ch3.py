@@ -113,9 +113,18 @@ def error_bound_u(rhoh_sq: np.ndarray, tau: np.ndarray, p: BoundParams) -> np.nd
     return SQRT3 * np.sqrt(b4 * ex) + SQRT3 * (b5 * ex + p.beta6)
 
 
-def estimation_bound(tau: np.ndarray, p: BoundParams) -> np.ndarray:
-    """(3-76): bound on ||e~(t)||, t = t_i^u + tau."""
-    return np.sqrt(2 * p.eps / p.lambda_u * np.expm1(p.lambda_u * np.asarray(tau, dtype=float)))
+def estimation_bound(tau: np.ndarray, p: BoundParams, e0: np.ndarray | float = 0.0) -> np.ndarray:
+    """(3-76): bound on ||e~(t)||, t = t_i^u + tau, from ``||e~(t_i^u)|| = e0``.
+
+    The paper's reset map makes e0 = 0; a measured pose leaves e0 > 0, and the comparison
+    lemma on (3-74) then gives ``V(t) <= V(0) exp(lambda_u tau) + (eps/lambda_u)(exp(lambda_u tau) - 1)``,
+    i.e. ``sqrt(e0^2 exp(lambda_u tau) + (2 eps/lambda_u)(exp(lambda_u tau) - 1))`` (ours).
+    """
+    x = p.lambda_u * np.asarray(tau, dtype=float)
+    e0 = np.asarray(e0, dtype=float)
+    with np.errstate(over="ignore", invalid="ignore"):
+        grown = np.where(e0 > 0, e0 * e0 * np.exp(x), 0.0)
+    return np.sqrt(grown + 2 * p.eps / p.lambda_u * np.expm1(x))
 
 
 def beta7(rhoh_sq: np.ndarray, p: BoundParams) -> np.ndarray:
@@ -124,15 +133,20 @@ def beta7(rhoh_sq: np.ndarray, p: BoundParams) -> np.ndarray:
     return SQRT3 * (np.sqrt(b4) + b5 + p.beta6)
 
 
-def max_dwell(rhoh_sq: np.ndarray, p: BoundParams) -> tuple[np.ndarray, np.ndarray]:
+def max_dwell(rhoh_sq: np.ndarray, p: BoundParams, e0: np.ndarray | float = 0.0
+              ) -> tuple[np.ndarray, np.ndarray]:
     """(3-72): longest admissible loss of feedback after a departure, and whether it exists.
 
-    Not certifiable when beta_7 >= e_M: then (3-77) fails already at tau = 0.
+    ``e0 = ||e~(t_i^u)||``: (3-77) with :func:`estimation_bound` from e0 gives
+    ``(1/lambda_u) ln(((e_M - beta_7)^2 + 2 eps/lambda_u) / (e0^2 + 2 eps/lambda_u))``, which is
+    (3-72) at e0 = 0. Not certifiable when ``beta_7 + e0 >= e_M``: then (3-77) fails at tau = 0.
     """
     b7 = beta7(rhoh_sq, p)
-    ok = b7 < p.e_M
+    e0 = np.asarray(e0, dtype=float)
+    ok = b7 + e0 < p.e_M
     gap = np.where(ok, p.e_M - b7, 0.0)
-    bound = np.log1p(p.lambda_u / (2 * p.eps) * gap ** 2) / p.lambda_u
+    floor = 2 * p.eps / p.lambda_u
+    bound = np.log1p((gap ** 2 - e0 ** 2) / (e0 ** 2 + floor)) / p.lambda_u
     return np.where(ok, bound, np.inf), ok
 
 
@@ -152,3 +166,37 @@ def min_dwell(rho_sq: np.ndarray, p: BoundParams) -> tuple[np.ndarray, np.ndarra
         ratio = np.where(ok & (num > 0), num / max(den, 1e-300), 0.0)
         bound = np.maximum(2 / p.lambda_e * np.log(np.where(ratio > 0, ratio, 1.0)), 0.0)
     return np.where(ok, bound, np.inf), ok
+
+
+# ----------------------------------------------------------------------------- measurement error
+# The error budget of the vision-in-the-loop stage (ours; docs/deviations/ch3.md): feedback is a
+# measured pose at period h, each correction leaving ||e~|| <= eps_m, so between corrections and
+# at a departure ||e~|| <= e_bar(eps_m) (3-76 from eps_m over h).
+
+
+def sampled_error_bound(eps_m: np.ndarray | float, h: float, p: BoundParams) -> np.ndarray:
+    """e_bar: bound on ||e~|| up to ``h`` s after a correction that left ||e~|| <= ``eps_m``."""
+    return estimation_bound(h, p, eps_m)
+
+
+def measurement_budget(e_bar: np.ndarray | float, h: float, p: BoundParams) -> np.ndarray:
+    """The largest eps_m with :func:`sampled_error_bound` ``<= e_bar`` (0 where none is)."""
+    x = p.lambda_u * h
+    room = np.asarray(e_bar, dtype=float) ** 2 - 2 * p.eps / p.lambda_u * np.expm1(x)
+    return np.sqrt(np.maximum(room, 0.0) * np.exp(-x))
+
+
+def departure_budget(rhoh_sq: np.ndarray, gap: np.ndarray, p: BoundParams) -> np.ndarray:
+    """The largest ``||e~(t_i^u)||`` for which a loss of feedback lasting ``gap`` s keeps
+    (3-77) <= e_M (the (3-72) condition with that initial error); 0 where none is."""
+    b7 = beta7(rhoh_sq, p)
+    floor = 2 * p.eps / p.lambda_u
+    room = (np.maximum(p.e_M - b7, 0.0) ** 2 + floor) * np.exp(-p.lambda_u * np.asarray(gap, float)) - floor
+    return np.sqrt(np.maximum(room, 0.0))
+
+
+def arrival_budget(rho_sq: np.ndarray, duration: np.ndarray, p: BoundParams) -> np.ndarray:
+    """The largest ||e~|| at a departure, ``duration`` s after the arrival, for which
+    ``||e|| <= (3-54) + ||e~||`` stays within e_T (the (3-78)/(3-79) goal with a measured pose):
+    ``e_T - (3-54)(duration)``, clipped at 0."""
+    return np.maximum(p.e_T - error_bound_a(np.asarray(rho_sq, float), np.asarray(duration, float), p), 0.0)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -411,7 +412,8 @@ class Plant:
 class Mode:
     """Per-draw parameters of the active subsystem (fixed between switches): delta_d's
     (alpha, rate, eps) of (3-44)/(3-45) and the gains ``k_i = base_i + gain kappa_i^2``
-    ((3-46)/(3-47) while phi = a, the constants k_ie^ while phi = u)."""
+    ((3-46)/(3-47) while phi = a, the constants k_ie^ while phi = u). ``continuous``: the
+    estimate follows the true state while phi = a (exact state feedback)."""
 
     fb: Arr
     alpha: Arr
@@ -422,30 +424,33 @@ class Mode:
     gain: Arr
     all_fb: bool
     all_u: bool
+    continuous: bool = True
 
     @classmethod
-    def of(cls, fb: Arr, cp: ControllerParams) -> Mode:
+    def of(cls, fb: Arr, cp: ControllerParams, continuous: bool = True) -> Mode:
         return cls(fb=fb, alpha=np.where(fb, cp.alpha0, cp.alpha2), rate=np.where(fb, cp.alpha1, cp.alpha3),
                    eps=np.where(fb, cp.eps1, cp.eps2), k1=np.where(fb, cp.k_s, cp.k1_hat),
                    k2=np.where(fb, cp.k_s, cp.k2_hat), gain=np.where(fb, 2 * cp.k_n2, 0.0),
-                   all_fb=bool(np.all(fb)), all_u=not np.any(fb))
+                   all_fb=bool(np.all(fb)), all_u=not np.any(fb), continuous=continuous)
 
     def first(self) -> Mode:
         """Draw 0's parameters as Python scalars (numpy scalar arithmetic is several times
         cheaper than on 1-element arrays, which is what a single run is made of)."""
         return Mode(fb=bool(self.fb[0]), alpha=float(self.alpha[0]), rate=float(self.rate[0]),
                     eps=float(self.eps[0]), k1=float(self.k1[0]), k2=float(self.k2[0]),
-                    gain=float(self.gain[0]), all_fb=self.all_fb, all_u=self.all_u)
+                    gain=float(self.gain[0]), all_fb=self.all_fb, all_u=self.all_u,
+                    continuous=self.continuous)
 
 
 def switched_rhs(x: Arr, q_d: Arr, v_d: Arr, d: Arr, mode: Mode, tau: Arr, cp: ControllerParams,
                  box: ProjectionBox) -> tuple[Arr, Arr, Arr, Arr]:
     """Right-hand side of the switched loop; ``x`` (8, N) = [q, q^, z_d] component-major.
 
-    The controller always acts on q^ (3-29): the reset map psi makes ``q^ = q`` at each
-    arrival and q^ moves with q while phi = a, so there ``e^ = e``; while phi = u, q^
-    follows the predictor (3-11). ``tau`` is the time since the last switch (it sets
-    delta_d). Returns (x', v_1, v_2, largest projection weight per draw).
+    The controller always acts on q^ (3-29). With exact state feedback (``mode.continuous``)
+    the reset map psi makes ``q^ = q`` at each arrival and q^ moves with q while phi = a,
+    so there ``e^ = e``; otherwise (sampled measurements) and while phi = u, q^ follows the
+    predictor (3-11). ``tau`` is the time since the last switch (it sets delta_d). Returns
+    (x', v_1, v_2, largest projection weight per draw).
     """
     thh = x[5]
     xe, ye, te = x[3] - q_d[0], x[4] - q_d[1], thh - q_d[2]
@@ -461,23 +466,95 @@ def switched_rhs(x: Arr, q_d: Arr, v_d: Arr, d: Arr, mode: Mode, tau: Arr, cp: C
     v1, v2, dzd1, dzd2 = dixon_control(w, z1, z2, xe, ye, c, s, zd1, zd2, delta, ddelta, k1, k2,
                                        v_d[0], v_d[1])
     out = np.empty_like(x)
-    cq, sq = (c, s) if mode.all_fb else (np.cos(x[2]), np.sin(x[2]))  # theta^ = theta while phi = a
+    exact = mode.all_fb and mode.continuous
+    cq, sq = (c, s) if exact else (np.cos(x[2]), np.sin(x[2]))  # theta^ = theta under exact feedback
     out[0] = v1 * cq + d[0]  # (3-1)
     out[1] = v1 * sq + d[1]
     out[2] = v2 + d[2]
     out[6], out[7] = dzd1, dzd2
-    if mode.all_fb:
+    if exact:
         out[3:6] = out[0:3]
         return out, v1, v2, np.zeros_like(v1)
     shape = (3,) + (1,) * (x.ndim - 1)
     proj, p = project(x[3:6], np.stack([v1 * c, v1 * s, v2]), box.lo.reshape(shape), box.hi.reshape(shape),
                       box.layer)
-    out[3:6] = np.where(mode.fb, out[0:3], proj)
+    out[3:6] = np.where(mode.fb, out[0:3], proj) if mode.continuous else proj
     return out, v1, v2, p.max(axis=0)
 
 
-EVENT_FIELDS = ("draw", "step", "t", "arrival", "region", "rho_sq", "e_norm", "bound", "certifiable")
+class Feedback(Protocol):
+    """Where the estimate q^ gets its corrections (the reset map psi of Section 3.2.3).
+
+    Called at every ``every``-th step start (a measurement instant ``m``) with the true
+    poses ``q`` (3, N), the estimates ``q_hat`` (3, N) and whether each draw is in a
+    feedback region (``inside``, and the ``region`` index); returns phi (N,) for the next
+    ``every`` steps (True: feedback available) and the corrected estimates. With
+    ``continuous`` the estimate also follows the true state between instants while phi = a
+    (exact state feedback; the paper's setting).
+    """
+
+    every: int
+    continuous: bool
+
+    def __call__(self, m: int, q: Arr, q_hat: Arr, inside: Arr, region: Arr) -> tuple[Arr, Arr]: ...
+
+
+@dataclass(frozen=True)
+class StateFeedback:
+    """The paper's feedback: the true state wherever q is in a region (Definition 3.1),
+    sampled at every step; psi sets q^ = q on arrival and q^ then moves with q."""
+
+    every: int = 1
+    continuous: bool = True
+
+    def __call__(self, m: int, q: Arr, q_hat: Arr, inside: Arr, region: Arr) -> tuple[Arr, Arr]:
+        return inside, np.where(inside, q, q_hat)
+
+
+def reset_map(q_hat: Arr, y: Arr, use: Arr) -> Arr:
+    """psi with a measured pose: ``q^ <- y`` where ``use`` (3, N poses, (N,) mask); the measured
+    heading (any branch) is moved to the branch of 2 pi nearest theta^ (q^ is continuous)."""
+    theta = y[2] + 2 * np.pi * np.round((q_hat[2] - y[2]) / (2 * np.pi))
+    return np.where(use, np.stack([y[0], y[1], theta]), q_hat)
+
+
+@dataclass(frozen=True)
+class FilterParams:
+    """The gated correction of the predictor (3-11) by measured poses (ours, a diagonal
+    Kalman-type filter): measurement variances ``r`` (x, y, theta), per-axis disturbance bounds
+    ``dbar`` (Assumption 3.1) that inflate the variance between instants, the speed bound ``c``
+    (3-74) that turns heading variance into position variance, and the innovation ``gate``
+    (in standard deviations)."""
+
+    r: np.ndarray
+    dbar: np.ndarray
+    c: float
+    gate: float
+
+
+def filter_update(q_hat: Arr, var: Arr, y: Arr, avail: Arr, elapsed: float, fp: FilterParams
+                  ) -> tuple[Arr, Arr, Arr]:
+    """One instant of the gated filter. ``var`` (3, N): variances of q^'s error; over
+    ``elapsed`` s they grow by ``(dbar_i elapsed)^2`` plus, in x and y, ``(c elapsed)^2 var_theta``
+    (a heading error turns into a position error at speed <= c). A measurement is used where
+    ``avail`` and its normalised innovation ``sum nu_i^2 / (var_i + r_i)`` is at most
+    ``gate^2``; then ``q^ += K nu`` with ``K_i = var_i / (var_i + r_i)`` (heading innovation
+    wrapped) and ``var_i <- (1 - K_i) var_i``. Returns (q^, var, used)."""
+    r = fp.r[:, None]
+    grown = var + (fp.dbar[:, None] * elapsed) ** 2
+    grown[:2] += (fp.c * elapsed) ** 2 * var[2]
+    nu = y - q_hat
+    nu[2] = np.angle(np.exp(1j * nu[2]))
+    s = grown + r
+    used = avail & ((nu * nu / s).sum(axis=0) <= fp.gate ** 2)
+    gain = np.where(used, grown / s, 0.0)
+    return q_hat + gain * nu, (1 - gain) * grown, used
+
+
+EVENT_FIELDS = ("draw", "step", "t", "arrival", "region", "rho_sq", "etilde", "e_norm", "bound",
+                "certifiable")
 WORST_FIELDS = ("rho_3_59", "rhohat_3_68", "e_3_54", "ehat_3_63", "etilde_3_76", "e_3_77")
+TRACE_FIELDS = ("zd_norm", "delta", "rho", "bound_rho", "bound_e", "bound_ehat", "bound_etilde")
 
 
 @dataclass
@@ -486,10 +563,11 @@ class LoopResult:
 
     ``events`` maps each of :data:`EVENT_FIELDS` to an array with one entry per switch
     (arrival: phi becomes a, carrying its (3-78) bound; departure: phi becomes u,
-    carrying its (3-72) bound; ``rho_sq`` is ||rho||^2 at the switch). ``worst`` maps each
-    of :data:`WORST_FIELDS` to the per-draw max over the run of observed/bound (0 where
-    the bound never applied). ``stats`` holds per-draw extremes for the audit; ``trace``
-    the recorded draw's signals at every step (T = steps + 1 rows).
+    carrying its (3-72) bound; ``rho_sq`` is ||rho||^2 and ``etilde`` ||e~|| just after the
+    switch's correction). ``worst`` maps each of :data:`WORST_FIELDS` to the per-draw max over
+    the run of observed/bound (0 where the bound never applied). ``stats`` holds per-draw
+    extremes for the audit and the tracking error's sum of squares; ``trace`` the recorded
+    draws' signals at every step (T = steps + 1 rows; a single recorded draw drops the draw axis).
     """
 
     t: Arr
@@ -499,13 +577,15 @@ class LoopResult:
     trace: dict[str, Arr] = field(default_factory=dict)
 
 
-def _chunk_statistics(xs: Arr, q_d: Arr, fb: Arr, tau: Arr, rho_sq: Arr, v1: Arr, cp: ControllerParams,
-                      bp: bnd.BoundParams, box: ProjectionBox) -> tuple[dict[str, Arr], dict[str, Arr]]:
+def _chunk_statistics(xs: Arr, q_d: Arr, fb: Arr, tau: Arr, rho_sq: Arr, et0: Arr, v1: Arr,
+                      cp: ControllerParams, bp: bnd.BoundParams, box: ProjectionBox
+                      ) -> tuple[dict[str, Arr], dict[str, Arr]]:
     """Bounds and audit signals for a block of steps at once (arrays are (steps, ..., N)).
 
-    ``xs`` (n, 8, N) are the states at the step starts, ``q_d`` (n, 3) the reference there.
-    Returns per-step signals (norms, bounds, delta_d, ||z_d||) and the ratios observed/bound
-    (0 where a bound does not apply).
+    ``xs`` (n, 8, N) are the states at the step starts, ``q_d`` (n, 3) the reference there,
+    ``et0`` ||e~|| at the last switch (the initial condition of (3-76)). Returns per-step
+    signals (norms, bounds, delta_d, ||z_d||) and the ratios observed/bound (0 where a bound
+    does not apply).
     """
     qd = q_d[:, :, None]
     e_n = np.sqrt(((xs[:, 0:3] - qd) ** 2).sum(axis=1))
@@ -516,7 +596,7 @@ def _chunk_statistics(xs: Arr, q_d: Arr, fb: Arr, tau: Arr, rho_sq: Arr, v1: Arr
     b_rho = np.where(fb, bnd.rho_bound(rho_sq, tau, bp), bnd.rho_hat_bound(rho_sq, tau, bp))
     b_e = bnd.error_bound_a(rho_sq, tau, bp)
     b_eh = bnd.error_bound_u(rho_sq, tau, bp)
-    b_et = bnd.estimation_bound(tau, bp)
+    b_et = bnd.estimation_bound(tau, bp, et0)
     u = ~fb
     ratios = {}
     moved = tau > 0  # at the switch instant (3-59), (3-68) hold with equality
@@ -529,22 +609,27 @@ def _chunk_statistics(xs: Arr, q_d: Arr, fb: Arr, tau: Arr, rho_sq: Arr, v1: Arr
     signals = {"zd_norm": np.hypot(xs[:, 6], xs[:, 7]), "delta": delta, "rho": rho, "bound_rho": b_rho,
                "bound_e": np.where(fb, b_e, np.nan),
                "bound_ehat": np.where(u, b_eh, np.nan), "bound_etilde": np.where(u, b_et, np.nan),
-               "outside": ~box.contains(np.moveaxis(xs[:, 0:3], 1, 0)), "v1_u": np.where(u, np.abs(v1), 0.0)}
+               "outside": ~box.contains(np.moveaxis(xs[:, 0:3], 1, 0)), "v1_u": np.where(u, np.abs(v1), 0.0),
+               "e_norm": e_n, "etilde_norm": et_n}
     return signals, ratios
 
 
 def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams, plant: Plant,
-             disturbance: Callable[[Arr], Arr], record: int | None = 0, chunk: int = 250,
-             progress: Callable = lambda it: it) -> LoopResult:
+             disturbance: Callable[[Arr], Arr], record: int | Sequence[int] | None = 0, chunk: int = 250,
+             progress: Callable = lambda it: it, feedback: Feedback | None = None) -> LoopResult:
     """Run the switched closed loop (3-1), (3-29), (3-11), psi for a batch of draws.
 
     ``q0`` is (N, 3); ``disturbance(t)`` maps times (C,) to d (N, C, 3). Fixed-step RK4
-    with ``dt = 2 ref.h`` (the reference grid holds the RK stage times). phi is sampled
-    at the start of each step and held over it, so switch times lie on the grid. The
-    bounds (3-54), (3-63), (3-76) and (3-77) = (3-63) + (3-76) are evaluated at every step
-    start from the composite errors stored at the last switch (in blocks of ``chunk``
-    steps, which also sets how much disturbance is drawn at once).
+    with ``dt = 2 ref.h`` (the reference grid holds the RK stage times). ``feedback``
+    (default :class:`StateFeedback`, the paper's) is consulted at every ``feedback.every``-th
+    step start; phi and the correction it returns hold until the next, so switch times
+    lie on the grid. The bounds (3-54), (3-63), (3-76) (from the ||e~|| left at the last
+    switch) and (3-77) = (3-63) + (3-76) are evaluated at every step start from the
+    composite errors stored at the last switch (in blocks of ``chunk`` steps, which also
+    sets how much disturbance is drawn at once). ``record``: the draw (or draws) whose
+    signals are kept at every step.
     """
+    feedback = feedback if feedback is not None else StateFeedback()
     q0 = np.asarray(q0, dtype=float)
     N, dt = len(q0), 2 * ref.h
     steps = (len(ref.t) - 1) // 2
@@ -552,19 +637,22 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
     x = np.concatenate([q0.T, q0.T, np.zeros((2, N))])
     qd, vd = ref.q_d.T.copy(), ref.v_d.T.copy()
     fb = np.zeros(N, dtype=bool)
-    mode = Mode.of(fb, cp)
+    mode = Mode.of(fb, cp, feedback.continuous)
     mode_1 = mode.first()
-    t_sw, rho_sq = np.zeros(N), np.zeros(N)
+    t_sw, rho_sq, et0 = np.zeros(N), np.zeros(N), np.zeros(N)
     worst = {n: np.zeros(N) for n in WORST_FIELDS}
     stats = {"v1_max_u": np.zeros(N), "proj_max": np.zeros(N), "outside_box_steps": np.zeros(N, dtype=int),
-             "zd_norm_dev": np.zeros(N)}
+             "zd_norm_dev": np.zeros(N), "e_sq_sum": np.zeros(N), "e_max": np.zeros(N),
+             "etilde_max": np.zeros(N), "fb_steps": np.zeros(N, dtype=int)}
     events: dict[str, list[Arr]] = {f: [] for f in EVENT_FIELDS}
-    trace = ({"q": np.empty((T, 3)), "q_hat": np.empty((T, 3)), "phi": np.empty(T, dtype=bool),
-              "v": np.empty((T, 2)), "zd_norm": np.empty(T), "delta": np.empty(T), "bound_e": np.empty(T),
-              "bound_ehat": np.empty(T), "bound_etilde": np.empty(T), "rho": np.empty(T),
-              "bound_rho": np.empty(T)} if record is not None else {})
+    single = isinstance(record, (int, np.integer))
+    rec = np.atleast_1d(np.asarray([] if record is None else record, dtype=int))
+    R = len(rec)
+    trace = ({"q": np.empty((T, R, 3)), "q_hat": np.empty((T, R, 3)), "phi": np.empty((T, R), dtype=bool),
+              "v": np.empty((T, R, 2)), **{name: np.empty((T, R)) for name in TRACE_FIELDS}} if R else {})
     buf_x, buf_v = np.empty((chunk, 8, N)), np.empty((chunk, 2, N))
-    buf_tau, buf_rho, buf_fb = np.empty((chunk, N)), np.empty((chunk, N)), np.empty((chunk, N), dtype=bool)
+    buf_tau, buf_rho, buf_et0 = np.empty((chunk, N)), np.empty((chunk, N)), np.empty((chunk, N))
+    buf_fb = np.empty((chunk, N), dtype=bool)
     dc, base = np.zeros((3, 0, N)), 0
 
     def rhs(xs: Arr, i: int, ts: Arr) -> tuple[Arr, Arr, Arr, Arr]:
@@ -577,19 +665,22 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
 
     def flush(k0: int, n: int) -> None:
         sig, ratios = _chunk_statistics(buf_x[:n], ref.q_d[2 * k0: 2 * (k0 + n): 2], buf_fb[:n], buf_tau[:n],
-                                        buf_rho[:n], buf_v[:n, 0], cp, bp, plant.box)
+                                        buf_rho[:n], buf_et0[:n], buf_v[:n, 0], cp, bp, plant.box)
         for name, r in ratios.items():
             np.maximum(worst[name], r.max(axis=0), out=worst[name])
-        dev = np.abs(sig["zd_norm"] - sig["delta"]).max(axis=0)
-        np.maximum(stats["zd_norm_dev"], dev, out=stats["zd_norm_dev"])
-        np.maximum(stats["v1_max_u"], sig["v1_u"].max(axis=0), out=stats["v1_max_u"])
+        for name, value in (("zd_norm_dev", np.abs(sig["zd_norm"] - sig["delta"])), ("v1_max_u", sig["v1_u"]),
+                            ("e_max", sig["e_norm"]), ("etilde_max", sig["etilde_norm"])):
+            np.maximum(stats[name], value.max(axis=0), out=stats[name])
         stats["outside_box_steps"] += sig["outside"].sum(axis=0)
-        if record is not None:
-            rows, r = slice(k0, k0 + n), record
-            trace["q"][rows], trace["q_hat"][rows] = buf_x[:n, 0:3, r], buf_x[:n, 3:6, r]
-            trace["phi"][rows], trace["v"][rows] = buf_fb[:n, r], buf_v[:n, :, r]
-            for name in ("zd_norm", "delta", "rho", "bound_rho", "bound_e", "bound_ehat", "bound_etilde"):
-                trace[name][rows] = sig[name][:, r]
+        stats["e_sq_sum"] += (sig["e_norm"] ** 2).sum(axis=0)
+        stats["fb_steps"] += buf_fb[:n].sum(axis=0)
+        if R:
+            rows = slice(k0, k0 + n)
+            trace["q"][rows], trace["q_hat"][rows] = buf_x[:n, 0:3, rec].transpose(0, 2, 1), \
+                buf_x[:n, 3:6, rec].transpose(0, 2, 1)
+            trace["phi"][rows], trace["v"][rows] = buf_fb[:n, rec], buf_v[:n, :, rec].transpose(0, 2, 1)
+            for name in TRACE_FIELDS:
+                trace[name][rows] = sig[name][:, rec]
 
     for k in progress(range(T)):
         i0, row = 2 * k, k % chunk
@@ -597,34 +688,38 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
             base = i0
             dc = np.ascontiguousarray(disturbance(ref.t[base: base + 2 * chunk + 1]).transpose(2, 1, 0))
         t = ref.t[i0]
-        inside, region = region_membership(x[0], x[1], plant.centers, plant.radius)
-        switched = (inside != fb) if k else np.ones(N, dtype=bool)
+        if k % feedback.every == 0:
+            inside, region = region_membership(x[0], x[1], plant.centers, plant.radius)
+            phi, x[3:6] = feedback(k // feedback.every, x[0:3], x[3:6], inside, region)
+            switched = (phi != fb) if k else np.ones(N, dtype=bool)
+        else:
+            switched = np.zeros(N, dtype=bool)
         if switched.any():
-            fb = inside
-            mode = Mode.of(fb, cp)
+            fb = phi
+            mode = Mode.of(fb, cp, feedback.continuous)
             mode_1 = mode.first()
-            arrive = switched & fb
-            x[3:6] = np.where(arrive, x[0:3], x[3:6])  # reset map psi: q^ <- q
             c, s = np.cos(x[5]), np.sin(x[5])
             w, z1, z2 = to_auxiliary(x[3] - qd[0, i0], x[4] - qd[1, i0], x[5] - qd[2, i0], c, s)
             zd1, zd2 = reinit_zd(z1, z2, mode.alpha + mode.eps)  # (3-40)
             x[6] = np.where(switched, zd1, x[6])
             x[7] = np.where(switched, zd2, x[7])
             r2 = w ** 2 + (x[6] - z1) ** 2 + (x[7] - z2) ** 2
+            et = np.sqrt(((x[0:3] - x[3:6]) ** 2).sum(axis=0))
             rho_sq = np.where(switched, r2, rho_sq)
+            et0 = np.where(switched, et, et0)
             t_sw = np.where(switched, t, t_sw)
             idx = np.flatnonzero(switched)
             b_min, ok_min = bnd.min_dwell(r2[idx], bp)
-            b_max, ok_max = bnd.max_dwell(r2[idx], bp)
+            b_max, ok_max = bnd.max_dwell(r2[idx], bp, et[idx])
             arr = fb[idx]
             e_sw = np.sqrt(((x[0:3, idx] - qd[:, i0, None]) ** 2).sum(axis=0))
-            values = (idx, np.full(idx.size, k), np.full(idx.size, t), arr, region[idx], r2[idx], e_sw,
-                      np.where(arr, b_min, b_max), np.where(arr, ok_min, ok_max))
+            values = (idx, np.full(idx.size, k), np.full(idx.size, t), arr, region[idx], r2[idx], et[idx],
+                      e_sw, np.where(arr, b_min, b_max), np.where(arr, ok_min, ok_max))
             for name, val in zip(EVENT_FIELDS, values):
                 events[name].append(np.asarray(val))
         tau = t - t_sw
         k1, v1, v2, p1 = rhs(x, i0, tau)
-        buf_x[row], buf_tau[row], buf_rho[row], buf_fb[row] = x, tau, rho_sq, fb
+        buf_x[row], buf_tau[row], buf_rho[row], buf_et0[row], buf_fb[row] = x, tau, rho_sq, et0, fb
         buf_v[row, 0], buf_v[row, 1] = v1, v2
         if row == chunk - 1 or k == steps:
             flush(k - row, row + 1)
@@ -636,4 +731,6 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
         x = x + dt / 6 * (k1 + 2 * k2[0] + 2 * k3[0] + k4[0])
         np.maximum(stats["proj_max"], np.maximum.reduce([p1, k2[3], k3[3], k4[3]]), out=stats["proj_max"])
     ev = {f: np.concatenate(v) if v else np.zeros(0) for f, v in events.items()}
+    if single:
+        trace = {name: a[:, 0] for name, a in trace.items()}
     return LoopResult(t=ref.t[::2].copy(), events=ev, worst=worst, stats=stats, trace=trace)

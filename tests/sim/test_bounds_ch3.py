@@ -73,3 +73,35 @@ def test_estimation_bound_solves_the_comparison_ode():
     dv = np.gradient(v, tau)
     np.testing.assert_allclose(dv[5:-5], P.lambda_u * v[5:-5] + P.eps, rtol=1e-4)
     assert b[0] == 0.0
+
+
+def test_a_nonzero_initial_estimation_error_grows_and_shortens_the_max_dwell():
+    """(3-76) from e~(t_i^u) = e0 solves V' = lambda_u V + eps with V(0) = e0^2 / 2; e0 = 0 is (3-76)."""
+    tau = np.linspace(0, 3, 3001)
+    b = bnd.estimation_bound(tau, P, 0.05)
+    v = b ** 2 / 2
+    np.testing.assert_allclose(np.gradient(v, tau)[5:-5], P.lambda_u * v[5:-5] + P.eps, rtol=1e-4)
+    assert b[0] == pytest.approx(0.05)
+    np.testing.assert_array_equal(bnd.estimation_bound(tau, P, 0.0), bnd.estimation_bound(tau, P))
+    rhoh_sq = np.full(3, 0.01)
+    e0 = np.array([0.0, 0.05, 0.2])
+    bound, ok = bnd.max_dwell(rhoh_sq, P, e0)
+    assert ok.all() and np.all(np.diff(bound) < 0)
+    np.testing.assert_allclose(bound[0], bnd.max_dwell(rhoh_sq[:1], P)[0][0], rtol=1e-12)
+    lhs = bnd.beta7(rhoh_sq, P) + bnd.estimation_bound(bound, P, e0)  # (3-77) is tight at the bound
+    np.testing.assert_allclose(lhs, P.e_M, rtol=1e-10)
+    gap = P.e_M - bnd.beta7(0.01, P)
+    assert not bnd.max_dwell(np.array([0.01]), P, np.array([gap]))[1][0]
+
+
+def test_error_budgets_invert_the_bounds():
+    rhoh_sq, gap = np.array([0.01, 0.05]), np.array([2.0, 3.0])
+    e0 = bnd.departure_budget(rhoh_sq, gap, P)
+    np.testing.assert_allclose(bnd.max_dwell(rhoh_sq, P, e0)[0], gap, rtol=1e-9)
+    assert bnd.departure_budget(np.array([0.01]), np.array([50.0]), P)[0] == 0.0  # too long a gap
+    for eps_m in (0.0, 0.01, 0.2):
+        e_bar = bnd.sampled_error_bound(eps_m, 0.1, P)
+        assert bnd.measurement_budget(e_bar, 0.1, P) == pytest.approx(eps_m, abs=1e-12)
+    rho_sq, dur = np.array([0.02, 0.5]), np.array([3.0, 3.0])
+    room = bnd.arrival_budget(rho_sq, dur, P)
+    np.testing.assert_allclose(bnd.error_bound_a(rho_sq, dur, P) + room, P.e_T)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline.sim import nonholonomic as nh
-from pipeline.sim.bounds_ch3 import BoundParams
+from pipeline.sim.bounds_ch3 import BoundParams, max_dwell
 from pipeline.sim.disturbance import sinusoid_disturbance
 from pipeline.sim.unicycle import unicycle_rhs
 
@@ -192,3 +192,60 @@ def test_the_tour_passes_each_landmark_at_the_offset_on_its_left(landmarks, orde
 
 def test_a_zero_pass_offset_keeps_the_landmarks_as_corners():
     np.testing.assert_array_equal(nh.tour_waypoints(WP, [0, 2, 3], 0.0, 0.5, 1.5), WP[[0, 2, 3]])
+
+
+@dataclasses.dataclass
+class SampledTruth:
+    """Measured pose = true pose (plus a fixed offset) every ``every`` steps, in the regions."""
+
+    every: int = 5
+    offset: tuple = (0.0, 0.0, 0.0)
+    continuous: bool = False
+
+    def __call__(self, m, q, q_hat, inside, region):
+        y = q + np.array(self.offset)[:, None]
+        return inside, nh.reset_map(q_hat, y, inside)
+
+
+def test_sampled_feedback_resets_at_instants_and_the_bounds_start_from_the_measured_error(ref):
+    dist = sinusoid_disturbance(np.random.default_rng(0), 2, 3, DBAR)
+    q0 = np.tile(ref.q_d[0] + np.array([0.05, -0.05, 0.05]), (2, 1))
+    exact = nh.simulate(ref, q0, CP, BP, nh.Plant(WP, 0.8, BOX), dist, record=[0, 1])
+    sampled = nh.simulate(ref, q0, CP, BP, nh.Plant(WP, 0.8, BOX), dist, record=[0, 1],
+                          feedback=SampledTruth(offset=(0.02, 0.0, 0.0)))
+    assert exact.trace["q"].shape == (len(exact.t), 2, 3)
+    et = np.linalg.norm(sampled.trace["q"] - sampled.trace["q_hat"], axis=2)
+    phi = sampled.trace["phi"]
+    instants = np.arange(len(sampled.t)) % 5 == 0
+    assert np.allclose(et[instants & phi[:, 0], 0], 0.02)  # each correction leaves the measurement error
+    assert et[~instants & phi[:, 0], 0].max() > 0.02  # the predictor drifts between instants
+    ev = sampled.events
+    dep = ~ev["arrival"]
+    assert np.all(ev["etilde"][dep] > 0.019) and np.all(exact.events["etilde"] == 0)
+    assert np.all(ev["step"] % 5 == 0)  # switches only at measurement instants
+    for name in ("ehat_3_63", "etilde_3_76", "e_3_77"):  # rigorous with the measured e~(t_i^u)
+        assert sampled.worst[name].max() <= 1 + 1e-4, name
+    # (3-72) with e~(t_i^u) > 0 allows less time than the paper's (3-72)
+    paper, ok = max_dwell(ev["rho_sq"][dep], BP)
+    assert ok.all() and np.all(ev["bound"][dep] < paper)
+
+
+def test_reset_map_keeps_the_estimate_heading_continuous():
+    q_hat = np.array([[0.0, 1.0], [0.0, 1.0], [4 * np.pi + 0.1, -0.2]])
+    y = np.array([[0.5, 2.0], [0.5, 2.0], [0.05, 3.0]])
+    out = nh.reset_map(q_hat, y, np.array([True, False]))
+    np.testing.assert_allclose(out[:, 0], [0.5, 0.5, 4 * np.pi + 0.05])
+    np.testing.assert_array_equal(out[:, 1], q_hat[:, 1])
+
+
+def test_the_filter_gates_implausible_measurements_and_shrinks_its_variance():
+    fp = nh.FilterParams(r=np.array([0.01, 0.01, 0.02]) ** 2, dbar=DBAR, c=0.8, gate=3.0)
+    q_hat = np.zeros((3, 3))
+    var = np.full((3, 3), 0.01 ** 2)
+    y = np.array([[0.01, 0.5, 0.01], [0.0, 0.0, 0.0], [0.01, 0.0, 2 * np.pi + 0.01]])  # draw 1: 0.5 m off
+    out, var2, used = nh.filter_update(q_hat, var, y, np.array([True, True, True]), 0.1, fp)
+    assert used.tolist() == [True, False, True]
+    np.testing.assert_array_equal(out[:, 1], q_hat[:, 1])
+    assert np.all(var2[:, [0, 2]] < var[:, [0, 2]]) and np.all(var2[:, 1] > var[:, 1])  # grown, not corrected
+    np.testing.assert_allclose(out[2], [0.01 * var2[2, 0] / fp.r[2], 0.0, 0.01 * var2[2, 2] / fp.r[2]])
+    np.testing.assert_allclose(out[:, 0], out[:, 2])  # a heading innovation is wrapped
