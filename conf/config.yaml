@@ -11,6 +11,7 @@ defaults:
   - optional nonholonomic: ${experiment}
   - optional landmarks: ${experiment}
   - optional localizer: ${experiment}
+  - optional vision_loop: ${experiment}
   - optional drift_data: ${experiment}
   - optional drift_pretrain: ${experiment}
   - optional adaptive: ${experiment}

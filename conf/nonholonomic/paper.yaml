@@ -11,7 +11,7 @@ reference:                # exploration tour (3-6)-(3-9), Remark 3.1
   order: [0, 1, 2, 3, 4]  # landmark visiting order; a closed tour, one lap = 5 arrivals
   pass_offset_m: 0.5      # m, closest approach to each landmark, landmark on the left (the camera
                           # side, mount yaw +90 deg): the tour never drives through a pillar
-  speed: 0.6              # m/s, v_d1 (constant); the offset lengthens the gaps, 0.6 keeps (3-72)
+  speed: 0.7              # m/s, v_d1 (constant): keeps the camera's loss-of-view gaps within (3-72)
   omega_peak: 1.5         # rad/s, peak v_d2 of the C^1 raised-cosine turns (Assumption 3.5)
   alpha_peak: 4.0         # rad/s^2, peak v_d2' of a turn: a slight bend lasts long enough to stay below
   laps: 1.04              # one tour, then ~2 s back in F_1 (past its (3-78) minimum)

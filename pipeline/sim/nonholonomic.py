@@ -11,6 +11,7 @@ theta^); ``(w, z_1, z_2)`` are the transformed errors (3-16)/(3-17).
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -400,12 +401,15 @@ class ControllerParams:
 
 @dataclass(frozen=True)
 class Plant:
-    """The world the loop runs in: feedback discs F_j (Assumption 3.2) and the predictor's
-    projection set."""
+    """The world the loop runs in: feedback discs F_j (Assumption 3.2), the predictor's
+    projection set and, optionally, the walls ``arena`` ((2, 2): x and y lower, upper): a
+    draw whose position leaves them (or whose state stops being finite) is lost and stays
+    where it was."""
 
     centers: np.ndarray
     radius: float
     box: ProjectionBox
+    arena: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -521,10 +525,10 @@ def reset_map(q_hat: Arr, y: Arr, use: Arr) -> Arr:
 @dataclass(frozen=True)
 class FilterParams:
     """The gated correction of the predictor (3-11) by measured poses (ours, a diagonal
-    Kalman-type filter): measurement variances ``r`` (x, y, theta), per-axis disturbance bounds
-    ``dbar`` (Assumption 3.1) that inflate the variance between instants, the speed bound ``c``
-    (3-74) that turns heading variance into position variance, and the innovation ``gate``
-    (in standard deviations)."""
+    Kalman-type filter): measurement variances ``r`` (x, y, theta; (3,) or per draw (3, N)),
+    per-axis disturbance bounds ``dbar`` (Assumption 3.1) that widen the spread between
+    instants, the speed bound ``c`` (3-74) that turns heading spread into position spread,
+    and the innovation ``gate`` (in standard deviations)."""
 
     r: np.ndarray
     dbar: np.ndarray
@@ -534,15 +538,19 @@ class FilterParams:
 
 def filter_update(q_hat: Arr, var: Arr, y: Arr, avail: Arr, elapsed: float, fp: FilterParams
                   ) -> tuple[Arr, Arr, Arr]:
-    """One instant of the gated filter. ``var`` (3, N): variances of q^'s error; over
-    ``elapsed`` s they grow by ``(dbar_i elapsed)^2`` plus, in x and y, ``(c elapsed)^2 var_theta``
-    (a heading error turns into a position error at speed <= c). A measurement is used where
+    """One instant of the gated filter. ``var`` (3, N): variances of q^'s error. Over
+    ``elapsed`` s the standard deviations grow as the worst case of (3-53) does, linearly:
+    by ``dbar_i elapsed`` (a bounded disturbance is a drift, not white noise) plus, in x and
+    y, ``c elapsed sd_theta`` (a heading error turns into a position error at speed <= c).
+    A measurement is used where
     ``avail`` and its normalised innovation ``sum nu_i^2 / (var_i + r_i)`` is at most
     ``gate^2``; then ``q^ += K nu`` with ``K_i = var_i / (var_i + r_i)`` (heading innovation
     wrapped) and ``var_i <- (1 - K_i) var_i``. Returns (q^, var, used)."""
-    r = fp.r[:, None]
-    grown = var + (fp.dbar[:, None] * elapsed) ** 2
-    grown[:2] += (fp.c * elapsed) ** 2 * var[2]
+    r = fp.r.reshape(3, -1)
+    sd = np.sqrt(var)
+    sd_theta = sd[2] + fp.dbar[2] * elapsed
+    grown = np.stack([(sd[0] + fp.dbar[0] * elapsed + fp.c * elapsed * sd_theta) ** 2,
+                      (sd[1] + fp.dbar[1] * elapsed + fp.c * elapsed * sd_theta) ** 2, sd_theta ** 2])
     nu = y - q_hat
     nu[2] = np.angle(np.exp(1j * nu[2]))
     s = grown + r
@@ -643,7 +651,7 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
     worst = {n: np.zeros(N) for n in WORST_FIELDS}
     stats = {"v1_max_u": np.zeros(N), "proj_max": np.zeros(N), "outside_box_steps": np.zeros(N, dtype=int),
              "zd_norm_dev": np.zeros(N), "e_sq_sum": np.zeros(N), "e_max": np.zeros(N),
-             "etilde_max": np.zeros(N), "fb_steps": np.zeros(N, dtype=int)}
+             "etilde_max": np.zeros(N), "fb_steps": np.zeros(N, dtype=int), "lost_step": np.full(N, -1)}
     events: dict[str, list[Arr]] = {f: [] for f in EVENT_FIELDS}
     single = isinstance(record, (int, np.integer))
     rec = np.atleast_1d(np.asarray([] if record is None else record, dtype=int))
@@ -682,54 +690,65 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
             for name in TRACE_FIELDS:
                 trace[name][rows] = sig[name][:, rec]
 
-    for k in progress(range(T)):
-        i0, row = 2 * k, k % chunk
-        if row == 0:
-            base = i0
-            dc = np.ascontiguousarray(disturbance(ref.t[base: base + 2 * chunk + 1]).transpose(2, 1, 0))
-        t = ref.t[i0]
-        if k % feedback.every == 0:
-            inside, region = region_membership(x[0], x[1], plant.centers, plant.radius)
-            phi, x[3:6] = feedback(k // feedback.every, x[0:3], x[3:6], inside, region)
-            switched = (phi != fb) if k else np.ones(N, dtype=bool)
-        else:
-            switched = np.zeros(N, dtype=bool)
-        if switched.any():
-            fb = phi
-            mode = Mode.of(fb, cp, feedback.continuous)
-            mode_1 = mode.first()
-            c, s = np.cos(x[5]), np.sin(x[5])
-            w, z1, z2 = to_auxiliary(x[3] - qd[0, i0], x[4] - qd[1, i0], x[5] - qd[2, i0], c, s)
-            zd1, zd2 = reinit_zd(z1, z2, mode.alpha + mode.eps)  # (3-40)
-            x[6] = np.where(switched, zd1, x[6])
-            x[7] = np.where(switched, zd2, x[7])
-            r2 = w ** 2 + (x[6] - z1) ** 2 + (x[7] - z2) ** 2
-            et = np.sqrt(((x[0:3] - x[3:6]) ** 2).sum(axis=0))
-            rho_sq = np.where(switched, r2, rho_sq)
-            et0 = np.where(switched, et, et0)
-            t_sw = np.where(switched, t, t_sw)
-            idx = np.flatnonzero(switched)
-            b_min, ok_min = bnd.min_dwell(r2[idx], bp)
-            b_max, ok_max = bnd.max_dwell(r2[idx], bp, et[idx])
-            arr = fb[idx]
-            e_sw = np.sqrt(((x[0:3, idx] - qd[:, i0, None]) ** 2).sum(axis=0))
-            values = (idx, np.full(idx.size, k), np.full(idx.size, t), arr, region[idx], r2[idx], et[idx],
-                      e_sw, np.where(arr, b_min, b_max), np.where(arr, ok_min, ok_max))
-            for name, val in zip(EVENT_FIELDS, values):
-                events[name].append(np.asarray(val))
-        tau = t - t_sw
-        k1, v1, v2, p1 = rhs(x, i0, tau)
-        buf_x[row], buf_tau[row], buf_rho[row], buf_et0[row], buf_fb[row] = x, tau, rho_sq, et0, fb
-        buf_v[row, 0], buf_v[row, 1] = v1, v2
-        if row == chunk - 1 or k == steps:
-            flush(k - row, row + 1)
-        if k == steps:
-            break
-        k2 = rhs(x + dt / 2 * k1, i0 + 1, tau + dt / 2)
-        k3 = rhs(x + dt / 2 * k2[0], i0 + 1, tau + dt / 2)
-        k4 = rhs(x + dt * k3[0], i0 + 2, tau + dt)
-        x = x + dt / 6 * (k1 + 2 * k2[0] + 2 * k3[0] + k4[0])
-        np.maximum(stats["proj_max"], np.maximum.reduce([p1, k2[3], k3[3], k4[3]]), out=stats["proj_max"])
+    # a draw that leaves the arena may overflow before it is found lost and frozen
+    quiet = (np.errstate(over="ignore", invalid="ignore") if plant.arena is not None
+             else contextlib.nullcontext())
+    with quiet:
+        for k in progress(range(T)):
+            i0, row = 2 * k, k % chunk
+            if row == 0:
+                base = i0
+                dc = np.ascontiguousarray(disturbance(ref.t[base: base + 2 * chunk + 1]).transpose(2, 1, 0))
+            t = ref.t[i0]
+            if k % feedback.every == 0:
+                inside, region = region_membership(x[0], x[1], plant.centers, plant.radius)
+                inside &= stats["lost_step"] < 0
+                phi, x[3:6] = feedback(k // feedback.every, x[0:3], x[3:6], inside, region)
+                switched = (phi != fb) if k else np.ones(N, dtype=bool)
+            else:
+                switched = np.zeros(N, dtype=bool)
+            if switched.any():
+                fb = phi
+                mode = Mode.of(fb, cp, feedback.continuous)
+                mode_1 = mode.first()
+                c, s = np.cos(x[5]), np.sin(x[5])
+                w, z1, z2 = to_auxiliary(x[3] - qd[0, i0], x[4] - qd[1, i0], x[5] - qd[2, i0], c, s)
+                zd1, zd2 = reinit_zd(z1, z2, mode.alpha + mode.eps)  # (3-40)
+                x[6] = np.where(switched, zd1, x[6])
+                x[7] = np.where(switched, zd2, x[7])
+                r2 = w ** 2 + (x[6] - z1) ** 2 + (x[7] - z2) ** 2
+                et = np.sqrt(((x[0:3] - x[3:6]) ** 2).sum(axis=0))
+                rho_sq = np.where(switched, r2, rho_sq)
+                et0 = np.where(switched, et, et0)
+                t_sw = np.where(switched, t, t_sw)
+                idx = np.flatnonzero(switched)
+                b_min, ok_min = bnd.min_dwell(r2[idx], bp)
+                b_max, ok_max = bnd.max_dwell(r2[idx], bp, et[idx])
+                arr = fb[idx]
+                e_sw = np.sqrt(((x[0:3, idx] - qd[:, i0, None]) ** 2).sum(axis=0))
+                values = (idx, np.full(idx.size, k), np.full(idx.size, t), arr, region[idx], r2[idx], et[idx],
+                          e_sw, np.where(arr, b_min, b_max), np.where(arr, ok_min, ok_max))
+                for name, val in zip(EVENT_FIELDS, values):
+                    events[name].append(np.asarray(val))
+            tau = t - t_sw
+            k1, v1, v2, p1 = rhs(x, i0, tau)
+            buf_x[row], buf_tau[row], buf_rho[row], buf_et0[row], buf_fb[row] = x, tau, rho_sq, et0, fb
+            buf_v[row, 0], buf_v[row, 1] = v1, v2
+            if row == chunk - 1 or k == steps:
+                flush(k - row, row + 1)
+            if k == steps:
+                break
+            k2 = rhs(x + dt / 2 * k1, i0 + 1, tau + dt / 2)
+            k3 = rhs(x + dt / 2 * k2[0], i0 + 1, tau + dt / 2)
+            k4 = rhs(x + dt * k3[0], i0 + 2, tau + dt)
+            x_new = x + dt / 6 * (k1 + 2 * k2[0] + 2 * k3[0] + k4[0])
+            if plant.arena is not None:
+                gone = ~np.isfinite(x_new).all(axis=0) | np.any((x_new[:2].T < plant.arena[0]) |
+                                                                (x_new[:2].T > plant.arena[1]), axis=1)
+                stats["lost_step"] = np.where(gone & (stats["lost_step"] < 0), k + 1, stats["lost_step"])
+                x_new[:, stats["lost_step"] >= 0] = x[:, stats["lost_step"] >= 0]
+            x = x_new
+            np.maximum(stats["proj_max"], np.maximum.reduce([p1, k2[3], k3[3], k4[3]]), out=stats["proj_max"])
     ev = {f: np.concatenate(v) if v else np.zeros(0) for f, v in events.items()}
     if single:
         trace = {name: a[:, 0] for name, a in trace.items()}

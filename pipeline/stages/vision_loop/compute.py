@@ -1,0 +1,199 @@
+"""Stage ``vision_loop``, compute side: the chapter-3 switched loop closed by the camera.
+
+The unicycle (3-1) runs the exploration tour of stage ``nonholonomic`` (same controller,
+predictor, bounds and code: :func:`pipeline.sim.nonholonomic.simulate`) in the landmark
+world of stage ``landmarks``; its feedback is a camera measurement at
+``measurement_rate_hz`` where the robot is in a feedback region with the landmark in
+view, from the ``localizer`` stage's checkpoints (or the true pose, or the true pose plus
+the localizer's measured tour errors). All combinations run in one batch on the same
+disturbance draws (:mod:`pipeline.stages.vision_loop.measure`).
+
+Artifacts: ``trace.npz`` (draw 0 of every combination), ``events.parquet``,
+``rows.parquet`` (per-row worst ratios and statistics), ``measurements.parquet``,
+``frames.npz`` (camera frames at region entries), ``combos.json``, ``loop.parquet`` and
+``budget.parquet`` (the two result tables), ``metrics.json``; ``timing.json`` (wall
+times, kept out of the tables).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pipeline.errors import DataError
+from pipeline.runtime import Runtime
+from pipeline.sim import nonholonomic as nh
+from pipeline.sim.unicycle import wrap_angle
+from pipeline.stage import StageContext
+from pipeline.stages.nonholonomic import compute as loop
+from pipeline.stages.vision_loop import interim
+from pipeline.stages.vision_loop.measure import CameraFeedback, Combo, MeasurementLog
+from pipeline.stages.vision_loop.schema import CAMERA_VARIANTS, VisionLoopConfig
+from pipeline.stages.vision_loop.tables import budget_table, interval_ordinals, loop_table
+
+CHECKPOINTS = "checkpoints.json"
+
+
+def check_world(localizer_dir: Path, world: interim.World, landmarks_dir: Path) -> dict:
+    """The localizer's checkpoints, if they were trained for this world and camera (the
+    landmark layout and intrinsics of the ``landmarks`` artifact); else a DataError naming
+    the file."""
+    info = interim.load_checkpoints(localizer_dir)
+    source = localizer_dir / CHECKPOINTS
+    if not np.allclose(np.asarray(info["landmarks"], float), np.asarray(world.spec.landmarks, float)):
+        raise DataError(f"{source}: trained for landmarks {info['landmarks']}, but {landmarks_dir} renders "
+                        f"{[list(p) for p in world.spec.landmarks]}")
+    trained = info.get("intrinsics")
+    if trained is not None and trained != world.intrinsics:
+        raise DataError(f"{source}: trained for camera {trained}, but {landmarks_dir} has {world.intrinsics}")
+    return info
+
+
+def select_checkpoints(cfg: VisionLoopConfig, entries: list[dict], source: Path) -> dict[str, list[dict]]:
+    """Per camera variant, its checkpoints: the lowest validation position error (``best``) or all."""
+    out = {}
+    for v in sorted(set(cfg.variants) & set(CAMERA_VARIANTS) | {cfg.noise_variant}):
+        mine = sorted((e for e in entries if e["variant"] == v), key=lambda e: e["seed"])
+        if not mine:
+            raise DataError(f"{source}: no checkpoint of variant {v!r} (vision_loop.variants needs it)")
+        out[v] = mine if cfg.checkpoints == "all" else [min(mine, key=lambda e: e["val_median_position_m"])]
+    return out
+
+
+def tour_errors(pred: pd.DataFrame, variant: str, seed: int) -> np.ndarray:
+    """The localizer's (x, y, theta) errors on the ``tour`` condition (heading wrapped), (M, 3)."""
+    p = pred[(pred["condition"] == "tour") & (pred["variant"] == variant) & (pred["seed"] == seed)]
+    return np.stack([p["pred_x"] - p["x"], p["pred_y"] - p["y"], wrap_angle(p["pred_theta"] - p["theta"])],
+                    axis=1)
+
+
+def measurement_sd(errors: np.ndarray, scale: float) -> np.ndarray:
+    """A robust per-axis spread of measurement errors (about 0, bias included): 1.4826 median |e_i|."""
+    return scale * 1.4826 * np.median(np.abs(errors), axis=0)
+
+
+def checkpoint_name(entry: dict) -> str:
+    return f"{entry['variant']}/seed{entry['seed']}"
+
+
+def combinations(cfg: VisionLoopConfig, ckpts: dict[str, list[dict]]) -> list[Combo]:
+    """Variant x estimator (x checkpoint), in config order."""
+    out = []
+    for v in cfg.variants:
+        names = [checkpoint_name(e) for e in ckpts[v]] if v in CAMERA_VARIANTS else [""]
+        out += [Combo(v, est, name) for est in cfg.estimators for name in names]
+    return out
+
+
+def _predictor(localizer_dir: Path, ckpts: dict[str, list[dict]], runtime: Runtime | None):
+    """``predict(checkpoint_name, images)`` with every checkpoint loaded once (one forward pass
+    per call, so a pose does not depend on how frames are batched)."""
+    import torch
+
+    from models.localizer import load_localizer, predict_poses
+
+    if runtime is not None:
+        torch.set_num_threads(runtime.threads)
+    models = {checkpoint_name(e): load_localizer(localizer_dir / e["file"])
+              for es in ckpts.values() for e in es}
+    return lambda name, images: predict_poses(models[name], images, max(len(images), 1))
+
+
+def plant(cfg: VisionLoopConfig, world: interim.World) -> nh.Plant:
+    """The loop's plant inside the rendered world's walls (a draw that reaches them is lost)."""
+    lm = np.asarray(world.spec.landmarks, float)
+    walls = np.stack([lm.min(axis=0) - world.spec.wall_margin, lm.max(axis=0) + world.spec.wall_margin])
+    return dataclasses.replace(loop.plant(cfg.loop), arena=walls)
+
+
+def run(cfg: VisionLoopConfig, ctx: StageContext) -> dict[str, float]:
+    t_start = time.perf_counter()
+    lc, D = cfg.loop, cfg.montecarlo.draws
+    world = interim.load_world(ctx.inputs["landmarks"])
+    info = check_world(ctx.inputs["localizer"], world, ctx.inputs["landmarks"])
+    ckpts = select_checkpoints(cfg, info["checkpoints"], ctx.inputs["localizer"] / CHECKPOINTS)
+    pred = interim.load_predictions(ctx.inputs["localizer"])
+    combos = combinations(cfg, ckpts)
+    plan = ctx.inputs["planner"] / loop.PLAN if lc.reference.source == "planned" else None
+    ref = loop.desired_reference(lc, plan=plan)
+    steps = (len(ref.t) - 1) // 2
+    every = cfg.measure_every
+    instants = steps // every + 1
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 11]))
+    entries = {checkpoint_name(e): e for es in ckpts.values() for e in es}
+    errors = {name: tour_errors(pred, e["variant"], e["seed"]) for name, e in entries.items()}
+    noise_src = errors[checkpoint_name(ckpts[cfg.noise_variant][0])]
+    noise = noise_src[rng.integers(0, len(noise_src), (D, instants))]
+    sd = np.stack([measurement_sd(errors[c.checkpoint] if c.checkpoint else noise_src, cfg.filter.r_scale)
+                   for c in combos])
+    fp = nh.FilterParams(r=np.repeat(sd ** 2, D, axis=0).T, dbar=np.asarray(lc.disturbance.dbar, float),
+                         c=lc.bounds.c, gate=cfg.filter.gate)
+    appearance = world.draw_appearance(int(np.random.SeedSequence([cfg.seed, 12]).generate_state(1)[0]),
+                                       D * instants, cfg.appearance)
+    dist = loop.disturbances(lc, D)
+    dist = dist.take(np.tile(np.arange(D), len(combos)))
+    q0 = np.tile(ref.q_d[0] + np.asarray(lc.initial_error, float), (len(combos) * D, 1))
+    recorded = [c * D for c in range(len(combos))]
+    workers = ctx.runtime.workers if ctx.runtime is not None else 1
+    predict = _predictor(ctx.inputs["localizer"], ckpts, ctx.runtime)
+    ctx.log.info("vision loop: %d combinations x %d draws, %d measurement instants, %d render workers",
+                 len(combos), D, instants, workers)
+    bar = ctx.progress(total=instants, desc="vision_loop", unit="instant")
+    t0 = time.perf_counter()
+    with interim.FramePool(world, workers) as pool:
+        fb = CameraFeedback(every=every, dt=lc.dt, combos=combos, draws=D, world=world, render=pool.render,
+                            predict=predict, appearance=appearance, instants=instants, noise=noise,
+                            filter_params=fp, keep_rows=set(recorded), progress=bar.update)
+        res = nh.simulate(ref, q0, loop.controller_params(lc), loop.bound_params(lc), plant(cfg, world), dist,
+                          record=recorded, feedback=fb)
+    bar.close()
+    wall = time.perf_counter() - t0
+    return write(cfg, ctx.out, combos, ref, res, fb.log, every, {"loop_s": wall,
+                                                                 "stage_s": time.perf_counter() - t_start})
+
+
+def write(cfg: VisionLoopConfig, out: Path, combos: list[Combo], ref: nh.Reference, res: nh.LoopResult,
+          log: MeasurementLog, every: int, timing: dict[str, float]) -> dict[str, float]:
+    """The artifacts and metrics of a finished batch."""
+    D, lc = cfg.montecarlo.draws, cfg.loop
+    bp = loop.bound_params(lc)
+    t_end, steps = float(res.t[-1]), len(res.t) - 1
+    np.savez(out / "trace.npz", t=res.t, q_d=ref.q_d[::2], **res.trace)
+    events = pd.DataFrame({f: res.events[f] for f in nh.EVENT_FIELDS}).astype(
+        {"draw": int, "step": int, "arrival": bool, "region": int, "certifiable": bool})
+    events.to_parquet(out / "events.parquet", index=False)
+    per_row = pd.DataFrame({**res.worst, **res.stats})
+    per_row.to_parquet(out / "rows.parquet", index=False)
+    meas = pd.DataFrame(log.arrays()).astype({"row": int, "instant": int, "region": int, "used": bool})
+    meas.to_parquet(out / "measurements.parquet", index=False)
+    keys = sorted(log.frames)
+    np.savez_compressed(out / "frames.npz", row=np.array([k[0] for k in keys], int),
+                        region=np.array([k[1] for k in keys], int),
+                        instant=np.array([log.frames[k][0] for k in keys], int),
+                        images=np.stack([log.frames[k][1] for k in keys]) if keys else np.zeros((0, 1, 1, 3)),
+                        q=np.array([log.frames[k][2] for k in keys]).reshape(-1, 3),
+                        y=np.array([log.frames[k][3] for k in keys]).reshape(-1, 3))
+    (out / "combos.json").write_text(json.dumps([c.__dict__ for c in combos], indent=2))
+    ev = interval_ordinals(events, t_end)
+    ref_combo = next((i for i, c in enumerate(combos) if c.variant == "truth" and c.estimator == "reset"), 0)
+    budget = budget_table(ev, np.arange(ref_combo * D, (ref_combo + 1) * D), every * lc.dt, bp)
+    eps_star = float(budget["eps_star"].min()) if len(budget) else 0.0
+    table = loop_table(combos, D, ev, per_row, meas, t_end, steps, bp, eps_star)
+    table.to_parquet(out / "loop.parquet", index=False)
+    budget.to_parquet(out / "budget.parquet", index=False)
+    metrics = {"draws": float(D), "combinations": float(len(combos)), "eps_star": eps_star,
+               "measurements": float(len(meas)), "horizon_s": t_end}
+    for r in table.to_dict("records"):
+        key = f"{r['checkpoints'] or r['variant']}_{r['estimator']}".replace("/", "_")
+        metrics[f"{key}_rmse_e"] = r["rmse_e"]
+        metrics[f"{key}_dwell_violations"] = float(r["violations_(3-72)"] + r["violations_(3-78)"])
+        metrics[f"{key}_post_reset_p90"] = r["post_reset_etilde_p90"]
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
+    timing["realtime_factor_batch"] = t_end / timing["loop_s"]
+    (out / "timing.json").write_text(json.dumps(timing, indent=2, sort_keys=True))
+    return {**metrics, **timing}

@@ -1,0 +1,167 @@
+"""Stage `vision_loop` on the smoke preset: the real landmark world, untrained localizers."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from models.localizer import Localizer, LocalizerSpec, save_localizer
+from pipeline import runner
+from pipeline.config import validate
+from pipeline.errors import ConfigError, DataError
+from pipeline.runtime import Runtime
+from pipeline.stage import AUDIT_COLUMNS, StageContext
+from pipeline.stages.vision_loop import compute, present
+from pipeline.stages.vision_loop.schema import VisionLoopConfig
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def compose_smoke(*overrides: str):
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base=None):
+        return compose("config", overrides=["experiment=smoke", "tracking=none", *overrides])
+
+
+def smoke_config(*overrides: str) -> tuple[VisionLoopConfig, dict]:
+    cfg = compose_smoke(*overrides)
+    return (validate(VisionLoopConfig, cfg.vision_loop, "vision_loop"),
+            OmegaConf.to_container(cfg.paper, resolve=True))
+
+
+def fake_localizer(root: Path, landmarks: np.ndarray) -> None:
+    """A localizer artifact (today's layout) with untrained atloc / posenet checkpoints."""
+    root.mkdir(parents=True)
+    torch.manual_seed(0)
+    true = pd.DataFrame({"landmark": [0, 1, 2, 3], "x": [0.0, 3.0, 6.0, 4.5], "y": [-0.5, -0.5, -0.5, 3.0],
+                         "theta": [0.0, 0.0, 0.0, np.pi]})
+    pred = true.copy()
+    for k, v in enumerate(("atloc", "posenet")):
+        save_localizer(Localizer(LocalizerSpec(attention=v == "atloc", widths=(8, 16), feat_dim=16,
+                                               xy_mean=(3.0, 1.0))), root / v)
+        pd.DataFrame({"val_position_m": [2.0, 1.0 + k]}).to_csv(root / f"curves_{v}.csv", index=False)
+        pred[[f"{v}_x", f"{v}_y", f"{v}_theta"]] = true[["x", "y", "theta"]].to_numpy() + [0.05, -0.02, 0.03]
+    pred.to_parquet(root / "predictions.parquet", index=False)
+    pd.DataFrame({"landmark": np.arange(1, len(landmarks) + 1), "x": landmarks[:, 0],
+                  "y": landmarks[:, 1]}).to_csv(root / "landmarks.csv", index=False)
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory) -> dict[str, Path]:
+    tmp = tmp_path_factory.mktemp("vision_inputs")
+    results = runner.run(compose_smoke("target=landmarks", f"paths.data={tmp / 'data'}",
+                                       f"paths.outputs={tmp / 'out'}"), "smoke")
+    cfg, _ = smoke_config()
+    fake_localizer(tmp / "localizer", np.asarray(cfg.loop.landmarks, float))
+    return {"landmarks": results["landmarks"].path, "localizer": tmp / "localizer"}
+
+
+def run_stage(cfg: VisionLoopConfig, inputs: dict[str, Path], out: Path, workers: int = 1) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    ctx = StageContext(out=out, inputs=inputs, log=logging.getLogger("test"),
+                       progress=lambda it=None, **kw: _Bar(), runtime=Runtime(workers, 1, "cpu", 256))
+    return compute.run(cfg, ctx)
+
+
+class _Bar:
+    def update(self, n: int = 1) -> None:
+        return None
+
+    def close(self) -> None:
+        return None
+
+
+@pytest.fixture(scope="module")
+def smoke(inputs, tmp_path_factory):
+    cfg, paper = smoke_config()
+    out = tmp_path_factory.mktemp("vision_loop")
+    metrics = run_stage(cfg, inputs, out)
+    return cfg, out, metrics, present.report(cfg, out, paper)
+
+
+def test_smoke_tables_figures_and_audit(smoke):
+    cfg, out, metrics, sec = smoke
+    table = sec.tables["ch3_vision_loop"]
+    assert len(table) == 8 and set(table["variant"]) == set(cfg.variants)  # 4 variants x 2 estimators
+    truth = table[(table["variant"] == "truth") & (table["estimator"] == "reset")].iloc[0]
+    assert truth["post_reset_etilde_max"] == 0.0 and truth["measurements_used"] > 10
+    assert truth["violations_(3-72)"] == truth["violations_(3-78)"] == 0 and truth["lost_draws"] == 0
+    noisy = table[table["variant"] == "noisy_truth"]
+    assert np.allclose(noisy["measurement_error_p50"], np.sqrt(0.05 ** 2 + 0.02 ** 2 + 0.03 ** 2))  # fake's
+    budget = sec.tables["ch3_vision_budget"]
+    assert budget["interval"].iloc[-1].startswith("overall") and (budget["eps_star"] >= 0).all()
+    assert budget["eps_star"].iloc[-1] == metrics["eps_star"] == budget["eps_star"].iloc[:-1].min()
+    assert set(sec.figures) == {"fig_3_vision_traj", "fig_3_vision_errors", "fig_3_vision_frames",
+                                "fig_3_vision_montecarlo"}
+    assert list(sec.audit.columns)[:6] == list(AUDIT_COLUMNS)
+    assert "keep" in sec.markdown and "atloc" in sec.markdown
+    frames = np.load(out / "frames.npz")
+    assert frames["images"].shape[1:] == (32, 32, 3) and len(frames["row"]) >= 2
+
+
+def test_the_gate_rejects_an_untrained_localizer(smoke):
+    table = smoke[3].tables["ch3_vision_loop"].set_index(["variant", "estimator"])
+    assert table.loc[("atloc", "filtered"), "measurements_rejected"] > 0
+    assert table.loc[("atloc", "reset"), "measurements_rejected"] == 0  # psi uses every measurement
+
+
+def test_combinations_share_disturbances_and_noise(smoke):
+    out = smoke[1]
+    meas = pd.read_parquet(out / "measurements.parquet")
+    D = smoke[0].montecarlo.draws
+    first = meas[meas["instant"] == 0].set_index("row")["error"]
+    # at t_0 every combination is at the same pose; noisy_truth's two estimators draw the same noise
+    np.testing.assert_array_equal(first.loc[[6 * D, 6 * D + 1]].to_numpy(),
+                                  first.loc[[7 * D, 7 * D + 1]].to_numpy())
+
+
+def test_identical_artifacts_for_any_worker_count(inputs, tmp_path):
+    cfg, _ = smoke_config("vision_loop.montecarlo.draws=2", "vision_loop.loop.reference.laps=0.1")
+    run_stage(cfg, inputs, tmp_path / "one", workers=1)
+    run_stage(cfg, inputs, tmp_path / "two", workers=2)
+    for name in ("events.parquet", "measurements.parquet", "rows.parquet", "loop.parquet"):
+        pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "one" / name),
+                                      pd.read_parquet(tmp_path / "two" / name))
+
+
+def test_a_checkpoint_from_another_world_is_a_one_line_error(inputs, tmp_path):
+    cfg, _ = smoke_config("vision_loop.montecarlo.draws=1")
+    other = tmp_path / "localizer"
+    shutil.copytree(inputs["localizer"], other)
+    lm = pd.read_csv(other / "landmarks.csv")
+    lm.loc[0, "x"] = 0.5
+    lm.to_csv(other / "landmarks.csv", index=False)
+    with pytest.raises(DataError, match="checkpoints.json: trained for landmarks"):
+        run_stage(cfg, {**inputs, "localizer": other}, tmp_path / "out")
+
+
+@pytest.mark.parametrize("overrides, key", [
+    (["vision_loop.measurement_rate_hz=20.0"], "vision_loop.measurement_rate_hz"),  # above the camera's 10 Hz
+    (["vision_loop.measurement_rate_hz=3.0"], "vision_loop.measurement_rate_hz"),  # not whole steps
+    (["vision_loop.filter.gate=0.0"], "vision_loop.filter.gate"),
+    (["nonholonomic.reference.pass_offset_m=0.85"], "vision_loop.loop.reference.pass_offset_m"),  # no region
+    (["nonholonomic.reference.pass_offset_m=0.2"], "vision_loop.loop.reference.pass_offset_m"),  # pillar
+    (["landmarks.landmarks=[[0.0,0.0],[3.0,0.0],[6.0,0.0],[4.5,2.6],[1.5,3.0]]"],
+     "vision_loop.world_landmarks"),
+    (["vision_loop.variants=[truth,sonar]"], "vision_loop.variants"),
+])
+def test_bad_configs_are_one_line_errors(overrides, key):
+    with pytest.raises(ConfigError) as err:
+        smoke_config(*overrides)
+    assert str(err.value).startswith(key + ":") and "\n" not in str(err.value)
+
+
+def test_footprint_counts_every_combination():
+    cfg, _ = smoke_config()
+    big = dataclasses.replace(cfg, montecarlo=dataclasses.replace(cfg.montecarlo, draws=10000))
+    assert dict(big.footprint())["montecarlo.draws"] == 8 * dict(
+        dataclasses.replace(cfg, montecarlo=dataclasses.replace(cfg.montecarlo, draws=1250)).footprint()
+    )["montecarlo.draws"]
