@@ -164,12 +164,14 @@ class SwitchedLoopConfig:
             yield "dt", (f"must be <= {shortest:.4g} s, the shortest time the tour spends inside or outside "
                          "a feedback region (at least one step per interval)")
 
-    def footprint(self) -> Iterator[tuple[str, float]]:
-        if self.reference.source == "tour" and self.dt > 0:
-            r = self.reference
-            lap = sum(math.dist(self.landmarks[a], self.landmarks[b]) for a, b in
-                      zip(r.order, r.order[1:] + r.order[:1])) / r.speed if self.landmarks else 0.0
-            yield "dt", r.laps * lap / self.dt * BYTES_PER_TRACE_STEP
+    def horizon_steps(self) -> float:
+        """RK4 steps of one run (an estimate from the straight-line tour length; planned: 0)."""
+        r = self.reference
+        if r.source != "tour" or not self.landmarks or not 0 < self.dt < math.inf:
+            return 0.0
+        lap = sum(math.dist(self.landmarks[a], self.landmarks[b]) for a, b in
+                  zip(r.order, r.order[1:] + r.order[:1]) if max(a, b) < len(self.landmarks)) / r.speed
+        return r.laps * lap / self.dt
 
 
 @dataclass
@@ -183,7 +185,7 @@ class NonholonomicConfig(SwitchedLoopConfig):
             yield "circle.landmark", f"must be < {len(self.landmarks)}"
 
     def footprint(self) -> Iterator[tuple[str, float]]:
-        yield from super().footprint()
+        yield "dt", self.horizon_steps() * BYTES_PER_TRACE_STEP
         yield "montecarlo.draws", self.montecarlo.draws * BYTES_PER_DRAW
         if self.circle.enabled:
             yield "circle.dt", self.circle.duration_s / self.circle.dt * BYTES_PER_TRACE_STEP
