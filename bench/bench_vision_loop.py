@@ -1,0 +1,84 @@
+"""Stage `vision_loop`: the camera-in-the-loop speed, side by side in one process.
+
+1. One draw with atloc feedback (reset estimator): the loop including rendering and
+   inference, as a real-time factor (goal >= 20x on the 2-core machine).
+2. The paper preset's Monte Carlo: ``--draws`` draws x the four variants (x the estimators
+   given), one batch (goal: 100 draws x 4 variants <= 5 min).
+
+Needs the paper preset's ``landmarks`` and ``localizer`` artifacts in ``--data`` (computed
+there first if missing: ``python -m pipeline target=localizer``).
+
+    .venv/bin/python bench/bench_vision_loop.py [--draws 100] [--estimators reset filtered] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import os
+import tempfile
+import time
+from pathlib import Path
+
+from hydra import compose, initialize_config_dir
+
+from pipeline import runner
+from pipeline.config import validate
+from pipeline.runtime import Runtime, available_cpus
+from pipeline.stage import StageContext
+from pipeline.stages.vision_loop import compute
+from pipeline.stages.vision_loop.schema import VisionLoopConfig
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+
+
+class _Quiet:
+    def update(self, n: int = 1) -> None:
+        return None
+
+    def close(self) -> None:
+        return None
+
+
+def timed_run(cfg: VisionLoopConfig, inputs: dict[str, Path], workers: int) -> dict[str, float]:
+    with tempfile.TemporaryDirectory(prefix="bench_vision_") as tmp:
+        ctx = StageContext(out=Path(tmp), inputs=inputs, log=logging.getLogger("bench"),
+                           progress=lambda it=None, **kw: _Quiet(), runtime=Runtime(workers, 1, "cpu", 256))
+        return compute.run(cfg, ctx)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--draws", type=int, default=100)
+    ap.add_argument("--estimators", nargs="+", default=["reset", "filtered"])
+    ap.add_argument("--workers", type=int, default=available_cpus())
+    ap.add_argument("--data", default="data", help="the stage store holding the paper artifacts")
+    args = ap.parse_args()
+    with initialize_config_dir(config_dir=str(CONF), version_base=None):
+        node = compose("config", overrides=["target=localizer", "tracking=none", f"paths.data={args.data}"])
+    results = runner.run(node, "paper")
+    inputs = {"landmarks": results["landmarks"].path, "localizer": results["localizer"].path}
+    cfg = validate(VisionLoopConfig, node.vision_loop, "vision_loop")
+    one = dataclasses.replace(cfg, variants=["atloc"], estimators=["reset"],
+                              montecarlo=dataclasses.replace(cfg.montecarlo, draws=1))
+    batch = dataclasses.replace(cfg, estimators=list(args.estimators),
+                                montecarlo=dataclasses.replace(cfg.montecarlo, draws=args.draws))
+    load = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    single = timed_run(one, inputs, args.workers)
+    many = timed_run(batch, inputs, args.workers)
+    total = time.perf_counter() - t0
+    print(f"machine: {available_cpus()} CPUs, load average {load:.1f} at start; {args.workers} workers")
+    print(f"one draw, atloc/reset: horizon {single['horizon_s']:.1f} s simulated in {single['loop_s']:.2f} s "
+          f"(loop incl. rendering + inference) -> real-time factor {single['realtime_factor_batch']:.1f}x "
+          f"(goal >= 20x); stage {single['stage_s']:.1f} s with loading")
+    combos = len(batch.variants) * len(batch.estimators)
+    print(f"{args.draws} draws x {len(batch.variants)} variants x {len(batch.estimators)} estimators "
+          f"({combos} combinations, {int(many['measurements'])} measurements): loop {many['loop_s']:.1f} s, "
+          f"stage {many['stage_s']:.1f} s (goal: 100 draws x 4 variants <= 300 s)")
+    print(f"both runs: {total:.1f} s")
+
+
+if __name__ == "__main__":
+    main()
