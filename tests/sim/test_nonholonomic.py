@@ -249,3 +249,26 @@ def test_the_filter_gates_implausible_measurements_and_shrinks_its_variance():
     assert np.all(var2[:, [0, 2]] < var[:, [0, 2]]) and np.all(var2[:, 1] > var[:, 1])  # grown, not corrected
     np.testing.assert_allclose(out[2], [0.01 * var2[2, 0] / fp.r[2], 0.0, 0.01 * var2[2, 2] / fp.r[2]])
     np.testing.assert_allclose(out[:, 0], out[:, 2])  # a heading innovation is wrapped
+
+
+def test_a_draw_leaving_the_arena_is_frozen_and_the_others_run_on(ref):
+    """A feedback that teleports draw 1's estimate makes its controller throw it out of the walls."""
+
+    @dataclasses.dataclass
+    class Teleport(SampledTruth):
+        def __call__(self, m, q, q_hat, inside, region):
+            y = q.copy()
+            y[:, 1] += [50.0, 50.0, 0.0]
+            return inside, nh.reset_map(q_hat, y, inside)
+
+    dist = sinusoid_disturbance(np.random.default_rng(0), 2, 3, DBAR)
+    arena = np.array([[-3.0, -3.0], [9.0, 6.0]])
+    q0 = np.tile(ref.q_d[0], (2, 1))
+    plant = nh.Plant(WP, 0.8, BOX, arena=arena)
+    lost = nh.simulate(ref, q0, CP, BP, plant, dist, record=[0, 1], feedback=Teleport())
+    fine = nh.simulate(ref, q0[:1], CP, BP, plant, dist.take(slice(0, 1)), record=[0], feedback=SampledTruth())
+    assert lost.stats["lost_step"][0] == -1 and lost.stats["lost_step"][1] > 0
+    q1 = lost.trace["q"][:, 1]
+    assert np.isfinite(q1).all() and np.all((q1[:, :2] >= arena[0]) & (q1[:, :2] <= arena[1]))
+    np.testing.assert_array_equal(q1[-1], q1[lost.stats["lost_step"][1]])  # frozen where it was
+    np.testing.assert_allclose(lost.trace["q"][:, 0], fine.trace["q"][:, 0], rtol=1e-12, atol=1e-12)

@@ -83,11 +83,11 @@ def fig_errors(tr: dict, combos: list[Combo], events: pd.DataFrame, draws: int):
         sw = events[(events["draw"] == c * draws) & (events["t"] > 0)]["t"].to_numpy()
         left, right = axes[c]
         left.plot(t, np.linalg.norm(q - qd, axis=1), color=STYLE[combo.variant], lw=1.0, label="$\\|e\\|$")
-        left.plot(t, b_a, "tab:red", lw=0.8, label="(3-54), $\\phi = a$")
-        left.plot(t, b_h + b_t, "tab:orange", lw=0.8, label="(3-63) + (3-76), $\\phi = u$")
+        left.plot(t, b_a, "k", lw=0.8, label="(3-54), $\\phi = a$")
+        left.plot(t, b_h + b_t, "0.45", lw=0.8, ls="--", label="(3-63) + (3-76), $\\phi = u$")
         right.plot(t, np.linalg.norm(q - qh, axis=1), color=STYLE[combo.variant], lw=1.0,
                    label="$\\|\\tilde e\\|$")
-        right.plot(t, b_t, "tab:orange", lw=0.8, label="(3-76) from $\\tilde e(t_i^u)$")
+        right.plot(t, b_t, "0.45", lw=0.8, ls="--", label="(3-76) from $\\tilde e(t_i^u)$")
         for ax in (left, right):
             plotting.event_lines(ax, sw, color="0.6", lw=0.5, label="switch")
             ax.set_yscale("log")
@@ -149,7 +149,8 @@ def audit_rows(cfg: VisionLoopConfig, table: pd.DataFrame, per_row: pd.DataFrame
     rows = [{"check": "max |v_1| while phi = u (all combinations and draws)",
              "equation": "Assumption 3.6, (3-74)",
              "value": float(per_row["v1_max_u"].max()), "requirement": f"<= c = {bp.c:g}",
-             "holds": bool(per_row["v1_max_u"].max() <= bp.c), "note": "c enters (3-76) from e~(t_i^u)"},
+             "holds": bool(per_row["v1_max_u"].max() <= bp.c), "note": "c enters (3-76) from e~(t_i^u)",
+             "by_construction": False},
             {"check": "measurement rate <= camera frame rate", "equation": "Section 3.4",
              "value": cfg.measurement_rate_hz, "requirement": f"<= {cfg.camera_rate_hz:g} Hz", "holds": True,
              "note": "validated with the config", "by_construction": True}]
@@ -158,7 +159,7 @@ def audit_rows(cfg: VisionLoopConfig, table: pd.DataFrame, per_row: pd.DataFrame
                               "within the error budget",
                      "equation": "(3-72), (3-78) with e~ (ours)", "value": r["post_reset_etilde_p90"],
                      "requirement": f"<= eps* = {r['eps_star']:.3g}", "holds": bool(r["within_budget"]),
-                     "note": f"{r['measurements_used']:.0f} corrections per draw"})
+                     "note": f"{r['measurements_used']:.0f} corrections per draw", "by_construction": False})
     return pd.DataFrame(rows)
 
 
