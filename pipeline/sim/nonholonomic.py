@@ -205,7 +205,7 @@ def _corner_offset(dpsi: float, speed: float, omega_peak: float, alpha_peak: flo
     roots = []
     setback = 0.0
     if abs(dpsi) >= 1e-12:
-        curve, _, setback = _corner_turn(dpsi, speed, omega_peak, alpha_peak)
+        curve, _, setback = _corner_turn(dpsi, speed, omega_peak, alpha_peak, n=1001)  # ~1e-6 m
         along = curve @ n
         perp2 = (curve ** 2).sum(axis=1) - along ** 2
         near = perp2 < p2

@@ -266,7 +266,8 @@ def test_a_draw_leaving_the_arena_is_frozen_and_the_others_run_on(ref):
     q0 = np.tile(ref.q_d[0], (2, 1))
     plant = nh.Plant(WP, 0.8, BOX, arena=arena)
     lost = nh.simulate(ref, q0, CP, BP, plant, dist, record=[0, 1], feedback=Teleport())
-    fine = nh.simulate(ref, q0[:1], CP, BP, plant, dist.take(slice(0, 1)), record=[0], feedback=SampledTruth())
+    fine = nh.simulate(ref, q0[:1], CP, BP, plant, dist.take(slice(0, 1)), record=[0],
+                       feedback=SampledTruth())
     assert lost.stats["lost_step"][0] == -1 and lost.stats["lost_step"][1] > 0
     q1 = lost.trace["q"][:, 1]
     assert np.isfinite(q1).all() and np.all((q1[:, :2] >= arena[0]) & (q1[:, :2] <= arena[1]))

@@ -20,7 +20,7 @@ from pipeline.config import validate
 from pipeline.errors import ConfigError, DataError
 from pipeline.runtime import Runtime
 from pipeline.stage import AUDIT_COLUMNS, StageContext
-from pipeline.stages.vision_loop import compute, present
+from pipeline.stages.vision_loop import compute, present, tables
 from pipeline.stages.vision_loop.schema import VisionLoopConfig
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -165,3 +165,15 @@ def test_footprint_counts_every_combination():
     assert dict(big.footprint())["montecarlo.draws"] == 8 * dict(
         dataclasses.replace(cfg, montecarlo=dataclasses.replace(cfg.montecarlo, draws=1250)).footprint()
     )["montecarlo.draws"]
+
+
+def test_several_seeds_get_a_mean_row_with_their_spread():
+    rows = pd.DataFrame([{"variant": "atloc", "estimator": "reset", "checkpoints": f"atloc/seed{k}",
+                          "seeds": 1, "draws": 10, "within_budget": k == 0,
+                          **{c: float(k) for c in tables.SPREAD}}
+                         for k in range(3)])
+    out = tables.seed_means(rows)
+    mean = out.iloc[-1]
+    assert mean["checkpoints"] == "mean over seeds" and mean["seeds"] == 3 and mean["draws"] == 30
+    assert mean["rmse_e"] == 1.0 and mean["rmse_e_sd"] == 1.0 and not mean["within_budget"]
+    assert len(tables.seed_means(rows.iloc[:1])) == 1  # one seed: no extra row

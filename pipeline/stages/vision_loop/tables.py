@@ -90,7 +90,7 @@ def loop_table(combos: list[Combo], draws: int, ev: pd.DataFrame, per_row: pd.Da
         used = m[m["used"]]
         rmse = np.sqrt(pr["e_sq_sum"].to_numpy() / (steps + 1))
         row = {"variant": combo.variant, "estimator": combo.estimator, "checkpoints": combo.checkpoint,
-               "draws": draws, "rmse_e": float(rmse.mean()), "rmse_e_sd": float(rmse.std()),
+               "seeds": 1, "draws": draws, "rmse_e": float(rmse.mean()), "rmse_e_sd": float(rmse.std()),
                "max_e": float(pr["e_max"].max()), "max_etilde": float(pr["etilde_max"].max()),
                "post_reset_etilde_p50": _pct(used["post"].to_numpy(), 50),
                "post_reset_etilde_p90": _pct(used["post"].to_numpy(), 90),
@@ -114,8 +114,28 @@ def loop_table(combos: list[Combo], draws: int, ev: pd.DataFrame, per_row: pd.Da
         row["eps_star"] = eps_star
         row["within_budget"] = bool(row["post_reset_etilde_p90"] <= eps_star)
         rows.append(row)
-    table = pd.DataFrame(rows)
+    table = seed_means(pd.DataFrame(rows))
     truth = table[table["variant"] == "truth"].set_index("estimator")["rmse_e"]
     table["rmse_vs_truth"] = [r / truth[e] if e in truth else float("nan")
                               for r, e in zip(table["rmse_e"], table["estimator"])]
     return table
+
+
+SPREAD = ("rmse_e", "max_e", "post_reset_etilde_p90", "measurement_error_p50", "worst_ratio")
+
+
+def seed_means(table: pd.DataFrame) -> pd.DataFrame:
+    """``table`` plus, for each variant x estimator run with several checkpoints (seeds), a row
+    ``checkpoints = "mean over seeds"`` with the mean of every number, the seeds count and the
+    spread across seeds (``<column>_sd``) of the headline columns."""
+    extra = []
+    for _, group in table.groupby(["variant", "estimator"], sort=False):
+        if len(group) < 2:
+            continue
+        mean = group.mean(numeric_only=True)
+        row = {**group.iloc[0].to_dict(), **mean.to_dict(), "checkpoints": "mean over seeds",
+               "seeds": len(group), "draws": int(group["draws"].sum()),
+               "within_budget": bool(group["within_budget"].all())}
+        row.update({f"{c}_sd": float(group[c].std()) for c in SPREAD})
+        extra.append(row)
+    return pd.concat([table, pd.DataFrame(extra)], ignore_index=True) if extra else table
