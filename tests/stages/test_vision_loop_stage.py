@@ -20,7 +20,7 @@ from pipeline.config import validate
 from pipeline.errors import ConfigError, DataError
 from pipeline.runtime import Runtime
 from pipeline.stage import AUDIT_COLUMNS, StageContext
-from pipeline.stages.vision_loop import compute, present, tables
+from pipeline.stages.vision_loop import compute, measure, present, tables
 from pipeline.stages.vision_loop.schema import VisionLoopConfig
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -177,3 +177,32 @@ def test_several_seeds_get_a_mean_row_with_their_spread():
     assert mean["checkpoints"] == "mean over seeds" and mean["seeds"] == 3 and mean["draws"] == 30
     assert mean["rmse_e"] == 1.0 and mean["rmse_e_sd"] == 1.0 and not mean["within_budget"]
     assert len(tables.seed_means(rows.iloc[:1])) == 1  # one seed: no extra row
+
+
+def test_the_landmark_fraction_is_what_the_segmentation_mask_counts():
+    """Along the tour's region passes, within one pixel column of the rendered mask."""
+    from pipeline.sim import nonholonomic as nh
+    from pipeline.vision import render as r
+    from pipeline.vision import world as lw
+
+    cfg, _ = smoke_config()
+    lm = np.asarray(cfg.loop.landmarks, float)
+    spec, mount = lw.WorldSpec(landmarks=tuple(map(tuple, lm))), lw.Mount()
+    cam = r.Camera(48, 48, 60.0, 0.05, 15.0)
+    ref = compute.loop.desired_reference(cfg.loop, dt=0.2)
+    inside, region = nh.region_membership(ref.q_d[:, 0], ref.q_d[:, 1], lm, cfg.loop.region_radius)
+    q, region = ref.q_d[inside][::3], region[inside][::3]
+    shown = measure.landmark_fraction(q, lm[region], spec.pillar_half_width, spec.pillar_height, mount, cam)
+    world = lw.Renderer(spec, cam, mount)
+    try:
+        mask = []
+        for qi, j in zip(q, region):
+            eye, yaw = lw.camera_pose(qi, mount)
+            lw.place_robot(world.cid, world.robot, qi)
+            _, seg = r.render(world.cid, cam, eye, eye + np.array([np.cos(yaw), np.sin(yaw), 0.0]),
+                              segmentation=True)
+            mask.append(np.isin(seg, world.bodies["landmarks"][j]).mean())
+    finally:
+        world.close()
+    assert len(q) > 5 and 0 < shown.max() and shown.min() == 0.0
+    np.testing.assert_allclose(shown, mask, atol=1.0 / cam.width + 1e-9)

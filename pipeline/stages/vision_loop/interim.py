@@ -31,6 +31,7 @@ class World:
     camera: r.Camera
     mount: lw.Mount
     intrinsics: dict
+    in_view_fraction: float = 0.02  # least image fraction showing the landmark (the vision contract's)
 
     def draw_appearance(self, seed: int, n: int, condition: str) -> lw.Augment:
         """Per-frame appearance draws of ``condition`` (today's test frames: no randomisation)."""

@@ -64,21 +64,39 @@ def pose_error(y: np.ndarray, q: np.ndarray) -> np.ndarray:
     return np.sqrt(d[0] ** 2 + d[1] ** 2 + wrap_angle(d[2]) ** 2)
 
 
-def pillar_in_view(q: np.ndarray, centres: np.ndarray, half_width: float, mount: lw.Mount, cam: r.Camera
-                   ) -> np.ndarray:
-    """Whether any part of the landmark pillar about ``centres`` (n, 2) lies in the frame of
-    each robot pose ``q`` (n, 3): its corners in front of the camera span a horizontal
-    interval that overlaps the image (the landmark's pixels in the segmentation mask, found
-    without rendering; the camera's vertical field covers the pillar's height here)."""
+# a pillar's corners counter-clockwise (units of its half width); face k joins corners k and k + 1
+_CORNERS = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+_NORMALS = np.array([[0.0, -1.0], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+
+
+def landmark_fraction(q: np.ndarray, centres: np.ndarray, half_width: float, height: float, mount: lw.Mount,
+                      cam: r.Camera) -> np.ndarray:
+    """Fraction of each frame's pixels that show the landmark pillar about ``centres`` (n, 2),
+    for robot poses ``q`` (n, 3): what the segmentation mask counts, found without rendering.
+
+    The camera is level, so a side face of the (square, axis-aligned) pillar projects to a
+    quadrilateral whose vertical edges are the corners' and whose top and bottom edges are
+    straight lines in the image; the pixels of each image column inside the faces that look
+    at the camera are counted (top and bottom faces are hidden while the camera is within
+    the pillar's height). A face with a corner behind the camera counts as not visible.
+    """
     eye, yaw = lw.camera_pose(q, mount)
-    corners = np.array([[-1.0, -1.0], [-1.0, 1.0], [1.0, -1.0], [1.0, 1.0]]) * half_width
-    height = np.broadcast_to(eye[:, None, 2:], (len(q), 4, 1))
-    pts = np.concatenate([centres[:, None] + corners[None], height], axis=2)
-    px = r.project(pts, eye[:, None], yaw[:, None], cam)
-    front = px[..., 2] > cam.near
-    u_lo = np.where(front, px[..., 0], np.inf).min(axis=1)
-    u_hi = np.where(front, px[..., 0], -np.inf).max(axis=1)
-    return front.any(axis=1) & (u_hi >= 0) & (u_lo < cam.width)
+    xy = centres[:, None] + _CORNERS[None] * half_width  # (n, 4, 2)
+    pts = np.concatenate([np.repeat(xy, 2, axis=1), np.tile([[0.0], [height]], (len(q), 4, 1))], axis=2)
+    px = r.project(pts, eye[:, None], yaw[:, None], cam).reshape(len(q), 4, 2, 3)  # corner, bottom/top
+    a, b = px, np.roll(px, -1, axis=1)  # the two vertical edges of each face
+    mid = centres[:, None] + 0.5 * (xy + np.roll(xy, -1, axis=1) - 2 * centres[:, None])
+    faces = np.einsum("fk,nfk->nf", _NORMALS, eye[:, None, :2] - mid) > 0
+    faces &= (a[:, :, 0, 2] > cam.near) & (b[:, :, 0, 2] > cam.near)
+    ua, ub = a[:, :, 0, 0, None], b[:, :, 0, 0, None]
+    cols = np.arange(cam.width) + 0.5
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (cols - ua) / (ub - ua)
+    inside = faces[..., None] & (cols >= np.minimum(ua, ub)) & (cols < np.maximum(ua, ub))
+    top = a[:, :, 1, 1, None] + t * (b[:, :, 1, 1, None] - a[:, :, 1, 1, None])
+    bottom = a[:, :, 0, 1, None] + t * (b[:, :, 0, 1, None] - a[:, :, 0, 1, None])
+    shown = np.clip(bottom, 0, cam.height) - np.clip(top, 0, cam.height)
+    return np.where(inside, np.maximum(shown, 0.0), 0.0).sum(axis=(1, 2)) / (cam.width * cam.height)
 
 
 class CameraFeedback:
@@ -112,9 +130,11 @@ class CameraFeedback:
         self.log = MeasurementLog()
 
     def in_view(self, q: np.ndarray, region: np.ndarray) -> np.ndarray:
-        """Whether the region's landmark shows in each frame (q (3, n))."""
+        """Whether the region's landmark covers at least ``world.in_view_fraction`` of each frame."""
         w = self.world
-        return pillar_in_view(q.T, self.centres[region], w.spec.pillar_half_width, w.mount, w.camera)
+        shown = landmark_fraction(q.T, self.centres[region], w.spec.pillar_half_width, w.spec.pillar_height,
+                                  w.mount, w.camera)
+        return shown >= w.in_view_fraction
 
     def measure(self, m: int, q: np.ndarray, seen: np.ndarray, region: np.ndarray) -> np.ndarray:
         """Measured poses y (3, N): the truth, truth plus drawn noise, or the localizer's output
