@@ -49,8 +49,9 @@ def check_world(localizer_dir: Path, world: interim.World, landmarks_dir: Path) 
         raise DataError(f"{source}: trained for landmarks {info['landmarks']}, but {landmarks_dir} renders "
                         f"{[list(p) for p in world.spec.landmarks]}")
     trained = info.get("intrinsics")
-    if trained is not None and trained != world.intrinsics:
-        raise DataError(f"{source}: trained for camera {trained}, but {landmarks_dir} has {world.intrinsics}")
+    if trained is not None and trained != world.intrinsics():
+        raise DataError(f"{source}: trained for camera {trained}, but {landmarks_dir} has "
+                        f"{world.intrinsics()}")
     return info
 
 
@@ -67,7 +68,7 @@ def select_checkpoints(cfg: VisionLoopConfig, entries: list[dict], source: Path)
 
 def tour_errors(pred: pd.DataFrame, variant: str, seed: int) -> np.ndarray:
     """The localizer's (x, y, theta) errors on the ``tour`` condition (heading wrapped), (M, 3)."""
-    p = pred[(pred["condition"] == "tour") & (pred["variant"] == variant) & (pred["seed"] == seed)]
+    p = pred[(pred["condition"] == "tour") & (pred["method"] == variant) & (pred["seed"] == seed)]
     return np.stack([p["pred_x"] - p["x"], p["pred_y"] - p["y"], wrap_angle(p["pred_theta"] - p["theta"])],
                     axis=1)
 

@@ -30,8 +30,10 @@ class World:
     spec: lw.WorldSpec
     camera: r.Camera
     mount: lw.Mount
-    intrinsics: dict
     in_view_fraction: float = 0.02  # least image fraction showing the landmark (the vision contract's)
+
+    def intrinsics(self) -> dict:
+        return {**self.camera.intrinsics(), "mount_height": self.mount.height, "mount_yaw": self.mount.yaw}
 
     def draw_appearance(self, seed: int, n: int, condition: str) -> lw.Augment:
         """Per-frame appearance draws of ``condition`` (today's test frames: no randomisation)."""
@@ -43,7 +45,7 @@ def load_world(artifact_dir: Path) -> World:
 
     cfg = validate(stage.LandmarksConfig, read_json(artifact_dir / "manifest.json")["config"], "landmarks")
     cam, mount = stage.camera(cfg)
-    return World(stage.world_spec(cfg), cam, mount, read_json(artifact_dir / "intrinsics.json"))
+    return World(stage.world_spec(cfg), cam, mount)
 
 
 def _render(task: tuple[int, np.ndarray, lw.Augment]) -> tuple[int, np.ndarray]:
@@ -93,15 +95,15 @@ def load_checkpoints(artifact_dir: Path) -> dict:
         entries.append({"variant": v, "seed": 0, "file": f"{v}.npz",
                         "val_median_position_m": float(read_csv(path)["val_position_m"].min())})
     lm = read_csv(artifact_dir / "landmarks.csv")
-    return {"checkpoints": entries, "landmarks": lm[["x", "y"]].to_numpy().tolist()}
+    return {"checkpoints": entries, "landmarks": lm[["x", "y"]].to_numpy().tolist(), "intrinsics": None}
 
 
 def load_predictions(artifact_dir: Path) -> pd.DataFrame:
-    """Long predictions: condition, variant, seed, true and predicted x, y, theta."""
+    """Long predictions: condition, method, seed, true and predicted x, y, theta."""
     wide = read_parquet(artifact_dir / "predictions.parquet")
     parts = []
     for v in sorted({c.rsplit("_", 1)[0] for c in wide.columns if c.endswith("_theta") and c != "theta"}):
-        parts.append(pd.DataFrame({"condition": "tour", "variant": v, "seed": 0, "landmark": wide["landmark"],
+        parts.append(pd.DataFrame({"condition": "tour", "method": v, "seed": 0, "landmark": wide["landmark"],
                                    "x": wide["x"], "y": wide["y"], "theta": wide["theta"],
                                    "pred_x": wide[f"{v}_x"], "pred_y": wide[f"{v}_y"],
                                    "pred_theta": wide[f"{v}_theta"]}))
