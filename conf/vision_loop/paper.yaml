@@ -22,7 +22,7 @@ loop:
   projection: ${nonholonomic.projection}
 world_landmarks: ${landmarks.landmarks}     # the rendered world must be the loop's
 measurement_rate_hz: 10.0                   # Section 3.4's camera runs at about 10 Hz
-camera_rate_hz: ${landmarks.trajectory.frame_rate_hz}   # a measurement needs a frame
+camera_rate_hz: ${landmarks.frame_rate_hz}   # a measurement needs a frame
 variants: [truth, atloc, posenet, noisy_truth]
 estimators: [reset, filtered]
 checkpoints: best            # the lowest validation error per variant (or: all seeds)

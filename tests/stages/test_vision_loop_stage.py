@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import shutil
 from pathlib import Path
@@ -22,6 +23,7 @@ from pipeline.runtime import Runtime
 from pipeline.stage import AUDIT_COLUMNS, StageContext
 from pipeline.stages.vision_loop import compute, measure, present, tables
 from pipeline.stages.vision_loop.schema import VisionLoopConfig
+from pipeline.vision.world import load_world
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -37,21 +39,26 @@ def smoke_config(*overrides: str) -> tuple[VisionLoopConfig, dict]:
             OmegaConf.to_container(cfg.paper, resolve=True))
 
 
-def fake_localizer(root: Path, landmarks: np.ndarray) -> None:
-    """A localizer artifact (today's layout) with untrained atloc / posenet checkpoints."""
+def fake_localizer(root: Path, landmarks_dir: Path) -> None:
+    """A localizer artifact (the vision contract's layout) with untrained atloc / posenet
+    checkpoints and fixed tour-condition errors (0.05 m, -0.02 m, 0.03 rad)."""
     root.mkdir(parents=True)
+    world = load_world(landmarks_dir)
     torch.manual_seed(0)
-    true = pd.DataFrame({"landmark": [0, 1, 2, 3], "x": [0.0, 3.0, 6.0, 4.5], "y": [-0.5, -0.5, -0.5, 3.0],
-                         "theta": [0.0, 0.0, 0.0, np.pi]})
-    pred = true.copy()
+    true = pd.DataFrame({"condition": "tour", "landmark": [0, 1, 2, 3], "x": [0.0, 3.0, 6.0, 4.5],
+                         "y": [-0.5, -0.5, -0.5, 3.0], "theta": [0.0, 0.0, 0.0, np.pi]})
+    parts, entries = [], []
     for k, v in enumerate(("atloc", "posenet")):
         save_localizer(Localizer(LocalizerSpec(attention=v == "atloc", widths=(8, 16), feat_dim=16,
-                                               xy_mean=(3.0, 1.0))), root / v)
-        pd.DataFrame({"val_position_m": [2.0, 1.0 + k]}).to_csv(root / f"curves_{v}.csv", index=False)
-        pred[[f"{v}_x", f"{v}_y", f"{v}_theta"]] = true[["x", "y", "theta"]].to_numpy() + [0.05, -0.02, 0.03]
-    pred.to_parquet(root / "predictions.parquet", index=False)
-    pd.DataFrame({"landmark": np.arange(1, len(landmarks) + 1), "x": landmarks[:, 0],
-                  "y": landmarks[:, 1]}).to_csv(root / "landmarks.csv", index=False)
+                                               xy_mean=(3.0, 1.0))), root / f"{v}_seed0")
+        entries.append({"variant": v, "seed": 0, "file": f"{v}_seed0.npz", "val_median_position_m": 1.0 + k})
+        seed = pd.array([0] * len(true), dtype="Int64")
+        parts.append(true.assign(method=v, seed=seed, pred_x=true["x"] + 0.05, pred_y=true["y"] - 0.02,
+                                 pred_theta=true["theta"] + 0.03))
+    pd.concat(parts, ignore_index=True).to_parquet(root / "predictions.parquet", index=False)
+    book = {"landmarks_key": landmarks_dir.name, "intrinsics": world.intrinsics(),
+            "landmarks": world.landmarks.tolist(), "checkpoints": entries}
+    (root / "checkpoints.json").write_text(json.dumps(book))
 
 
 @pytest.fixture(scope="module")
@@ -59,8 +66,7 @@ def inputs(tmp_path_factory) -> dict[str, Path]:
     tmp = tmp_path_factory.mktemp("vision_inputs")
     results = runner.run(compose_smoke("target=landmarks", f"paths.data={tmp / 'data'}",
                                        f"paths.outputs={tmp / 'out'}"), "smoke")
-    cfg, _ = smoke_config()
-    fake_localizer(tmp / "localizer", np.asarray(cfg.loop.landmarks, float))
+    fake_localizer(tmp / "localizer", results["landmarks"].path)
     return {"landmarks": results["landmarks"].path, "localizer": tmp / "localizer"}
 
 
@@ -132,15 +138,21 @@ def test_identical_artifacts_for_any_worker_count(inputs, tmp_path):
                                       pd.read_parquet(tmp_path / "two" / name))
 
 
-def test_a_checkpoint_from_another_world_is_a_one_line_error(inputs, tmp_path):
+@pytest.mark.parametrize("field, value, message", [
+    ("landmarks", [[0.5, 0.0], [3.0, 0.0], [6.0, 0.0], [4.5, 2.6], [1.5, 2.6]], "trained for landmarks"),
+    ("intrinsics", {"width": 64}, "trained for camera"),
+])
+def test_a_checkpoint_from_another_world_is_a_one_line_error(inputs, tmp_path, field, value, message):
     cfg, _ = smoke_config("vision_loop.montecarlo.draws=1")
     other = tmp_path / "localizer"
     shutil.copytree(inputs["localizer"], other)
-    lm = pd.read_csv(other / "landmarks.csv")
-    lm.loc[0, "x"] = 0.5
-    lm.to_csv(other / "landmarks.csv", index=False)
-    with pytest.raises(DataError, match="checkpoints.json: trained for landmarks"):
+    book = json.loads((other / "checkpoints.json").read_text())
+    book[field] = {**book[field], **value} if isinstance(value, dict) else value
+    (other / "checkpoints.json").write_text(json.dumps(book))
+    with pytest.raises(DataError, match=f"checkpoints.json: {message}") as err:
         run_stage(cfg, {**inputs, "localizer": other}, tmp_path / "out")
+    assert "\n" not in str(err.value) and "world.json" in str(err.value)
+    assert not (tmp_path / "out" / "loop.parquet").exists()
 
 
 @pytest.mark.parametrize("overrides, key", [

@@ -25,33 +25,36 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from pipeline.artifacts import read_json, read_parquet
 from pipeline.errors import DataError
 from pipeline.runtime import Runtime
 from pipeline.sim import nonholonomic as nh
 from pipeline.sim.unicycle import wrap_angle
 from pipeline.stage import StageContext
 from pipeline.stages.nonholonomic import compute as loop
-from pipeline.stages.vision_loop import interim
-from pipeline.stages.vision_loop.measure import CameraFeedback, Combo, MeasurementLog
+from pipeline.stages.vision_loop.measure import CameraFeedback, Combo
 from pipeline.stages.vision_loop.schema import CAMERA_VARIANTS, VisionLoopConfig
 from pipeline.stages.vision_loop.tables import budget_table, interval_ordinals, loop_table
+from pipeline.vision.world import WORLD_FILE, FramePool, World, load_world
 
 CHECKPOINTS = "checkpoints.json"
 
 
-def check_world(localizer_dir: Path, world: interim.World, landmarks_dir: Path) -> dict:
-    """The localizer's checkpoints, if they were trained for this world and camera (the
-    landmark layout and intrinsics of the ``landmarks`` artifact); else a DataError naming
-    the file."""
-    info = interim.load_checkpoints(localizer_dir)
+def check_world(localizer_dir: Path, world: World, landmarks_dir: Path) -> dict:
+    """The localizer's ``checkpoints.json``, if its models were trained for this world and
+    camera (the landmark layout and intrinsics of the ``landmarks`` artifact's world.json);
+    else a DataError naming the file."""
     source = localizer_dir / CHECKPOINTS
-    if not np.allclose(np.asarray(info["landmarks"], float), np.asarray(world.spec.landmarks, float)):
-        raise DataError(f"{source}: trained for landmarks {info['landmarks']}, but {landmarks_dir} renders "
-                        f"{[list(p) for p in world.spec.landmarks]}")
-    trained = info.get("intrinsics")
-    if trained is not None and trained != world.intrinsics():
-        raise DataError(f"{source}: trained for camera {trained}, but {landmarks_dir} has "
-                        f"{world.intrinsics()}")
+    info = read_json(source)
+    lm = np.asarray(info.get("landmarks", []), float)
+    if lm.shape != world.landmarks.shape or not np.allclose(lm, world.landmarks):
+        raise DataError(f"{source}: trained for landmarks {lm.tolist()}, but {landmarks_dir / WORLD_FILE} "
+                        f"renders {world.landmarks.tolist()}")
+    cam = world.intrinsics()
+    trained = info.get("intrinsics", {})
+    if set(trained) != set(cam) or not np.allclose([trained[k] for k in cam], list(cam.values())):
+        raise DataError(f"{source}: trained for camera {trained}, but {landmarks_dir / WORLD_FILE} "
+                        f"has {cam}")
     return info
 
 
@@ -68,7 +71,8 @@ def select_checkpoints(cfg: VisionLoopConfig, entries: list[dict], source: Path)
 
 def tour_errors(pred: pd.DataFrame, variant: str, seed: int) -> np.ndarray:
     """The localizer's (x, y, theta) errors on the ``tour`` condition (heading wrapped), (M, 3)."""
-    p = pred[(pred["condition"] == "tour") & (pred["method"] == variant) & (pred["seed"] == seed)]
+    mine = (pred["condition"] == "tour") & (pred["method"] == variant) & pred["seed"].eq(seed).fillna(False)
+    p = pred[mine]
     return np.stack([p["pred_x"] - p["x"], p["pred_y"] - p["y"], wrap_angle(p["pred_theta"] - p["theta"])],
                     axis=1)
 
@@ -105,7 +109,7 @@ def _predictor(localizer_dir: Path, ckpts: dict[str, list[dict]], runtime: Runti
     return lambda name, images: predict_poses(models[name], images, max(len(images), 1))
 
 
-def plant(cfg: VisionLoopConfig, world: interim.World) -> nh.Plant:
+def plant(cfg: VisionLoopConfig, world: World) -> nh.Plant:
     """The loop's plant inside the rendered world's walls (a draw that reaches them is lost)."""
     lm = np.asarray(world.spec.landmarks, float)
     walls = np.stack([lm.min(axis=0) - world.spec.wall_margin, lm.max(axis=0) + world.spec.wall_margin])
@@ -115,10 +119,10 @@ def plant(cfg: VisionLoopConfig, world: interim.World) -> nh.Plant:
 def run(cfg: VisionLoopConfig, ctx: StageContext) -> dict[str, float]:
     t_start = time.perf_counter()
     lc, D = cfg.loop, cfg.montecarlo.draws
-    world = interim.load_world(ctx.inputs["landmarks"])
+    world = load_world(ctx.inputs["landmarks"])
     info = check_world(ctx.inputs["localizer"], world, ctx.inputs["landmarks"])
     ckpts = select_checkpoints(cfg, info["checkpoints"], ctx.inputs["localizer"] / CHECKPOINTS)
-    pred = interim.load_predictions(ctx.inputs["localizer"])
+    pred = read_parquet(ctx.inputs["localizer"] / "predictions.parquet")
     combos = combinations(cfg, ckpts)
     plan = ctx.inputs["planner"] / loop.PLAN if lc.reference.source == "planned" else None
     ref = loop.desired_reference(lc, plan=plan)
@@ -146,7 +150,7 @@ def run(cfg: VisionLoopConfig, ctx: StageContext) -> dict[str, float]:
                  len(combos), D, instants, workers)
     bar = ctx.progress(total=instants, desc="vision_loop", unit="instant")
     t0 = time.perf_counter()
-    with interim.FramePool(world, workers) as pool:
+    with FramePool(world, workers) as pool:
         fb = CameraFeedback(every=every, dt=lc.dt, combos=combos, draws=D, world=world, render=pool.render,
                             predict=predict, appearance=appearance, instants=instants, noise=noise,
                             filter_params=fp, keep_rows=set(recorded), progress=bar.update)
@@ -154,14 +158,14 @@ def run(cfg: VisionLoopConfig, ctx: StageContext) -> dict[str, float]:
                           record=recorded, feedback=fb)
     bar.close()
     wall = time.perf_counter() - t0
-    return write(cfg, ctx.out, combos, ref, res, fb.log, every, {"loop_s": wall,
-                                                                 "stage_s": time.perf_counter() - t_start})
+    timing = {"loop_s": wall, "stage_s": time.perf_counter() - t_start}
+    return write(cfg, ctx.out, combos, ref, res, fb, timing)
 
 
 def write(cfg: VisionLoopConfig, out: Path, combos: list[Combo], ref: nh.Reference, res: nh.LoopResult,
-          log: MeasurementLog, every: int, timing: dict[str, float]) -> dict[str, float]:
+          fb: CameraFeedback, timing: dict[str, float]) -> dict[str, float]:
     """The artifacts and metrics of a finished batch."""
-    D, lc = cfg.montecarlo.draws, cfg.loop
+    D, lc, log, every = cfg.montecarlo.draws, cfg.loop, fb.log, fb.every
     bp = loop.bound_params(lc)
     t_end, steps = float(res.t[-1]), len(res.t) - 1
     np.savez(out / "trace.npz", t=res.t, q_d=ref.q_d[::2], **res.trace)
@@ -188,7 +192,8 @@ def write(cfg: VisionLoopConfig, out: Path, combos: list[Combo], ref: nh.Referen
     table.to_parquet(out / "loop.parquet", index=False)
     budget.to_parquet(out / "budget.parquet", index=False)
     metrics = {"draws": float(D), "combinations": float(len(combos)), "eps_star": eps_star,
-               "measurements": float(len(meas)), "horizon_s": t_end}
+               "measurements": float(len(meas)), "horizon_s": t_end, "frames_rendered": float(fb.rendered),
+               "frames_in_view_by_mask": float(fb.mask_agrees)}
     for r in table.to_dict("records"):
         key = f"{r['checkpoints'] or r['variant']}_{r['estimator']}".replace("/", "_")
         metrics[f"{key}_rmse_e"] = r["rmse_e"]

@@ -21,6 +21,7 @@ from pipeline.sim.unicycle import wrap_angle
 from pipeline.stages.vision_loop.schema import CAMERA_VARIANTS
 from pipeline.vision import render as r
 from pipeline.vision import world as lw
+from pipeline.vision.appearance import AppearanceDraws
 
 
 @dataclass(frozen=True)
@@ -103,7 +104,8 @@ class CameraFeedback:
     """The :class:`pipeline.sim.nonholonomic.Feedback` of a vision-loop batch.
 
     ``predict(checkpoint, images)`` maps frames to poses (N, 3); ``render(q, appearance)``
-    renders poses (N, 3) with per-frame appearance draws; ``appearance`` holds one draw per
+    renders poses (N, 3) with per-frame appearance draws and says which frames the
+    segmentation mask finds in view (``FramePool.render``); ``appearance`` holds one draw per
     (disturbance draw, instant) (row ``d * instants + m``), ``noise`` (D, instants, 3) the
     noisy_truth errors; ``filter_params`` (its ``r`` (3, N): per row) drive the filtered rows;
     ``keep_rows`` are the rows whose first frame at each region visit is kept (figures).
@@ -112,7 +114,8 @@ class CameraFeedback:
     continuous = False
 
     def __init__(self, *, every: int, dt: float, combos: list[Combo], draws: int, world, render, predict,
-                 appearance: lw.Augment, instants: int, noise: np.ndarray, filter_params: nh.FilterParams,
+                 appearance: AppearanceDraws, instants: int, noise: np.ndarray,
+                 filter_params: nh.FilterParams,
                  keep_rows: set[int], progress=None):
         self.every, self.elapsed = every, every * dt
         self.combos, self.D, self.instants = combos, draws, instants
@@ -128,6 +131,7 @@ class CameraFeedback:
         self.var = filter_params.r.copy()  # the first measurement starts the filter
         self.centres = np.asarray(world.spec.landmarks, float)
         self.log = MeasurementLog()
+        self.rendered = self.mask_agrees = 0  # frames rendered; of them, seen in view by the mask too
 
     def in_view(self, q: np.ndarray, region: np.ndarray) -> np.ndarray:
         """Whether the region's landmark covers at least ``world.in_view_fraction`` of each frame."""
@@ -145,7 +149,9 @@ class CameraFeedback:
         cam = np.flatnonzero(seen & self.camera)
         if cam.size:
             poses = np.stack([q[0, cam], q[1, cam], wrap_angle(q[2, cam])], axis=1)
-            images = self.render(poses, self.appearance.take(self.draw[cam] * self.instants + m))
+            images, mask = self.render(poses, self.appearance.take(self.draw[cam] * self.instants + m))
+            self.rendered += len(cam)
+            self.mask_agrees += int(mask.sum())
             for ckpt in np.unique(self.checkpoint[cam]):
                 sel = self.checkpoint[cam] == ckpt
                 y[:, cam[sel]] = self.predict(ckpt, images[sel]).T

@@ -144,8 +144,11 @@ def fig_montecarlo(ratios: dict, combos: list[Combo], draws: int):
     return fig
 
 
-def audit_rows(cfg: VisionLoopConfig, table: pd.DataFrame, per_row: pd.DataFrame) -> pd.DataFrame:
+def audit_rows(cfg: VisionLoopConfig, table: pd.DataFrame, per_row: pd.DataFrame, metrics: dict
+               ) -> pd.DataFrame:
     bp = bound_params(cfg.loop)
+    rendered = metrics["frames_rendered"]
+    shown = metrics["frames_in_view_by_mask"] / rendered if rendered else 1.0
     rows = [{"check": "max |v_1| while phi = u (all combinations and draws)",
              "equation": "Assumption 3.6, (3-74)",
              "value": float(per_row["v1_max_u"].max()), "requirement": f"<= c = {bp.c:g}",
@@ -153,7 +156,11 @@ def audit_rows(cfg: VisionLoopConfig, table: pd.DataFrame, per_row: pd.DataFrame
              "by_construction": False},
             {"check": "measurement rate <= camera frame rate", "equation": "Section 3.4",
              "value": cfg.measurement_rate_hz, "requirement": f"<= {cfg.camera_rate_hz:g} Hz", "holds": True,
-             "note": "validated with the config", "by_construction": True}]
+             "note": "validated with the config", "by_construction": True},
+            {"check": "rendered frames whose segmentation mask also shows the landmark in view",
+             "equation": "Section 3.4 (FOV)", "value": shown, "requirement": ">= 0.99",
+             "holds": bool(shown >= 0.99), "by_construction": False,
+             "note": f"the schedule's geometric fraction vs the mask, {int(rendered)} frames"}]
     for r in table.to_dict("records"):
         rows.append({"check": f"{r['checkpoints'] or r['variant']}/{r['estimator']}: post-reset ||e~|| p90 "
                               "within the error budget",
@@ -204,7 +211,7 @@ def report(cfg: VisionLoopConfig, artifact_dir: Path, paper: dict) -> Section:
                    "fig_3_vision_frames": fig_frames(frames, combos, D,
                                                      np.asarray(cfg.loop.landmarks, float)),
                    "fig_3_vision_montecarlo": fig_montecarlo(ratios, combos, D)}
-    sec.audit = audit_rows(cfg, table, per_row)
+    sec.audit = audit_rows(cfg, table, per_row, read_json(artifact_dir / "metrics.json"))
     ch3 = paper.get("ch3", {}).get("table_3_1", {}).get("dissertation", {})
     atloc = table[table["variant"] == "atloc"]
     if len(atloc) and ch3:
