@@ -220,7 +220,8 @@ def audit_rows(
     )
 
 
-def _regions(ax, cfg: SwitchedLoopConfig) -> None:
+def draw_regions(ax, cfg: SwitchedLoopConfig) -> None:
+    """The feedback discs F_j and their landmarks, numbered from 1."""
     th = np.linspace(0, 2 * np.pi, 200)
     for j, (x, y) in enumerate(cfg.landmarks):
         ax.fill(
@@ -236,7 +237,7 @@ def _regions(ax, cfg: SwitchedLoopConfig) -> None:
 
 def fig_traj(cfg: SwitchedLoopConfig, tr: dict[str, np.ndarray]):
     fig, ax = plotting.figure(size=(7.0, 4.2))
-    _regions(ax, cfg)
+    draw_regions(ax, cfg)
     ax.plot(tr["q_d"][:, 0], tr["q_d"][:, 1], "k--", lw=1.0, label="desired $q_d$")
     ax.plot(tr["q"][:, 0], tr["q"][:, 1], "tab:blue", lw=1.2, label="actual $q$")
     qh = np.where(tr["phi"][:, None], np.nan, tr["q_hat"])
@@ -323,7 +324,7 @@ def circle_table(cfg: NonholonomicConfig, c: dict[str, np.ndarray]) -> pd.DataFr
 
 def fig_circle(cfg: NonholonomicConfig, c: dict[str, np.ndarray]):
     fig, (ax, ax_e) = plotting.figure(1, 2, size=(10.0, 4.0))
-    _regions(ax, cfg)
+    draw_regions(ax, cfg)
     ax.plot(c["q_d"][:, 0], c["q_d"][:, 1], "k--", lw=1.0, label="desired circle")
     ax.plot(c["q"][:, 0], c["q"][:, 1], "tab:blue", lw=1.0, label="actual (3-80)")
     m = c["center"]

@@ -11,7 +11,7 @@ from pipeline import plotting
 from pipeline.artifacts import load_npz, read_json, read_parquet
 from pipeline.stage import Section
 from pipeline.stages.nonholonomic.compute import HOLD_TOL, bound_params, draw_ratios
-from pipeline.stages.nonholonomic.present import _regions
+from pipeline.stages.nonholonomic.present import draw_regions
 from pipeline.stages.vision_loop.measure import Combo
 from pipeline.stages.vision_loop.schema import VisionLoopConfig
 from pipeline.stages.vision_loop.tables import BOUNDS, in_loop_errors, interval_ordinals
@@ -54,7 +54,7 @@ def fig_traj(cfg: VisionLoopConfig, tr: dict, combos: list[Combo], meas: pd.Data
                                 squeeze=False, sharex=True, sharey=True)
     for c, combo in enumerate(combos):
         ax = axes[est.index(combo.estimator), var.index(combo.variant)]
-        _regions(ax, cfg.loop)
+        draw_regions(ax, cfg.loop)
         q, qh = tr["q"][:, c], tr["q_hat"][:, c]
         ax.plot(tr["q_d"][:, 0], tr["q_d"][:, 1], "k--", lw=0.8, label="desired $q_d$")
         ax.plot(q[:, 0], q[:, 1], color=STYLE[combo.variant], lw=1.1, label="actual $q$")
