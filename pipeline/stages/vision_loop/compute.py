@@ -144,7 +144,8 @@ def run(cfg: VisionLoopConfig, ctx: StageContext) -> dict[str, float]:
     dist = dist.take(np.tile(np.arange(D), len(combos)))
     q0 = np.tile(ref.q_d[0] + np.asarray(lc.initial_error, float), (len(combos) * D, 1))
     recorded = [c * D for c in range(len(combos))]
-    workers = ctx.runtime.workers if ctx.runtime is not None else 1
+    camera_rows = D * sum(c.variant in CAMERA_VARIANTS for c in combos)  # the frames of one instant, at most
+    workers = ctx.runtime.workers_for(camera_rows) if ctx.runtime is not None else 1
     predict = _predictor(ctx.inputs["localizer"], ckpts, ctx.runtime)
     ctx.log.info("vision loop: %d combinations x %d draws, %d measurement instants, %d render workers",
                  len(combos), D, instants, workers)
