@@ -9,6 +9,9 @@ Needs the paper preset's ``landmarks`` and ``localizer`` artifacts in ``--data``
 there first if missing: ``python -m pipeline target=localizer``).
 
     .venv/bin/python bench/bench_vision_loop.py [--draws 100] [--estimators reset filtered] [--workers 2]
+        [--data data] [override ...]
+
+Overrides are Hydra's (e.g. ``localizer.max_epochs=4``); ``--draws 0`` times the one draw only.
 """
 
 from __future__ import annotations
@@ -54,9 +57,11 @@ def main() -> None:
     ap.add_argument("--estimators", nargs="+", default=["reset", "filtered"])
     ap.add_argument("--workers", type=int, default=available_cpus())
     ap.add_argument("--data", default="data", help="the stage store holding the paper artifacts")
+    ap.add_argument("overrides", nargs="*", help="Hydra overrides of the paper preset")
     args = ap.parse_args()
     with initialize_config_dir(config_dir=str(CONF), version_base=None):
-        node = compose("config", overrides=["target=localizer", "tracking=none", f"paths.data={args.data}"])
+        node = compose("config", overrides=["target=localizer", "tracking=none", f"paths.data={args.data}",
+                                            *args.overrides])
     results = runner.run(node, "paper")
     inputs = {"landmarks": results["landmarks"].path, "localizer": results["localizer"].path}
     cfg = validate(VisionLoopConfig, node.vision_loop, "vision_loop")
@@ -67,17 +72,19 @@ def main() -> None:
     load = os.getloadavg()[0]
     t0 = time.perf_counter()
     single = timed_run(one, inputs, args.workers)
-    many = timed_run(batch, inputs, args.workers)
+    many = timed_run(batch, inputs, args.workers) if args.draws else None
     total = time.perf_counter() - t0
     print(f"machine: {available_cpus()} CPUs, load average {load:.1f} at start; {args.workers} workers")
     print(f"one draw, atloc/reset: horizon {single['horizon_s']:.1f} s simulated in {single['loop_s']:.2f} s "
           f"(loop incl. rendering + inference) -> real-time factor {single['realtime_factor_batch']:.1f}x "
           f"(goal >= 20x); stage {single['stage_s']:.1f} s with loading")
     combos = len(batch.variants) * len(batch.estimators)
+    if many is None:
+        return
     print(f"{args.draws} draws x {len(batch.variants)} variants x {len(batch.estimators)} estimators "
           f"({combos} combinations, {int(many['measurements'])} measurements): loop {many['loop_s']:.1f} s, "
           f"stage {many['stage_s']:.1f} s (goal: 100 draws x 4 variants <= 300 s)")
-    print(f"both runs: {total:.1f} s")
+    print(f"both runs: {total:.1f} s (measured side by side, in this order)")
 
 
 if __name__ == "__main__":
