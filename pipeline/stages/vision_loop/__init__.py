@@ -26,7 +26,7 @@ STAGE = register(
         inputs=_inputs,
         version="1",
         report="pipeline.stages.vision_loop.present:report",
-        report_version="1",
+        report_version="2",
         description="ch. 3 switched loop with the camera localizer as feedback, error budget",
     )
 )

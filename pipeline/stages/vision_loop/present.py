@@ -50,7 +50,7 @@ def fig_traj(cfg: VisionLoopConfig, tr: dict, combos: list[Combo], meas: pd.Data
              every: int):
     est = list(dict.fromkeys(c.estimator for c in combos))
     var = list(dict.fromkeys(c.variant for c in combos))
-    fig, axes = plotting.figure(len(est), len(var), size=(3.4 * len(var), 2.6 * len(est) + 0.6),
+    fig, axes = plotting.figure(len(est), len(var), size=(3.4 * len(var), 2.0 * len(est) + 0.6),
                                 squeeze=False, sharex=True, sharey=True)
     for c, combo in enumerate(combos):
         ax = axes[est.index(combo.estimator), var.index(combo.variant)]
@@ -177,14 +177,16 @@ def verdict(table: pd.DataFrame) -> str:
     if atloc.empty:
         return "No atloc variant was run."
     best = atloc.sort_values("rmse_e").iloc[0]
-    viol = int(best["violations_(3-72)"] + best["violations_(3-78)"])
-    uncert = int(best["not_certifiable_(3-72)"] + best["not_certifiable_(3-78)"])
-    keeps = viol == 0 and uncert == 0 and best["rmse_vs_truth"] <= 1.5 and best["within_budget"]
+    counts = {k: int(best[k]) for k in ("violations_(3-72)", "violations_(3-78)", "not_certifiable_(3-72)",
+                                         "not_certifiable_(3-78)", "lost_draws")}
+    keeps = (sum(counts.values()) == 0 and best["rmse_vs_truth"] <= 1.5 and best["within_budget"])
     return (f"With atloc feedback and its better estimator ({best['estimator']}) over {int(best['draws'])} "
-            f"draws: {viol} dwell-time violations, {uncert} draws with an interval whose dwell bound "
-            f"cannot be certified, tracking RMSE {best['rmse_e']:.3g} ({best['rmse_vs_truth']:.2f}x truth), "
-            f"in-loop post-reset error p90 {best['post_reset_etilde_p90']:.3g} against the budget eps* = "
-            f"{best['eps_star']:.3g}. **The learned feedback {'keeps' if keeps else 'does not keep'} the "
+            f"draws: (3-72) broken in {counts['violations_(3-72)']} draws and not certifiable in "
+            f"{counts['not_certifiable_(3-72)']}, (3-78) broken in {counts['violations_(3-78)']}, "
+            f"{counts['lost_draws']} draws lost, tracking RMSE {best['rmse_e']:.3g} "
+            f"({best['rmse_vs_truth']:.2f}x truth), in-loop post-reset error p90 "
+            f"{best['post_reset_etilde_p90']:.3g} against the budget eps* = {best['eps_star']:.3g}. "
+            f"**The learned feedback {'keeps' if keeps else 'does not keep'} the "
             "chapter-3 dwell-time guarantees** (goal: 0 violations, RMSE within 1.5x of truth, p90 below "
             "eps*).")
 
@@ -203,7 +205,7 @@ def report(cfg: VisionLoopConfig, artifact_dir: Path, paper: dict) -> Section:
     every = cfg.measure_every
     ev = interval_ordinals(events, t_end)
     ratios = draw_ratios(events, per_row, len(per_row), t_end, bound_params(cfg.loop))
-    sec = Section(chapter=3, order=3, title="Chapter 3: vision in the loop", deviations=("ch3.md",))
+    sec = Section(chapter=3, order=3, title="vision in the loop", deviations=("ch3.md",))
     sec.tables = {"ch3_vision_loop": table,
                   "ch3_vision_budget": budget_with_errors(budget, ev, meas, combos, D, every)}
     sec.figures = {"fig_3_vision_traj": fig_traj(cfg, tr, combos, meas, D, every),
