@@ -132,6 +132,10 @@ def run(cfg: VisionLoopConfig, ctx: StageContext) -> dict[str, float]:
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 11]))
     entries = {checkpoint_name(e): e for es in ckpts.values() for e in es}
     errors = {name: tour_errors(pred, e["variant"], e["seed"]) for name, e in entries.items()}
+    for name, err in errors.items():
+        if not len(err):
+            raise DataError(f"{ctx.inputs['localizer'] / 'predictions.parquet'}: no tour-condition rows of "
+                            f"{name} (the noise and the filter's variances come from them)")
     noise_src = errors[checkpoint_name(ckpts[cfg.noise_variant][0])]
     noise = noise_src[rng.integers(0, len(noise_src), (D, instants))]
     sd = np.stack([measurement_sd(errors[c.checkpoint] if c.checkpoint else noise_src, cfg.filter.r_scale)
@@ -146,15 +150,15 @@ def run(cfg: VisionLoopConfig, ctx: StageContext) -> dict[str, float]:
     recorded = [c * D for c in range(len(combos))]
     camera_rows = D * sum(c.variant in CAMERA_VARIANTS for c in combos)  # the frames of one instant, at most
     workers = ctx.runtime.workers_for(camera_rows) if ctx.runtime is not None else 1
-    predict = _predictor(ctx.inputs["localizer"], ckpts, ctx.runtime)
     ctx.log.info("vision loop: %d combinations x %d draws, %d measurement instants, %d render workers",
                  len(combos), D, instants, workers)
     bar = ctx.progress(total=instants, desc="vision_loop", unit="instant")
-    t0 = time.perf_counter()
-    with FramePool(world, workers) as pool:
+    with FramePool(world, workers) as pool:  # fork the renderers before torch (or CUDA) starts
+        predict = _predictor(ctx.inputs["localizer"], ckpts, ctx.runtime)
         fb = CameraFeedback(every=every, dt=lc.dt, combos=combos, draws=D, world=world, render=pool.render,
                             predict=predict, appearance=appearance, instants=instants, noise=noise,
                             filter_params=fp, keep_rows=set(recorded), progress=bar.update)
+        t0 = time.perf_counter()
         res = nh.simulate(ref, q0, loop.controller_params(lc), loop.bound_params(lc), plant(cfg, world), dist,
                           record=recorded, feedback=fb)
     bar.close()

@@ -117,8 +117,7 @@ class CameraFeedback:
                  appearance: AppearanceDraws, instants: int, noise: np.ndarray,
                  filter_params: nh.FilterParams,
                  keep_rows: set[int], progress=None):
-        self.every, self.elapsed = every, every * dt
-        self.combos, self.D, self.instants = combos, draws, instants
+        self.every, self.elapsed, self.instants = every, every * dt, instants
         self.world, self.render, self.predict = world, render, predict
         self.appearance, self.noise, self.fp = appearance, noise, filter_params
         self.keep_rows, self.progress = keep_rows, progress
@@ -156,8 +155,9 @@ class CameraFeedback:
                 sel = self.checkpoint[cam] == ckpt
                 y[:, cam[sel]] = self.predict(ckpt, images[sel]).T
             for i, n in enumerate(cam):
-                if n in self.keep_rows and (n, region[n]) not in self.log.frames:
-                    self.log.frames[(n, int(region[n]))] = (m, images[i], q[:, n].copy(), y[:, n].copy())
+                key = (int(n), int(region[n]))
+                if key[0] in self.keep_rows and key not in self.log.frames:
+                    self.log.frames[key] = (m, images[i], q[:, n].copy(), y[:, n].copy())
         return y
 
     def __call__(self, m: int, q: np.ndarray, q_hat: np.ndarray, inside: np.ndarray, region: np.ndarray
