@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import functools
 import json
 import logging
 import shutil
@@ -12,6 +14,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+import yaml
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
@@ -28,9 +31,20 @@ from pipeline.vision.world import load_world
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def compose_smoke(*overrides: str):
+@functools.cache
+def _smoke_node():
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base=None):
-        return compose("config", overrides=["experiment=smoke", "tracking=none", *overrides])
+        return compose("config", overrides=["experiment=smoke", "tracking=none"])
+
+
+def compose_smoke(*overrides: str):
+    """The smoke preset with ``key=value`` overrides (values in YAML), composed once per module:
+    every other config only differs by value overrides."""
+    cfg = copy.deepcopy(_smoke_node())
+    for item in overrides:
+        key, value = item.split("=", 1)
+        OmegaConf.update(cfg, key, yaml.safe_load(value), merge=False)
+    return cfg
 
 
 def smoke_config(*overrides: str) -> tuple[VisionLoopConfig, dict]:
