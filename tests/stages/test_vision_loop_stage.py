@@ -24,7 +24,7 @@ from pipeline.config import validate
 from pipeline.errors import ConfigError, DataError
 from pipeline.runtime import Runtime
 from pipeline.stage import AUDIT_COLUMNS, StageContext
-from pipeline.stages.vision_loop import compute, measure, present, tables
+from pipeline.stages.vision_loop import STAGE, compute, measure, present, tables
 from pipeline.stages.vision_loop.schema import VisionLoopConfig
 from pipeline.vision.world import load_world
 
@@ -143,10 +143,19 @@ def test_combinations_share_disturbances_and_noise(smoke):
                                   first.loc[[7 * D, 7 * D + 1]].to_numpy())
 
 
-def test_identical_artifacts_for_any_worker_count(inputs, tmp_path):
-    cfg, _ = smoke_config("vision_loop.montecarlo.draws=2", "vision_loop.loop.reference.laps=0.1")
+def test_identical_artifacts_for_any_worker_count_and_a_plan_equal_to_the_tour(inputs, tmp_path):
+    """Two render workers give one worker's bytes; ``reference.source = planned`` drives the loop
+    along the planner's plan.npz (here: the tour itself, so the run is the tour's)."""
+    cfg, _ = smoke_config("vision_loop.montecarlo.draws=2", "vision_loop.loop.reference.laps=0.2")
+    ref = compute.loop.desired_reference(cfg.loop)
+    plan = tmp_path / "planner"
+    plan.mkdir()
+    np.savez(plan / compute.loop.PLAN, t=ref.t, q_d=ref.q_d, v_d=ref.v_d, dv_d=ref.dv_d, h=ref.h)
+    planned = dataclasses.replace(cfg, loop=dataclasses.replace(
+        cfg.loop, reference=dataclasses.replace(cfg.loop.reference, source="planned")))
+    assert STAGE.inputs(planned) == ("landmarks", "localizer", "planner")
     run_stage(cfg, inputs, tmp_path / "one", workers=1)
-    run_stage(cfg, inputs, tmp_path / "two", workers=2)
+    run_stage(planned, {**inputs, "planner": plan}, tmp_path / "two", workers=2)
     for name in ("events.parquet", "measurements.parquet", "rows.parquet", "loop.parquet"):
         pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "one" / name),
                                       pd.read_parquet(tmp_path / "two" / name))

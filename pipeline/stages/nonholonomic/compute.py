@@ -212,7 +212,7 @@ def draw_ratios(
     bound = ev["bound"].to_numpy(float)
     draw = ev["draw"].to_numpy(int)
     for name, sel, ratio in (
-        ("dwell_3_72", ~arrival, dur / np.where(cert, bound, 1.0)),
+        ("dwell_3_72", ~arrival, np.divide(dur, bound, out=np.full(len(dur), np.inf), where=bound > 0)),
         ("dwell_3_78", arrival, np.where(cert, bound, 0.0) / np.maximum(dur, 1e-12)),
     ):
         r = np.zeros(draws)
