@@ -158,7 +158,7 @@ def test_identical_artifacts_for_any_worker_count_and_a_plan_equal_to_the_tour(i
     run_stage(planned, {**inputs, "planner": plan}, tmp_path / "two", workers=2)
     for name in ("events.parquet", "measurements.parquet", "rows.parquet", "loop.parquet"):
         pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "one" / name),
-                                      pd.read_parquet(tmp_path / "two" / name))
+                                      pd.read_parquet(tmp_path / "two" / name), check_exact=True)
 
 
 @pytest.mark.parametrize("field, value, message", [
