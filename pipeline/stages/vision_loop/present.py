@@ -14,7 +14,7 @@ from pipeline.stages.nonholonomic.compute import HOLD_TOL, bound_params, draw_ra
 from pipeline.stages.nonholonomic.present import draw_regions
 from pipeline.stages.vision_loop.measure import Combo
 from pipeline.stages.vision_loop.schema import VisionLoopConfig
-from pipeline.stages.vision_loop.tables import BOUNDS, in_loop_errors, interval_ordinals
+from pipeline.stages.vision_loop.tables import BOUNDS, in_loop_errors, interval_ordinals, lost
 
 STYLE = {"truth": "tab:green", "atloc": "tab:red", "posenet": "tab:blue", "noisy_truth": "tab:purple"}
 
@@ -149,10 +149,12 @@ def audit_rows(cfg: VisionLoopConfig, table: pd.DataFrame, per_row: pd.DataFrame
     bp = bound_params(cfg.loop)
     rendered = metrics["frames_rendered"]
     shown = metrics["frames_in_view_by_mask"] / rendered if rendered else 1.0
-    rows = [{"check": "max |v_1| while phi = u (all combinations and draws)",
-             "equation": "Assumption 3.6, (3-74)",
-             "value": float(per_row["v1_max_u"].max()), "requirement": f"<= c = {bp.c:g}",
-             "holds": bool(per_row["v1_max_u"].max() <= bp.c), "note": "c enters (3-76) from e~(t_i^u)",
+    kept = ~lost(per_row, bp.e_M)
+    v1 = float(per_row["v1_max_u"].to_numpy()[kept].max(initial=0.0))
+    rows = [{"check": "max |v_1| while phi = u (all combinations, draws that kept the tour)",
+             "equation": "Assumption 3.6, (3-74)", "value": v1, "requirement": f"<= c = {bp.c:g}",
+             "holds": bool(v1 <= bp.c),
+             "note": f"c enters (3-76) from e~(t_i^u); {int((~kept).sum())} lost draws left out",
              "by_construction": False},
             {"check": "measurement rate <= camera frame rate", "equation": "Section 3.4",
              "value": cfg.measurement_rate_hz, "requirement": f"<= {cfg.camera_rate_hz:g} Hz", "holds": True,

@@ -76,6 +76,11 @@ def in_loop_errors(ev: pd.DataFrame, meas: pd.DataFrame, every: int) -> pd.DataF
     return both.groupby(["draw", "kind", "ordinal"], as_index=False)["error"].max()
 
 
+def lost(per_draw: pd.DataFrame, e_M: float) -> np.ndarray:
+    """Draws that left the world (frozen at the walls) or lost the tour (||e|| above e_M)."""
+    return ((per_draw["lost_step"] >= 0) | (per_draw["e_max"] > e_M)).to_numpy()
+
+
 def loop_table(combos: list[Combo], draws: int, ev: pd.DataFrame, per_row: pd.DataFrame, meas: pd.DataFrame,
                t_end: float, steps: int, bp: bnd.BoundParams, eps_star: float) -> pd.DataFrame:
     """ch3_vision_loop: per combination, tracking, estimation, measurement and bound figures
@@ -110,7 +115,7 @@ def loop_table(combos: list[Combo], draws: int, ev: pd.DataFrame, per_row: pd.Da
                 row[f"not_certifiable_{eq}"] = int((~ok).sum())
             worst = max(worst, float(ratio[ok].max(initial=0.0)))
         row["worst_ratio"] = worst
-        row["lost_draws"] = int(((pr["lost_step"] >= 0) | (pr["e_max"] > bp.e_M)).sum())
+        row["lost_draws"] = int(lost(pr, bp.e_M).sum())
         row["eps_star"] = eps_star
         row["within_budget"] = bool(row["post_reset_etilde_p90"] <= eps_star)
         rows.append(row)
