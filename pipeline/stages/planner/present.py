@@ -31,7 +31,7 @@ def _world(ax, cfg: PlannerConfig, shrunk: bool = True) -> None:
     """Area, obstacles and the feedback regions (drawn as the nonholonomic report does)."""
     w = build.world(cfg)
     ax.plot(*w.area.exterior.xy, color="k", lw=0.8, label="exploration area")
-    loop_present._regions(ax, cfg.loop)
+    loop_present.draw_regions(ax, cfg.loop)
     if shrunk:
         th = np.linspace(0, 2 * np.pi, 200)
         r_in = cfg.loop.region_radius - cfg.margins.tracking_m
