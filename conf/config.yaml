@@ -17,6 +17,7 @@ defaults:
   - optional planner: ${fidelity}
   - optional landmarks: ${fidelity}
   - optional localizer: ${fidelity}
+  - optional vision_loop: ${fidelity}
   - optional drift_data: ${fidelity}
   - optional drift_pretrain: ${fidelity}
   - optional adaptive: ${fidelity}

@@ -1,0 +1,243 @@
+"""Stage `vision_loop` on the smoke preset: the real landmark world, untrained localizers."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import functools
+import json
+import logging
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+import yaml
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from models.localizer import Localizer, LocalizerSpec, save_localizer
+from pipeline import runner
+from pipeline.config import validate
+from pipeline.errors import ConfigError, DataError
+from pipeline.runtime import Runtime
+from pipeline.stage import AUDIT_COLUMNS, StageContext
+from pipeline.stages.vision_loop import STAGE, compute, measure, present, tables
+from pipeline.stages.vision_loop.schema import VisionLoopConfig
+from pipeline.vision.world import load_world
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@functools.cache
+def _smoke_node():
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base=None):
+        return compose("config", overrides=["experiment=smoke", "tracking=none"])
+
+
+def compose_smoke(*overrides: str):
+    """The smoke preset with ``key=value`` overrides (values in YAML), composed once per module:
+    every other config only differs by value overrides."""
+    cfg = copy.deepcopy(_smoke_node())
+    for item in overrides:
+        key, value = item.split("=", 1)
+        OmegaConf.update(cfg, key, yaml.safe_load(value), merge=False)
+    return cfg
+
+
+def smoke_config(*overrides: str) -> tuple[VisionLoopConfig, dict]:
+    cfg = compose_smoke(*overrides)
+    return (validate(VisionLoopConfig, cfg.vision_loop, "vision_loop"),
+            OmegaConf.to_container(cfg.paper, resolve=True))
+
+
+def fake_localizer(root: Path, landmarks_dir: Path) -> None:
+    """A localizer artifact (the vision contract's layout) with untrained atloc / posenet
+    checkpoints and fixed tour-condition errors (0.05 m, -0.02 m, 0.03 rad)."""
+    root.mkdir(parents=True)
+    world = load_world(landmarks_dir)
+    torch.manual_seed(0)
+    true = pd.DataFrame({"condition": "tour", "landmark": [0, 1, 2, 3], "x": [0.0, 3.0, 6.0, 4.5],
+                         "y": [-0.5, -0.5, -0.5, 3.0], "theta": [0.0, 0.0, 0.0, np.pi]})
+    parts, entries = [], []
+    for k, v in enumerate(("atloc", "posenet")):
+        save_localizer(Localizer(LocalizerSpec(attention=v == "atloc", widths=(8, 16), feat_dim=16,
+                                               xy_mean=(3.0, 1.0))), root / f"{v}_seed0")
+        entries.append({"variant": v, "seed": 0, "file": f"{v}_seed0.npz", "val_median_position_m": 1.0 + k})
+        seed = pd.array([0] * len(true), dtype="Int64")
+        parts.append(true.assign(method=v, seed=seed, pred_x=true["x"] + 0.05, pred_y=true["y"] - 0.02,
+                                 pred_theta=true["theta"] + 0.03))
+    pd.concat(parts, ignore_index=True).to_parquet(root / "predictions.parquet", index=False)
+    book = {"landmarks_key": landmarks_dir.name, "intrinsics": world.intrinsics(),
+            "landmarks": world.landmarks.tolist(), "checkpoints": entries}
+    (root / "checkpoints.json").write_text(json.dumps(book))
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory) -> dict[str, Path]:
+    tmp = tmp_path_factory.mktemp("vision_inputs")
+    results = runner.run(compose_smoke("target=landmarks", f"paths.data={tmp / 'data'}",
+                                       f"paths.outputs={tmp / 'out'}"), "smoke")
+    fake_localizer(tmp / "localizer", results["landmarks"].path)
+    return {"landmarks": results["landmarks"].path, "localizer": tmp / "localizer"}
+
+
+def run_stage(cfg: VisionLoopConfig, inputs: dict[str, Path], out: Path, workers: int = 1) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    ctx = StageContext(out=out, inputs=inputs, log=logging.getLogger("test"),
+                       progress=lambda it=None, **kw: _Bar(), runtime=Runtime(workers, 1, "cpu", 256))
+    return compute.run(cfg, ctx)
+
+
+class _Bar:
+    def update(self, n: int = 1) -> None:
+        return None
+
+    def close(self) -> None:
+        return None
+
+
+@pytest.fixture(scope="module")
+def smoke(inputs, tmp_path_factory):
+    cfg, paper = smoke_config()
+    out = tmp_path_factory.mktemp("vision_loop")
+    metrics = run_stage(cfg, inputs, out)
+    return cfg, out, metrics, present.report(cfg, out, paper)
+
+
+def test_smoke_tables_figures_and_audit(smoke):
+    cfg, out, metrics, sec = smoke
+    table = sec.tables["ch3_vision_loop"]
+    assert len(table) == 8 and set(table["variant"]) == set(cfg.variants)  # 4 variants x 2 estimators
+    truth = table[(table["variant"] == "truth") & (table["estimator"] == "reset")].iloc[0]
+    assert truth["post_reset_etilde_max"] == 0.0 and truth["measurements_used"] > 10
+    assert truth["violations_(3-72)"] == truth["violations_(3-78)"] == 0 and truth["lost_draws"] == 0
+    noisy = table[table["variant"] == "noisy_truth"]
+    assert np.allclose(noisy["measurement_error_p50"], np.sqrt(0.05 ** 2 + 0.02 ** 2 + 0.03 ** 2))  # fake's
+    budget = sec.tables["ch3_vision_budget"]
+    assert budget["interval"].iloc[-1].startswith("overall") and (budget["eps_star"] >= 0).all()
+    assert budget["eps_star"].iloc[-1] == metrics["eps_star"] == budget["eps_star"].iloc[:-1].min()
+    assert set(sec.figures) == {"fig_3_vision_traj", "fig_3_vision_errors", "fig_3_vision_frames",
+                                "fig_3_vision_montecarlo"}
+    assert list(sec.audit.columns)[:6] == list(AUDIT_COLUMNS)
+    assert "keep" in sec.markdown and "atloc" in sec.markdown
+    frames = np.load(out / "frames.npz")
+    assert frames["images"].shape[1:] == (32, 32, 3) and len(frames["row"]) >= 2
+
+
+def test_the_gate_rejects_an_untrained_localizer(smoke):
+    table = smoke[3].tables["ch3_vision_loop"].set_index(["variant", "estimator"])
+    assert table.loc[("atloc", "filtered"), "measurements_rejected"] > 0
+    assert table.loc[("atloc", "reset"), "measurements_rejected"] == 0  # psi uses every measurement
+
+
+def test_combinations_share_disturbances_and_noise(smoke):
+    out = smoke[1]
+    meas = pd.read_parquet(out / "measurements.parquet")
+    D = smoke[0].montecarlo.draws
+    first = meas[meas["instant"] == 0].set_index("row")["error"]
+    # at t_0 every combination is at the same pose; noisy_truth's two estimators draw the same noise
+    np.testing.assert_array_equal(first.loc[[6 * D, 6 * D + 1]].to_numpy(),
+                                  first.loc[[7 * D, 7 * D + 1]].to_numpy())
+
+
+def test_identical_artifacts_for_any_worker_count_and_a_plan_equal_to_the_tour(inputs, tmp_path):
+    """Two render workers give one worker's bytes; ``reference.source = planned`` drives the loop
+    along the planner's plan.npz (here: the tour itself, so the run is the tour's)."""
+    cfg, _ = smoke_config("vision_loop.montecarlo.draws=2", "vision_loop.loop.reference.laps=0.2")
+    ref = compute.loop.desired_reference(cfg.loop)
+    plan = tmp_path / "planner"
+    plan.mkdir()
+    np.savez(plan / compute.loop.PLAN, t=ref.t, q_d=ref.q_d, v_d=ref.v_d, dv_d=ref.dv_d, h=ref.h)
+    planned = dataclasses.replace(cfg, loop=dataclasses.replace(
+        cfg.loop, reference=dataclasses.replace(cfg.loop.reference, source="planned")))
+    assert STAGE.inputs(planned) == ("landmarks", "localizer", "planner")
+    run_stage(cfg, inputs, tmp_path / "one", workers=1)
+    run_stage(planned, {**inputs, "planner": plan}, tmp_path / "two", workers=2)
+    for name in ("events.parquet", "measurements.parquet", "rows.parquet", "loop.parquet"):
+        pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "one" / name),
+                                      pd.read_parquet(tmp_path / "two" / name), check_exact=True)
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("landmarks", [[0.5, 0.0], [3.0, 0.0], [6.0, 0.0], [4.5, 2.6], [1.5, 2.6]], "trained for landmarks"),
+    ("intrinsics", {"width": 64}, "trained for camera"),
+])
+def test_a_checkpoint_from_another_world_is_a_one_line_error(inputs, tmp_path, field, value, message):
+    cfg, _ = smoke_config("vision_loop.montecarlo.draws=1")
+    other = tmp_path / "localizer"
+    shutil.copytree(inputs["localizer"], other)
+    book = json.loads((other / "checkpoints.json").read_text())
+    book[field] = {**book[field], **value} if isinstance(value, dict) else value
+    (other / "checkpoints.json").write_text(json.dumps(book))
+    with pytest.raises(DataError, match=f"checkpoints.json: {message}") as err:
+        run_stage(cfg, {**inputs, "localizer": other}, tmp_path / "out")
+    assert "\n" not in str(err.value) and "world.json" in str(err.value)
+    assert not (tmp_path / "out" / "loop.parquet").exists()
+
+
+@pytest.mark.parametrize("overrides, key", [
+    (["vision_loop.measurement_rate_hz=20.0"], "vision_loop.measurement_rate_hz"),  # above the camera's 10 Hz
+    (["vision_loop.measurement_rate_hz=3.0"], "vision_loop.measurement_rate_hz"),  # not whole steps
+    (["vision_loop.filter.gate=0.0"], "vision_loop.filter.gate"),
+    (["nonholonomic.reference.pass_offset_m=0.85"], "vision_loop.loop.reference.pass_offset_m"),  # no region
+    (["nonholonomic.reference.pass_offset_m=0.2"], "vision_loop.loop.reference.pass_offset_m"),  # pillar
+    (["landmarks.landmarks=[[0.0,0.0],[3.0,0.0],[6.0,0.0],[4.5,2.6],[1.5,3.0]]"],
+     "vision_loop.world_landmarks"),
+    (["vision_loop.variants=[truth,sonar]"], "vision_loop.variants"),
+])
+def test_bad_configs_are_one_line_errors(overrides, key):
+    with pytest.raises(ConfigError) as err:
+        smoke_config(*overrides)
+    assert str(err.value).startswith(key + ":") and "\n" not in str(err.value)
+
+
+def test_footprint_counts_every_combination():
+    cfg, _ = smoke_config()
+    big = dataclasses.replace(cfg, montecarlo=dataclasses.replace(cfg.montecarlo, draws=10000))
+    assert dict(big.footprint())["montecarlo.draws"] == 8 * dict(
+        dataclasses.replace(cfg, montecarlo=dataclasses.replace(cfg.montecarlo, draws=1250)).footprint()
+    )["montecarlo.draws"]
+
+
+def test_several_seeds_get_a_mean_row_with_their_spread():
+    rows = pd.DataFrame([{"variant": "atloc", "estimator": "reset", "checkpoints": f"atloc/seed{k}",
+                          "seeds": 1, "draws": 10, "within_budget": k == 0,
+                          **{c: float(k) for c in tables.SPREAD}}
+                         for k in range(3)])
+    out = tables.seed_means(rows)
+    mean = out.iloc[-1]
+    assert mean["checkpoints"] == "mean over seeds" and mean["seeds"] == 3 and mean["draws"] == 30
+    assert mean["rmse_e"] == 1.0 and mean["rmse_e_sd"] == 1.0 and not mean["within_budget"]
+    assert len(tables.seed_means(rows.iloc[:1])) == 1  # one seed: no extra row
+
+
+def test_the_landmark_fraction_is_what_the_segmentation_mask_counts():
+    """Along the tour's region passes, within one pixel column of the rendered mask."""
+    from pipeline.sim import nonholonomic as nh
+    from pipeline.vision import render as r
+    from pipeline.vision import world as lw
+
+    cfg, _ = smoke_config()
+    lm = np.asarray(cfg.loop.landmarks, float)
+    spec, mount = lw.WorldSpec(landmarks=tuple(map(tuple, lm))), lw.Mount()
+    cam = r.Camera(48, 48, 60.0, 0.05, 15.0)
+    ref = compute.loop.desired_reference(cfg.loop, dt=0.2)
+    inside, region = nh.region_membership(ref.q_d[:, 0], ref.q_d[:, 1], lm, cfg.loop.region_radius)
+    q, region = ref.q_d[inside][::3], region[inside][::3]
+    shown = measure.landmark_fraction(q, lm[region], spec.pillar_half_width, spec.pillar_height, mount, cam)
+    world = lw.Renderer(spec, cam, mount)
+    try:
+        mask = []
+        for qi, j in zip(q, region):
+            eye, yaw = lw.camera_pose(qi, mount)
+            lw.place_robot(world.cid, world.robot, qi)
+            _, seg = r.render(world.cid, cam, eye, eye + np.array([np.cos(yaw), np.sin(yaw), 0.0]),
+                              segmentation=True)
+            mask.append(np.isin(seg, world.bodies["landmarks"][j]).mean())
+    finally:
+        world.close()
+    assert len(q) > 5 and 0 < shown.max() and shown.min() == 0.0
+    np.testing.assert_allclose(shown, mask, atol=1.0 / cam.width + 1e-9)
