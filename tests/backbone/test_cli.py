@@ -232,8 +232,8 @@ def test_help_lists_stages_keys_and_presets_and_paths_follow_the_checkout(tmp_pa
     helped = subprocess.run([sys.executable, "-m", "pipeline", "--help"], cwd=tmp_path, capture_output=True,
                             text=True, timeout=300)
     assert helped.returncode == 0
-    for word in ("target=", "force=", "tracking=", "runtime.workers", "experiment: ch2, paper, smoke",
-                 *registry()):
+    presets = ", ".join(sorted(p.stem for p in (ROOT / "conf" / "experiment").glob("*.yaml")))
+    for word in ("target=", "force=", "tracking=", "runtime.workers", f"experiment: {presets}", *registry()):
         assert word in helped.stdout, word
     shown = subprocess.run([sys.executable, "-m", "pipeline", "--cfg", "job", "--resolve"], cwd=tmp_path,
                            capture_output=True, text=True, timeout=300)
