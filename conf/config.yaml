@@ -21,6 +21,7 @@ target: report        # a stage name or a list of them
 force: false          # true, or a list of stage names to recompute
 seed: 0               # every stage's seed interpolates this
 tracking: mlflow      # mlflow | none
+verify: quick         # quick | full: how a store hit is checked (pipeline/store.py)
 runtime:              # how a run uses the machine; never part of a cache key (pipeline/runtime.py)
   workers: 0          # parallel worker processes (rendering, training); 0: one per available CPU
   threads: 0          # torch threads per process; 0: available CPUs / workers

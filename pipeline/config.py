@@ -1,37 +1,57 @@
 """Config schemas and up-front validation.
 
 Every stage's config node is checked against its dataclass schema before any stage
-runs: unknown keys and wrong types come from OmegaConf's structured merge, numeric
-ranges from :func:`param` metadata, and cross-field rules from an optional
-``problems()`` method on the dataclass that yields ``(relative_key, rule)`` pairs.
+runs, and the top-level keys against :class:`RunConfig` (:func:`validate_run`):
+
+- unknown keys and wrong types come from OmegaConf's structured merge (ints are
+  accepted where floats are expected, also inside nested lists);
+- every number must be finite unless its field says ``param(..., finite=False)``;
+  fields named ``seed`` or ``*_seed`` must lie in ``[0, 2**32 - 1]``;
+- numeric ranges come from :func:`param` metadata (``gt``, ``ge``, ``lt``, ``le``);
+- cross-field rules from an optional ``problems()`` method on any dataclass of the
+  tree, yielding ``(relative_key, rule)``;
+- sizes from an optional ``footprint()`` method yielding ``(relative_key,
+  estimated_peak_bytes)``: a stage whose estimates add up to more than the memory this
+  process may use (:func:`available_memory`) is rejected, naming its biggest key.
+
 Any failure becomes one :class:`ConfigError` whose message is a single line naming
-the full dotted key.
+the full dotted key (and, for a value interpolated from elsewhere, its source key).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
-from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
+import os
+import re
+import types
+import typing
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, TypeVar
 
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from pipeline.errors import ConfigError
+from pipeline.store import VERIFY_LEVELS
 
 T = TypeVar("T")
+SEED_MAX = 2**32 - 1  # numpy's legacy seeding and most libraries accept [0, 2**32)
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
 
 def param(default: Any = dataclasses.MISSING, *, gt: float | None = None, ge: float | None = None,
-          lt: float | None = None, le: float | None = None, doc: str = "") -> Any:
+          lt: float | None = None, le: float | None = None, finite: bool = True, doc: str = "") -> Any:
     """A dataclass field with numeric bounds (applied elementwise to lists).
 
     ``doc`` should cite where the value comes from (equation / table number).
-    Mutable defaults (lists, dicts) are copied per instance.
+    ``finite=False`` lets the field hold ``inf`` (never ``nan``). Mutable defaults
+    (lists, dicts) are copied per instance.
     """
-    meta = {"gt": gt, "ge": ge, "lt": lt, "le": le, "doc": doc}
+    meta = {"gt": gt, "ge": ge, "lt": lt, "le": le, "finite": finite, "doc": doc}
     if isinstance(default, (list, dict)):
         return dataclasses.field(default_factory=lambda: type(default)(default), metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
@@ -47,48 +67,162 @@ def _numbers(value: Any) -> Iterator[float]:
             yield from _numbers(v)
 
 
-def _bound_problems(obj: Any, prefix: str) -> Iterator[str]:
+def _is_seed(name: str) -> bool:
+    return name == "seed" or name.endswith("_seed")
+
+
+_RULES = (("gt", lambda x, b: x > b, ">"), ("ge", lambda x, b: x >= b, ">="),
+          ("lt", lambda x, b: x < b, "<"), ("le", lambda x, b: x <= b, "<="))
+
+
+def _field_problem(f: dataclasses.Field, value: Any) -> str | None:
+    """The first rule ``value`` breaks (finiteness, seed range, bounds), or None."""
+    numbers = list(_numbers(value))
+    meta = dict(f.metadata)
+    if meta.get("finite", True) and not all(map(math.isfinite, numbers)):
+        return f"must be finite (got {value})"
+    if any(map(math.isnan, numbers)):
+        return f"must not be nan (got {value})"
+    if _is_seed(f.name):  # explicit bounds win over the seed range
+        meta = {"ge": 0, "le": SEED_MAX, **{k: v for k, v in meta.items() if v is not None}}
+    for name, ok, sym in _RULES:
+        bound = meta.get(name)
+        if bound is not None and not all(ok(x, bound) for x in numbers):
+            return f"must be {sym} {bound:g} (got {value})"
+    return None
+
+
+def _problems(obj: Any, prefix: str) -> Iterator[tuple[str, str]]:
+    """``(full_key, rule)`` for every field rule and ``problems()`` rule ``obj`` breaks."""
     for f in dataclasses.fields(obj):
-        key = f"{prefix}.{f.name}" if prefix else f.name
+        key = _join(prefix, f.name)
         value = getattr(obj, f.name)
         if dataclasses.is_dataclass(value):
-            yield from _bound_problems(value, key)
-            continue
-        meta = f.metadata
-        rules = (("gt", lambda x, b: x > b, ">"), ("ge", lambda x, b: x >= b, ">="),
-                 ("lt", lambda x, b: x < b, "<"), ("le", lambda x, b: x <= b, "<="))
-        for name, ok, sym in rules:
-            bound = meta.get(name)
-            if bound is None:
-                continue
-            for x in _numbers(value):
-                if math.isnan(x) or not ok(x, bound):
-                    yield f"{key}: must be {sym} {bound:g} (got {value})"
-                    break
+            yield from _problems(value, key)
+        elif (problem := _field_problem(f, value)) is not None:
+            yield key, problem
     problems = getattr(obj, "problems", None)
     if callable(problems):
         for rel, rule in problems():
-            yield f"{prefix}.{rel}: {rule}" if prefix else f"{rel}: {rule}"
+            yield _join(prefix, rel), rule
+
+
+def footprint(obj: Any, prefix: str = "") -> Iterator[tuple[str, float]]:
+    """``(full_key, bytes)`` from the ``footprint()`` method of every dataclass in the tree."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            yield from footprint(value, _join(prefix, f.name))
+    method = getattr(obj, "footprint", None)
+    if callable(method):
+        for rel, size in method():
+            yield _join(prefix, rel), float(size)
+
+
+def _join(prefix: str, key: str) -> str:
+    return f"{prefix}.{key}" if prefix else key
+
+
+def _cgroup_limit() -> float:
+    """Bytes the memory cgroup of this process may still allocate (inf if unlimited)."""
+    for limit, used in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+                        ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
+                         "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+        try:
+            cap, current = Path(limit).read_text().strip(), Path(used).read_text().strip()
+        except OSError:
+            continue
+        if cap.isdigit() and current.isdigit():
+            return max(float(cap) - float(current), 0.0)
+    return math.inf
+
+
+def available_memory() -> float:
+    """Bytes this process can allocate without swapping: the kernel's MemAvailable,
+    capped by the memory cgroup (SLURM, containers); physical free pages elsewhere."""
+    try:
+        meminfo = Path("/proc/meminfo").read_text()
+        free = float(re.search(r"^MemAvailable:\s+(\d+) kB", meminfo, re.M).group(1)) * 1024
+    except (OSError, AttributeError):
+        free = float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES"))
+    return min(free, _cgroup_limit())
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if n < 1024 or unit == "TiB":
+            return f"{n:.3g} {unit}"
+        n /= 1024
+    return f"{n:.3g} PiB"  # unreachable; keeps type checkers quiet
+
+
+def _memory_problem(obj: Any, prefix: str) -> tuple[str, str] | None:
+    sizes = [(k, b) for k, b in footprint(obj, prefix) if b > 0]
+    if not sizes:
+        return None
+    total, avail = sum(b for _, b in sizes), available_memory()
+    if total <= avail:
+        return None
+    key, biggest = max(sizes, key=lambda kb: kb[1])
+    share = f" of the stage's {_size(total)}" if len(sizes) > 1 else ""
+    return key, f"needs about {_size(biggest)}{share} of memory, more than the {_size(avail)} available"
+
+
+def _float_hint(hint: Any) -> bool:
+    return hint is float or (typing.get_origin(hint) in (typing.Union, types.UnionType)
+                             and float in typing.get_args(hint))
+
+
+def _coerce(hint: Any, value: Any) -> Any:
+    """``value`` with ints turned into floats wherever ``hint`` expects a float
+    (OmegaConf accepts ``1`` for a float field but not inside nested lists)."""
+    if isinstance(value, int) and not isinstance(value, bool) and _float_hint(hint):
+        return float(value)
+    if isinstance(value, list) and typing.get_origin(hint) in (list, tuple):
+        args = typing.get_args(hint)
+        return [_coerce(args[0] if args else Any, v) for v in value]
+    if isinstance(value, dict) and isinstance(hint, type) and dataclasses.is_dataclass(hint):
+        hints = typing.get_type_hints(hint)
+        return {k: _coerce(hints.get(k, Any), v) for k, v in value.items()}
+    return value
+
+
+def _source(raw: Any, key: str) -> str:
+    """`` (set by <key>)`` when the value at dotted ``key`` of the unresolved ``raw``
+    tree is an interpolation such as ``${world.landmarks}``, else ''."""
+    for part in key.split("."):
+        if not isinstance(raw, Mapping) or part not in raw:
+            return ""
+        raw = raw[part]
+    found = re.fullmatch(r"\$\{([\w.]+)\}", raw) if isinstance(raw, str) else None
+    return f" (set by {found.group(1)})" if found else ""
 
 
 def validate(schema: type[T], node: DictConfig | Mapping[str, Any] | None, key: str) -> T:
-    """Check ``node`` (the config at dotted ``key``) against ``schema``; return the object.
+    """Check ``node`` (the config at dotted ``key``; '' for the root) against ``schema``;
+    return the schema object.
 
     Raises :class:`ConfigError` with a one-line message naming the offending full key.
     """
     if node is None:
         raise ConfigError(f"{key}: missing config node (is conf/{key}/ present for this experiment?)")
+    raw = node
     try:
         if OmegaConf.is_config(node):  # resolve against the full tree before detaching
+            raw = OmegaConf.to_container(node, resolve=False)
             node = OmegaConf.to_container(node, resolve=True)
-        merged = OmegaConf.merge(OmegaConf.structured(schema), node)
+        merged = OmegaConf.merge(OmegaConf.structured(schema), _coerce(schema, node))
         obj = OmegaConf.to_object(merged)
     except OmegaConfBaseException as err:
-        sub = getattr(err, "full_key", None) or ""
+        sub = str(getattr(err, "full_key", None) or "")
         msg = str(getattr(err, "msg", None) or err).strip().splitlines()[0]
-        raise ConfigError(f"{key}.{sub}: {msg}" if sub else f"{key}: {msg}") from None
-    for problem in _bound_problems(obj, key):
-        raise ConfigError(problem)
+        where = _join(key, sub) if sub else key
+        raise ConfigError(f"{where}{_source(raw, sub.split('[')[0])}: {msg}") from None
+    found = next(_problems(obj, key), None) or _memory_problem(obj, key)
+    if found is not None:
+        full, rule = found
+        rel = full[len(key) + 1:] if key else full
+        raise ConfigError(f"{full}{_source(raw, rel)}: {rule}")
     return obj  # type: ignore[return-value]
 
 
@@ -99,6 +233,81 @@ def to_plain(node: Any) -> Any:
     if isinstance(node, DictConfig) or OmegaConf.is_config(node):
         return OmegaConf.to_container(node, resolve=True, enum_to_str=True)
     return node
+
+
+# ----------------------------------------------------------------------------- top level
+def path_problem(path: str) -> str | None:
+    """Why ``path`` cannot serve as an output directory (None if it can): empty, a
+    file, under a file, or neither writable nor creatable."""
+    if not str(path).strip():
+        return "must not be empty"
+    p = Path(path).expanduser().absolute()
+    for candidate in (p, *p.parents):
+        if os.path.lexists(candidate) and not candidate.exists():
+            return f"{candidate} is a broken symbolic link"
+        if not candidate.exists():
+            continue
+        if not candidate.is_dir():
+            return f"{candidate} is a file" + (f", so {p} cannot be created" if candidate != p else "")
+        if not os.access(candidate, os.W_OK | os.X_OK):
+            return f"{candidate} is not writable" + (f", so {p} cannot be created" if candidate != p else "")
+        return None
+    return None
+
+
+@dataclass
+class PathsConfig:
+    """Where a run writes: each must be a writable directory, or creatable."""
+
+    data: str = param("data", doc="the stage store (DESIGN.md, 'The stage store')")
+    outputs: str = param("outputs", doc="Hydra run dirs, tracking store, published reports")
+
+    def problems(self):
+        for name in ("data", "outputs"):
+            path = getattr(self, name)
+            if (problem := path_problem(path)) is not None:
+                yield name, problem
+            elif Path(path).expanduser().resolve() == PROJECT_ROOT:
+                yield name, "must not be the project root (it would fill the source tree)"
+
+
+@dataclass
+class RunConfig:
+    """Schema of the top-level keys of ``conf/config.yaml`` other than the stage nodes.
+
+    A new top-level key in ``conf/config.yaml`` needs a field here (tests check both
+    agree); nodes other modules validate (``runtime``, ``sweep``) are mappings here.
+    """
+
+    target: Any = "report"  # a stage name or a list of them
+    force: Any = False  # true, or a list of stage names
+    seed: int = param(0, doc="every stage's seed interpolates this")
+    tracking: Any = "mlflow"
+    verify: str = param("quick", doc="how a store hit is checked: quick | full (pipeline/store.py)")
+    runtime: dict[str, Any] = field(default_factory=dict)  # pipeline.runtime.RuntimeConfig
+    sweep: dict[str, Any] = field(default_factory=dict)  # pipeline.callbacks.SweepSummary
+    paths: PathsConfig = field(default_factory=PathsConfig)
+    paper: dict[str, Any] = field(default_factory=dict)  # conf/paper: the dissertation's numbers
+    world: dict[str, Any] = field(default_factory=dict)  # conf/world: read by stages via ${world.*}
+
+    def problems(self):
+        if self.target in ([], "", None):
+            yield "target", "must name at least one stage"
+        if self.verify not in VERIFY_LEVELS:
+            yield "verify", f"must be one of {', '.join(VERIFY_LEVELS)} (got {self.verify!r})"
+
+
+def validate_run(cfg: DictConfig, stages: Iterable[str]) -> RunConfig:
+    """Check the top-level keys of ``cfg`` (all but the ``stages`` nodes) against
+    :class:`RunConfig`; unknown keys are rejected with the closest known one."""
+    stages = set(stages)
+    known = [f.name for f in dataclasses.fields(RunConfig)]
+    for key in cfg:
+        if key not in known and key not in stages:
+            close = difflib.get_close_matches(str(key), [*known, *stages], n=1)
+            hint = f"did you mean {close[0]}?" if close else f"known: {', '.join(sorted([*known, *stages]))}"
+            raise ConfigError(f"{key}: unknown top-level key ({hint})")
+    return validate(RunConfig, OmegaConf.masked_copy(cfg, [k for k in cfg if k in known]), "")
 
 
 @dataclass

@@ -7,7 +7,6 @@ import logging
 import platform
 import shutil
 import sys
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,10 +17,10 @@ from omegaconf import DictConfig, ListConfig
 from tqdm.auto import tqdm
 
 from pipeline import runtime as rt
-from pipeline.config import to_plain, validate
+from pipeline.config import to_plain, validate, validate_run
 from pipeline.errors import ConfigError
 from pipeline.stage import Stage, StageContext, registry
-from pipeline.store import Result, Store, stage_key
+from pipeline.store import Result, Store, make_tempdir, stage_key
 from pipeline.tracking import make_tracker
 
 log = logging.getLogger("dwell")
@@ -50,6 +49,7 @@ def _as_list(value: Any) -> list[str]:
 
 def plan(cfg: DictConfig, stages: Mapping[str, Stage]) -> Plan:
     """Validate ``target`` and every needed stage config; no side effects."""
+    validate_run(cfg, stages)
     order: list[str] = []
     configs: dict[str, Any] = {}
     inputs: dict[str, tuple[str, ...]] = {}
@@ -96,7 +96,7 @@ def publish(src: Path, dest: Path) -> None:
     parallel jobs publishing to one place take turns (the last one wins)."""
     dest.parent.mkdir(parents=True, exist_ok=True)
     with FileLock(str(dest.parent / f".{dest.name}.lock")):
-        tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}-", dir=dest.parent))
+        tmp = make_tempdir(dest.parent, f".{dest.name}-")
         try:
             shutil.copytree(src, tmp, dirs_exist_ok=True)
             old = dest.with_name(f".{dest.name}.old")
@@ -135,7 +135,7 @@ def run(cfg: DictConfig, experiment: str) -> dict[str, Result]:
     """Run ``cfg.target`` and its inputs; return each stage's store result."""
     stages = registry()
     p = plan(cfg, stages)
-    store = Store(cfg.paths.data)
+    store = Store(cfg.paths.data, verify=cfg.get("verify", "quick"))
     tracker = make_tracker(cfg, experiment)
     results: dict[str, Result] = {}
     for name in p.order:
@@ -155,7 +155,8 @@ def run(cfg: DictConfig, experiment: str) -> dict[str, Result]:
                                log=log, progress=_progress(name), store=store, runtime=p.runtime)
             return stage.compute(p.configs[name], ctx)
 
-        res = store.get_or_compute(name, key, record, compute, force=_forced(cfg, name))
+        res = store.get_or_compute(name, key, record, compute, force=_forced(cfg, name),
+                                   inputs=[results[d] for d in p.inputs[name]])
         stage_log.info("%s %s (key %s, %.2f s)", name, "cached" if res.cached else "computed",
                        key, res.wall_s)
         if not res.cached:
