@@ -4,7 +4,11 @@ A stage reads its inputs' artifacts (and the report reads every stage's) through
 functions. A missing, truncated or undecodable file becomes a
 :class:`~pipeline.errors.DataError` that names the file and the stage to recompute
 (``force=[<stage>]``), instead of a library traceback (``ArrowInvalid``,
-``BadZipFile``, ``JSONDecodeError``...). Heavy libraries are imported on use.
+``BadZipFile``, ``JSONDecodeError``...). For a file of a store entry the message also
+says whether the file still matches its manifest checksum (damaged on disk, or written
+so by the stage). The store verifies hits before they are served
+(:mod:`pipeline.store`), so these errors are the second line of defence. Heavy libraries
+are imported on use.
 """
 
 from __future__ import annotations
@@ -15,16 +19,36 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from pipeline.errors import DataError
+from pipeline.store import MANIFEST, check_files
 
 T = TypeVar("T")
 
 
-def owner_stage(path: Path) -> str | None:
-    """The stage whose store entry holds ``path`` (``<root>/<stage>/<key>/...``), if any."""
+def _entry(path: Path) -> Path | None:
+    """The store entry directory holding ``path`` (``<root>/<stage>/<key>/...``), if any."""
     for parent in [path, *path.parents]:
-        if (parent / "manifest.json").is_file():
-            return parent.parent.name
+        if (parent / MANIFEST).is_file():
+            return parent
     return None
+
+
+def owner_stage(path: Path) -> str | None:
+    """The stage whose store entry holds ``path``, if any."""
+    entry = _entry(path)
+    return entry.parent.name if entry else None
+
+
+def _damage(path: Path, entry: Path) -> str:
+    """Whether ``path`` still holds what its entry's manifest recorded (a decoder failing
+    on an intact file means the stage wrote it so)."""
+    try:
+        files = json.loads((entry / MANIFEST).read_text())["files"]
+        want = files[path.relative_to(entry).as_posix()]
+    except (OSError, ValueError, KeyError, TypeError):
+        return ""
+    if check_files(entry, {path.relative_to(entry).as_posix(): want}, "full") is None:
+        return " (the file matches its manifest checksum: the stage wrote it so)"
+    return " (the file no longer matches its manifest checksum: it was damaged after it was written)"
 
 
 def _read(path: Path | str, what: str, reader: Callable[[Path], T]) -> T:
@@ -36,9 +60,15 @@ def _read(path: Path | str, what: str, reader: Callable[[Path], T]) -> T:
     except Exception as err:  # noqa: BLE001 - every decoder has its own error types
         detail = (str(err).splitlines() or [""])[0]
         problem = f"cannot be read as {what} ({type(err).__name__}: {detail})"
-    stage = owner_stage(path)
-    hint = f"; recompute it with force=[{stage}]" if stage else ""
-    raise DataError(f"{path}: {problem}{hint}") from None
+    entry = _entry(path)
+    if entry is not None:
+        problem += _damage(path, entry) if problem != "missing" else ""
+        problem += f"; recompute it with force=[{entry.parent.name}]"
+    raise DataError(f"{path}: {problem}") from None
+
+
+def read_text(path: Path | str) -> str:
+    return _read(path, "UTF-8 text", lambda p: p.read_text(encoding="utf-8"))
 
 
 def read_json(path: Path | str) -> Any:
