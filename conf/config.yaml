@@ -41,6 +41,8 @@ hydra:
     dir: ${paths.outputs}/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
     subdir: ${hydra.job.num}
   callbacks:
+    check_run_config:   # paths and top-level keys, before Hydra creates its run dir
+      _target_: pipeline.config.CheckRunConfig
     tracking:
       _target_: pipeline.callbacks.TrackingSetup
     sweep_summary:

@@ -32,21 +32,15 @@ def _entry(path: Path) -> Path | None:
     return None
 
 
-def owner_stage(path: Path) -> str | None:
-    """The stage whose store entry holds ``path``, if any."""
-    entry = _entry(path)
-    return entry.parent.name if entry else None
-
-
 def _damage(path: Path, entry: Path) -> str:
     """Whether ``path`` still holds what its entry's manifest recorded (a decoder failing
     on an intact file means the stage wrote it so)."""
+    rel = path.relative_to(entry).as_posix()
     try:
-        files = json.loads((entry / MANIFEST).read_text())["files"]
-        want = files[path.relative_to(entry).as_posix()]
+        want = json.loads((entry / MANIFEST).read_text())["files"][rel]
     except (OSError, ValueError, KeyError, TypeError):
         return ""
-    if check_files(entry, {path.relative_to(entry).as_posix(): want}, "full") is None:
+    if check_files(entry, {rel: want}, "full") is None:
         return " (the file matches its manifest checksum: the stage wrote it so)"
     return " (the file no longer matches its manifest checksum: it was damaged after it was written)"
 

@@ -22,9 +22,11 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import math
 import os
 import re
+import sys
 import types
 import typing
 from collections.abc import Iterable, Iterator, Mapping
@@ -32,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -198,6 +201,12 @@ def _source(raw: Any, key: str) -> str:
     return f" (set by {found.group(1)})" if found else ""
 
 
+@functools.cache
+def _template(schema: type) -> DictConfig:
+    """The structured config of ``schema`` (``OmegaConf.merge`` copies it, never changes it)."""
+    return OmegaConf.structured(schema)
+
+
 def validate(schema: type[T], node: DictConfig | Mapping[str, Any] | None, key: str) -> T:
     """Check ``node`` (the config at dotted ``key``; '' for the root) against ``schema``;
     return the schema object.
@@ -211,7 +220,7 @@ def validate(schema: type[T], node: DictConfig | Mapping[str, Any] | None, key: 
         if OmegaConf.is_config(node):  # resolve against the full tree before detaching
             raw = OmegaConf.to_container(node, resolve=False)
             node = OmegaConf.to_container(node, resolve=True)
-        merged = OmegaConf.merge(OmegaConf.structured(schema), _coerce(schema, node))
+        merged = OmegaConf.merge(_template(schema), _coerce(schema, node))
         obj = OmegaConf.to_object(merged)
     except OmegaConfBaseException as err:
         sub = str(getattr(err, "full_key", None) or "")
@@ -259,36 +268,34 @@ def path_problem(path: str) -> str | None:
 class PathsConfig:
     """Where a run writes: each must be a writable directory, or creatable."""
 
+    root: str = param(".", doc="the checkout; data and outputs default to directories in it")
     data: str = param("data", doc="the stage store (DESIGN.md, 'The stage store')")
     outputs: str = param("outputs", doc="Hydra run dirs, tracking store, published reports")
 
     def problems(self):
-        for name in ("data", "outputs"):
+        for name in ("root", "data", "outputs"):
             path = getattr(self, name)
             if (problem := path_problem(path)) is not None:
                 yield name, problem
-            elif Path(path).expanduser().resolve() == PROJECT_ROOT:
+            elif name != "root" and Path(path).expanduser().resolve() == PROJECT_ROOT:
                 yield name, "must not be the project root (it would fill the source tree)"
 
 
 @dataclass
 class RunConfig:
-    """Schema of the top-level keys of ``conf/config.yaml`` other than the stage nodes.
+    """Schema of the top-level keys of ``conf/config.yaml`` other than the stage nodes
+    and the nodes in :data:`OTHER_TOP_LEVEL`.
 
-    A new top-level key in ``conf/config.yaml`` needs a field here (tests check both
-    agree); nodes other modules validate (``runtime``, ``sweep``) are mappings here.
+    A new top-level key in ``conf/config.yaml`` needs a field here or an entry there
+    (a test checks the shipped config against both).
     """
 
     target: Any = "report"  # a stage name or a list of them
     force: Any = False  # true, or a list of stage names
     seed: int = param(0, doc="every stage's seed interpolates this")
-    tracking: Any = "mlflow"
+    verbose: bool = False  # third-party INFO logs too
     verify: str = param("quick", doc="how a store hit is checked: quick | full (pipeline/store.py)")
-    runtime: dict[str, Any] = field(default_factory=dict)  # pipeline.runtime.RuntimeConfig
-    sweep: dict[str, Any] = field(default_factory=dict)  # pipeline.callbacks.SweepSummary
     paths: PathsConfig = field(default_factory=PathsConfig)
-    paper: dict[str, Any] = field(default_factory=dict)  # conf/paper: the dissertation's numbers
-    world: dict[str, Any] = field(default_factory=dict)  # conf/world: read by stages via ${world.*}
 
     def problems(self):
         if self.target in ([], "", None):
@@ -297,24 +304,34 @@ class RunConfig:
             yield "verify", f"must be one of {', '.join(VERIFY_LEVELS)} (got {self.verify!r})"
 
 
+# top-level nodes checked elsewhere (or free-form): where their schema lives
+OTHER_TOP_LEVEL = {
+    "tracking": "mlflow | none, or the node of pipeline.tracking's schema",
+    "runtime": "pipeline.runtime.RuntimeConfig, checked by runner.plan",
+    "sweep": "read by pipeline.callbacks.SweepSummary",
+    "paper": "conf/paper: the dissertation's numbers, printed by the report",
+    "world": "conf/world: read (and so checked) by the stages through ${world.*}",
+}
+
+
 def validate_run(cfg: DictConfig, stages: Iterable[str]) -> RunConfig:
     """Check the top-level keys of ``cfg`` (all but the ``stages`` nodes) against
     :class:`RunConfig`; unknown keys are rejected with the closest known one."""
-    stages = set(stages)
-    known = [f.name for f in dataclasses.fields(RunConfig)]
+    own = [f.name for f in dataclasses.fields(RunConfig)]
+    known = sorted({*own, *OTHER_TOP_LEVEL, *stages})
     for key in cfg:
-        if key not in known and key not in stages:
-            close = difflib.get_close_matches(str(key), [*known, *stages], n=1)
-            hint = f"did you mean {close[0]}?" if close else f"known: {', '.join(sorted([*known, *stages]))}"
+        if key not in known:
+            close = difflib.get_close_matches(str(key), known, n=1)
+            hint = f"did you mean {close[0]}?" if close else f"known: {', '.join(known)}"
             raise ConfigError(f"{key}: unknown top-level key ({hint})")
-    return validate(RunConfig, OmegaConf.masked_copy(cfg, [k for k in cfg if k in known]), "")
+    return validate(RunConfig, OmegaConf.masked_copy(cfg, [k for k in cfg if k in own]), "")
 
 
 @dataclass
 class SinusoidConfig:
     """The sum-of-sinusoids disturbance model of :mod:`pipeline.sim.disturbance`."""
 
-    terms: int = param(3, ge=1, doc="sinusoids per component")
+    terms: int = param(3, ge=1, le=1000, doc="sinusoids per component (cost grows linearly)")
     freq_hz: list[float] = param([0.05, 0.5], gt=0, doc="frequency range [low, high], Hz")
     fill: float = param(1.0, ge=0, le=1, doc="fraction of the bound the disturbance may use (0: none)")
 
@@ -327,4 +344,30 @@ class SinusoidConfig:
 class MonteCarloConfig:
     """Monte Carlo bound tightness: seeded disturbance draws run as one vectorised batch."""
 
-    draws: int = param(1000, ge=1, doc="number of draws; draw 0 is the recorded run")
+    draws: int = param(1000, ge=1, le=100_000, doc="number of draws; draw 0 is the recorded run "
+                       "(time and memory grow linearly: the paper preset uses 1000)")
+
+
+class CheckRunConfig(Callback):
+    """Hydra callback: check the top-level keys (:func:`validate_run`) before Hydra
+    creates its run or sweep directory under ``paths.outputs``, so that a bad path is
+    one line and exit 2 (as ``pipeline.__main__`` reports a :class:`ConfigError`), not a
+    traceback from ``mkdir``, and leaves nothing behind. Registered first under
+    ``hydra.callbacks`` in ``conf/config.yaml``. (Hydra turns an exception raised in a
+    callback into a warning, so this exits itself.)"""
+
+    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+        _check_composed(config)
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        _check_composed(config)
+
+
+def _check_composed(config: DictConfig) -> None:
+    from pipeline.stage import registry
+
+    try:
+        validate_run(OmegaConf.masked_copy(config, [k for k in config if k != "hydra"]), registry())
+    except ConfigError as err:
+        print(f"config error: {err}", file=sys.stderr)
+        sys.exit(2)

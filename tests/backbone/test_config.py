@@ -191,25 +191,14 @@ def test_an_existing_or_creatable_directory_is_accepted(tmp_path):
     assert not (tmp_path / "new").exists()  # checking creates nothing
 
 
-def _read_only_dir(tmp_path) -> Path | None:
-    """A directory this process cannot write: a read-only mount, or (not as root) a 0555 dir."""
-    if os.geteuid() != 0:
-        ro = tmp_path / "ro"
-        ro.mkdir(mode=0o555)
-        return ro
-    for line in Path("/proc/mounts").read_text().splitlines():
-        target, options = line.split()[1], line.split()[3].split(",")
-        if "ro" in options and Path(target).is_dir() and not os.access(target, os.W_OK):
-            return Path(target)
-    return None
-
-
-def test_a_path_on_a_read_only_place_is_rejected(tmp_path):
-    ro = _read_only_dir(tmp_path)
-    if ro is None:
-        pytest.skip("no read-only directory available to this (root) process")
+def test_a_path_on_a_read_only_place_is_rejected(tmp_path, monkeypatch):
+    ro = tmp_path / "ro"  # as if on a read-only mount: access(2) says EROFS, also to root
+    ro.mkdir()
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode: real(p, mode) and Path(p) != ro)
     assert path_problem(str(ro)) == f"{ro} is not writable"
     assert path_problem(str(ro / "store")) == f"{ro} is not writable, so {ro / 'store'} cannot be created"
+    assert path_problem(str(tmp_path / "rw")) is None
 
 
 @pytest.mark.parametrize("experiment", ["smoke", "paper"])

@@ -1,0 +1,313 @@
+"""Bad inputs (issue 15): each is one line naming the key, exit 2, nothing written.
+
+The cases are generated from the schemas: every numeric key of every stage (and of
+``runtime``) with ``nan``, ``inf`` (unless the field may be infinite), ``-1`` where that
+is out of range, and a huge value where an upper bound or a memory footprint applies;
+plus the hand-written cases of the issue (top-level keys, paths, cross-field rules).
+
+Every generated case goes through ``runner.plan`` (what the CLI calls, in-process and
+fast). Through the real CLI go all hand-written cases and a seeded sample of the
+generated ones, at least 60 in all (``DWELL_BAD_INPUTS=all``: every generated case),
+2 at a time as processes forked from one warm interpreter (``cli_fork.py``); one case
+also runs as a plain ``python -m pipeline`` subprocess, to show both see the same.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import os
+import random
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from omegaconf import OmegaConf
+
+from pipeline import config
+from pipeline.errors import ConfigError
+from pipeline.runtime import RuntimeConfig
+from pipeline.stage import registry
+
+HUGE = 10**12
+SAMPLE_PER_GROUP = 1  # generated cases per (stage, kind) through the CLI
+PARALLEL = 2  # CLI cases at a time
+
+# (override, keys the line may name, why it is expected to fail on this branch or None).
+# {file} is a regular file in the case's own directory.
+PENDING_RELAY = "needs the relay_explorer schema's footprint() (stage owner)"
+PENDING_NH = "needs a cross-field rule in the nonholonomic schema (stage owner)"
+PENDING_LM = "needs a rule in the landmarks schema (stage owner)"
+PENDING_LOC = "needs a rule in the localizer schema (stage owner)"
+PENDING_CH4 = "needs footprint() in the drift_data/adaptive schemas (stage owner)"
+HAND = [
+    ("seed=-1", ("seed",), None),
+    ("seed=nan", ("seed",), None),
+    ("seed=99999999999", ("seed",), None),
+    ("+foo=1", ("foo",), None),
+    ("+sed=1", ("sed",), None),
+    ("target=[]", ("target",), None),
+    ("target=nope", ("target",), None),
+    ("force=[nope]", ("force",), None),
+    ("verify=sometimes", ("verify",), None),
+    ("tracking=wandb", ("tracking",), "unknown tracking values: the backbone's issue 13"),
+    ("paths.data=", ("paths.data",), None),
+    ("paths.outputs=", ("paths.outputs",), None),
+    ("paths.data=.", ("paths.data",), None),  # the project root (the CLI runs there)
+    ("paths.data={file}", ("paths.data",), None),
+    ("paths.data={file}/store", ("paths.data",), None),
+    ("paths.outputs={file}", ("paths.outputs",), None),
+    ("paths.outputs={file}/out", ("paths.outputs",), None),
+    ("runtime.device=tpu", ("runtime.device",), None),
+    ("runtime.workers=-1", ("runtime.workers",), None),
+    ("relay_explorer.horizon_s=inf", ("relay_explorer.horizon_s",), None),
+    ("relay_explorer.horizon_s=1e9", ("relay_explorer.horizon_s",), PENDING_RELAY),
+    ("relay_explorer.dt=100", ("relay_explorer.dt",), None),
+    ("relay_explorer.montecarlo.draws=100000000", ("relay_explorer.montecarlo.draws",), None),
+    ("relay_explorer.x_r_init=[nan,-5.15]", ("relay_explorer.x_r_init",), None),
+    ("relay_explorer.omega=nan", ("relay_explorer.omega",), None),
+    ("nonholonomic.dt=inf", ("nonholonomic.dt",), None),
+    ("nonholonomic.projection.lo=[nan,-2.0,-6.3]", ("nonholonomic.projection.lo",), None),
+    ("nonholonomic.circle.settle_s=100", ("nonholonomic.circle.settle_s",), PENDING_NH),
+    ("nonholonomic.circle.dt=100", ("nonholonomic.circle.dt",), PENDING_NH),
+    ("world.region_radius=2.0", ("world.region_radius",), PENDING_NH),  # regions overlap
+    ("world.landmarks=[[0,0],[0.5,0],[6,0],[4.5,2.6],[1.5,2.6]]", ("world.landmarks",), PENDING_NH),  # U-turn
+    ("world.landmarks=[[0,0],[3,nan]]", ("world.landmarks",), None),
+    ("nonholonomic.montecarlo.draws=100000000", ("nonholonomic.montecarlo.draws",), None),
+    ("landmarks.camera.width=100000", ("landmarks.camera.width",), PENDING_LM),
+    ("landmarks.splits.train.sequences=10000000", ("landmarks.splits.train.sequences",), PENDING_LM),
+    ("localizer.batch_size=100000000", ("localizer.batch_size",), PENDING_LOC),
+    ("adaptive.gains.Gamma_W=inf", ("adaptive.gains.Gamma_W",), None),
+    ("adaptive.horizon_s=1e12", ("adaptive.horizon_s",), PENDING_CH4),
+    ("drift_data.horizon_s=1e12", ("drift_data.horizon_s",), PENDING_CH4),
+]
+
+
+# ----------------------------------------------------------------------------- generation
+def _numeric(value) -> bool:
+    return any(True for _ in config._numbers(value))
+
+
+def _replace_first(value, bad):
+    """``value`` with its first number replaced by ``bad`` (lists keep their shape)."""
+    if isinstance(value, list):
+        return [_replace_first(value[0], bad), *copy.deepcopy(value[1:])] if value else [bad]
+    return bad
+
+
+def _fields(obj, prefix):
+    for f in dataclasses.fields(obj):
+        value, key = getattr(obj, f.name), f"{prefix}.{f.name}"
+        if dataclasses.is_dataclass(value):
+            yield from _fields(value, key)
+        elif _numeric(value):
+            yield key, f, value
+
+
+def _set(obj, rel: str, value) -> None:
+    *parents, name = rel.split(".")
+    for part in parents:
+        obj = getattr(obj, part)
+    setattr(obj, name, value)
+
+
+def _set_item(tree: dict, path: list[str], value) -> None:
+    for part in path[:-1]:
+        tree = tree[part]
+    tree[path[-1]] = value
+
+
+def _overflows(obj, prefix: str, key: str, value) -> bool:
+    """Whether setting ``key`` to ``value`` makes the schema's footprint exceed memory."""
+    trial = copy.deepcopy(obj)
+    _set(trial, key[len(prefix) + 1:], value)
+    try:
+        return sum(b for _, b in config.footprint(trial, prefix)) > config.available_memory()
+    except (TypeError, ValueError, OverflowError):
+        return False
+
+
+def _bad_values(obj, prefix: str, key: str, f: dataclasses.Field, value):
+    """``(kind, bad value)`` for one numeric field."""
+    meta = f.metadata
+    ints = all(isinstance(x, int) and not isinstance(x, bool) for x in _flat(value))
+    yield "nan", _replace_first(value, math.nan)
+    if meta.get("finite", True):
+        yield "inf", _replace_first(value, math.inf)
+    ge, gt = meta.get("ge"), meta.get("gt")
+    if config._is_seed(f.name) or (ge is not None and -1 < ge) or (gt is not None and -1 <= gt):
+        yield "-1", _replace_first(value, -1 if ints else -1.0)
+    huge = _replace_first(value, HUGE if ints else float(HUGE))
+    bounded = any(meta.get(b) is not None and HUGE > meta[b] for b in ("le", "lt"))
+    if bounded or config._is_seed(f.name) or _overflows(obj, prefix, key, huge):
+        yield "huge", huge
+
+
+def _flat(value):
+    if isinstance(value, list):
+        for v in value:
+            yield from _flat(v)
+    else:
+        yield value
+
+
+def generated_cases(cfg) -> list[tuple[str, object, str, str]]:
+    """``(key, bad value, kind, target)`` for every numeric key of every schema, from the
+    composed smoke config ``cfg``."""
+    cases = []
+    for name, schema in sorted(_schemas().items()):
+        target = "relay_explorer" if name == "runtime" else name
+        obj = config.validate(schema, cfg.get(name), name)
+        for key, f, value in _fields(obj, name):
+            for kind, bad in _bad_values(obj, name, key, f, value):
+                cases.append((key, bad, kind, target))
+    return cases
+
+
+def render(value) -> str:
+    """A value as Hydra override syntax."""
+    if isinstance(value, list):
+        return "[" + ",".join(render(v) for v in value) + "]"
+    if isinstance(value, float) and math.isnan(value):
+        return "nan"
+    if isinstance(value, float) and math.isinf(value):
+        return "inf" if value > 0 else "-inf"
+    return repr(value)
+
+
+# ----------------------------------------------------------------------------- validation
+def _schemas():
+    return {**{name: st.schema for name, st in registry().items()}, "runtime": RuntimeConfig}
+
+
+def test_every_generated_bad_value_is_rejected_naming_its_key(h):
+    """All generated cases through :func:`pipeline.config.validate`, as ``runner.plan``
+    calls it for each node (on the node resolved once, so the battery stays fast)."""
+    base = h.smoke_config()
+    cases = generated_cases(base)
+    kinds = {kind for _, _, kind, _ in cases}
+    assert len(cases) >= 200 and kinds >= {"nan", "inf", "-1", "huge"}, (len(cases), kinds)
+    schemas = _schemas()
+    nodes = {name: OmegaConf.to_container(base[name], resolve=True) for name in schemas}
+    failures = []
+    for key, bad, _, _ in cases:
+        name, *rel = key.split(".")
+        node = copy.deepcopy(nodes[name])
+        _set_item(node, rel, bad)
+        try:
+            config.validate(schemas[name], node, name)
+            failures.append(f"{key}={render(bad)}: accepted")
+        except ConfigError as err:
+            if not str(err).startswith(key) or "\n" in str(err):
+                failures.append(f"{key}={render(bad)}: {err}")
+    assert not failures, f"{len(failures)} of {len(cases)}:\n" + "\n".join(failures)
+
+
+# ----------------------------------------------------------------------------- CLI level
+def cli_cases(cfg) -> dict[str, tuple[str, tuple[str, ...], str]]:
+    """``{id: (override(s), keys the line may name, kind)}`` for the CLI battery."""
+    cases = {f"hand:{o}": (o, keys, "hand") for o, keys, _ in HAND}
+    generated = generated_cases(cfg)
+    if os.environ.get("DWELL_BAD_INPUTS") != "all":
+        groups: dict[tuple[str, str], list] = {}
+        for case in generated:
+            groups.setdefault((case[0].split(".")[0], case[2]), []).append(case)
+        rng = random.Random(15)
+        generated = [c for group in groups.values()
+                     for c in rng.sample(group, min(SAMPLE_PER_GROUP, len(group)))]
+    for key, bad, kind, target in generated:
+        override = f"{key}={render(bad)}"
+        cases[f"gen:{override}"] = (f"{override} target={target}", (key,), kind)
+    return cases
+
+
+def _argv(override: str, tmp: Path) -> list[str]:
+    """The CLI arguments of a case; a stage's (or world's) key runs the stage(s) reading it."""
+    first = override.lstrip("+").split(".")[0]
+    target = first if first in registry() else "relay_explorer"
+    target = "[nonholonomic,landmarks]" if first == "world" else target
+    return ["experiment=smoke", "tracking=none", f"paths.data={tmp / 'data'}",
+            f"paths.outputs={tmp / 'outputs'}", f"target={target}",
+            *override.format(file=tmp / "file").split(" ")]
+
+
+@pytest.fixture(scope="module")
+def battery(h, tmp_path_factory):
+    """Every CLI case run: ``(cases, {id: (result, tree before, tree after)})``. Each case
+    has its own directory holding a regular file (``{file}``); its store and outputs
+    would go there. Cases run 2 at a time."""
+    cases = cli_cases(h.smoke_config())
+    base = tmp_path_factory.mktemp("bad-inputs")
+    jobs, dirs = [], {}
+    for i, (case, (override, _, _)) in enumerate(sorted(cases.items())):
+        dirs[case] = d = base / f"c{i:03d}"
+        d.mkdir()
+        (d / "file").write_text("a regular file\n")
+        jobs.append({"id": case, "argv": _argv(override, d)})
+    before = {case: h.tree(d) for case, d in dirs.items()}
+    root_before = sorted(p.name for p in h.ROOT.iterdir())
+    steps = [jobs[i:i + PARALLEL] for i in range(0, len(jobs), PARALLEL)]
+    results = h.forked(base, steps, refuse_compute=True)
+    assert sorted(p.name for p in h.ROOT.iterdir()) == root_before  # nothing in the project root
+    return cases, {case: (results[case], before[case], h.tree(dirs[case])) for case in cases}
+
+
+def _verdict(result: dict, keys: tuple[str, ...], before: dict, after: dict) -> str | None:
+    """Why a case's outcome breaks the contract (None if it keeps it)."""
+    lines = (result["out"] + result["err"]).strip().splitlines()
+    if result["code"] == ACCEPTED:
+        return "accepted: validation passed, the run reached the store"
+    if result["code"] != 2:
+        return f"exit {result['code']}: {lines[-1] if lines else ''}"
+    if len(lines) != 1 or "Traceback" in result["err"]:
+        return f"{len(lines)} lines: {lines[:3]}"
+    if not lines[0].startswith("config error: ") or not any(k in lines[0] for k in keys):
+        return f"does not name {keys}: {lines[0]}"
+    if after != before:
+        return f"wrote {sorted(set(after) - set(before))}"
+    return None
+
+
+ACCEPTED = 99  # cli_fork.ACCEPTED
+
+
+def _outcome(battery, case: str) -> str | None:
+    cases, results = battery
+    result, before, after = results[case]
+    return _verdict(result, cases[case][1], before, after)
+
+
+@pytest.mark.parametrize("override, keys", [
+    pytest.param(o, keys, marks=[pytest.mark.xfail(strict=True, reason=pending)] if pending else [], id=o)
+    for o, keys, pending in HAND])
+def test_a_bad_input_is_one_line_naming_the_key_exit_2_and_nothing_written(battery, override, keys):
+    verdict = _outcome(battery, f"hand:{override}")
+    assert verdict is None, verdict
+
+
+def test_generated_bad_values_through_the_cli(battery):
+    cases, _ = battery
+    generated = sorted(c for c in cases if c.startswith("gen:"))
+    failures = [f"{c}: {v}" for c in generated if (v := _outcome(battery, c)) is not None]
+    assert not failures, f"{len(failures)} of {len(generated)}:\n" + "\n".join(failures)
+
+
+def test_the_battery_tries_at_least_60_bad_inputs_of_every_kind(battery):
+    cases, _ = battery
+    assert len(cases) >= 60
+    assert {kind for _, _, kind in cases.values()} >= {"hand", "nan", "inf", "-1", "huge"}
+
+
+def test_the_batch_sees_what_a_user_of_python_m_pipeline_sees(battery, h, tmp_path):
+    """One case as a plain subprocess: the same exit code and the same line."""
+    (tmp_path / "file").write_text("a regular file\n")
+    override = "relay_explorer.omega=nan"
+    proc = subprocess.run([sys.executable, "-m", "pipeline", *_argv(override, tmp_path)], cwd=h.ROOT,
+                          capture_output=True, text=True, timeout=300)
+    cases, results = battery
+    result = next(r for case, (r, _, _) in results.items() if case == f"hand:{override}")
+    assert (proc.returncode, proc.stderr.strip()) == (result["code"], result["err"].strip())
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
