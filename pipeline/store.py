@@ -10,9 +10,9 @@ others wait and then find the hit.
 
 The manifest records every artifact's size and sha256, and a hit is served only once
 its files match (:func:`check_files`): on every hit, sizes everywhere, the full hash of
-small files and a sampled hash of large ones (``quick``); the full hash of every file
-with ``verify=full``, and of an input entry's files before a stage that reads it is
-computed (:meth:`Store.get_or_compute`'s ``inputs``), once per process. An entry that
+small and text files and a sampled hash of larger binary ones (``quick``); the full
+hash of every file with ``verify=full``, and of an input entry's files before a stage
+that reads it is computed (:meth:`Store.get_or_compute`'s ``inputs``), once per process. An entry that
 fails is moved to ``<root>/.quarantine/`` (never deleted), with a one-line warning
 naming the file, and recomputed. Temporary directories of crashed runs (``.tmp-*``)
 whose lock is free are removed the first time a process touches their stage.
@@ -42,8 +42,12 @@ QUARANTINE = ".quarantine"
 ABSENT = "absent"  # Store.problem of an entry that does not exist
 KEY_LENGTH = 16
 VERIFY_LEVELS = ("quick", "full")
-SMALL_FILE = 1 << 20  # bytes: files up to this size are hashed in full on every hit
-SAMPLES, SAMPLE_BYTES = 8, 1 << 16  # larger files: this many evenly spaced blocks
+# A quick check hashes in full the files up to SMALL_FILE bytes and every text file (the
+# tables, JSON and markdown people read and the report publishes); it samples the others
+# (arrays, images) in SAMPLES evenly spaced blocks of SAMPLE_BYTES.
+SMALL_FILE = 1 << 16
+FULL_HASH_SUFFIXES = (".csv", ".md", ".json", ".txt")
+SAMPLES, SAMPLE_BYTES = 8, 1 << 12
 _CHUNK = 1 << 20
 
 log = logging.getLogger("dwell.store")
@@ -94,7 +98,7 @@ def describe_files(root: Path) -> dict[str, dict[str, Any]]:
     for path in sorted(p for p in root.rglob("*") if p.is_file() and p.name != MANIFEST):
         size = path.stat().st_size
         entry: dict[str, Any] = {"size": size, "sha256": file_sha256(path)}
-        if size > SMALL_FILE:
+        if size > SMALL_FILE and path.suffix not in FULL_HASH_SUFFIXES:
             entry["sample"] = sample_sha256(path, size)
         files[path.relative_to(root).as_posix()] = entry
     return files
@@ -102,8 +106,8 @@ def describe_files(root: Path) -> dict[str, dict[str, Any]]:
 
 def check_files(root: Path, files: Mapping[str, Mapping[str, Any]], level: str = "quick") -> str | None:
     """The first way the files under ``root`` differ from ``files`` (``"<file>: <what>"``),
-    or None. ``quick`` hashes small files in full and samples large ones; ``full`` hashes
-    everything."""
+    or None. ``quick`` hashes small and text files in full and samples the others (those
+    with a ``sample`` digest); ``full`` hashes everything."""
     for rel, want in files.items():
         path = root / rel
         try:

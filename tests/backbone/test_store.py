@@ -102,7 +102,7 @@ def _files(out: Path) -> dict:
 
 @pytest.fixture
 def small_threshold(monkeypatch):
-    """Files over 64 KiB count as large (sampled on a quick check)."""
+    """Files over 64 KiB (and not text) are sampled on a quick check."""
     monkeypatch.setattr(store_mod, "SMALL_FILE", 1 << 16)
     monkeypatch.setattr(store_mod, "_VERIFIED", {})
 
@@ -172,6 +172,16 @@ def test_a_quick_check_samples_large_files_and_a_full_check_reads_all(tmp_path, 
     assert store.problem("s", "k", "full") == "sub/big.bin: content differs from its sha256 in the manifest"
     store_mod._VERIFIED.clear()
     assert Store(tmp_path, verify="full").get_or_compute("s", "k", {}, _files).cached is False
+
+
+def test_text_files_are_hashed_in_full_on_a_quick_check_whatever_their_size(tmp_path, small_threshold):
+    store = Store(tmp_path)
+    table = "x,y\n" + "".join(f"{i},{i * i}\n" for i in range(20000))  # ~200 KB of CSV
+    res = store.get_or_compute("s", "k", {}, lambda out: (out / "t.csv").write_text(table) and {})
+    assert "sample" not in json.loads((res.path / MANIFEST).read_text())["files"]["t.csv"]
+    (res.path / "t.csv").write_text(table.replace("19999,", "19998,"))  # one digit, same size
+    store_mod._VERIFIED.clear()
+    assert store.problem("s", "k", "quick") == "t.csv: content differs from its sha256 in the manifest"
 
 
 def test_inputs_are_verified_in_full_before_a_consumer_computes(tmp_path, small_threshold, caplog):
