@@ -120,13 +120,12 @@ def _set_item(tree: dict, path: list[str], value) -> None:
 
 
 def _overflows(obj, prefix: str, key: str, value) -> bool:
-    """Whether setting ``key`` to ``value`` makes the schema's footprint exceed memory."""
+    """Whether setting ``key`` to ``value``, an otherwise valid config, fails the memory
+    check (as :func:`pipeline.config.validate` applies it)."""
     trial = copy.deepcopy(obj)
     _set(trial, key[len(prefix) + 1:], value)
-    try:
-        return sum(b for _, b in config.footprint(trial, prefix)) > config.available_memory()
-    except (TypeError, ValueError, OverflowError):
-        return False
+    valid = next(config._problems(trial, prefix), None) is None
+    return valid and config._memory_problem(trial, prefix) is not None
 
 
 def _bad_values(obj, prefix: str, key: str, f: dataclasses.Field, value):
