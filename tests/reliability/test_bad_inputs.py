@@ -36,9 +36,8 @@ SAMPLE_PER_GROUP = 1  # generated cases per (stage, kind) through the CLI
 PARALLEL = 2  # CLI cases at a time
 
 # (override, keys the line may name, why it is expected to fail on this branch or None).
+# The world.landmarks zigzag and the order [0,1,0,1,2] make the tour reverse (a U-turn).
 # {file} is a regular file in the case's own directory.
-PENDING_RELAY = "needs the relay_explorer schema's footprint() (stage owner)"
-PENDING_NH = "needs a cross-field rule in the nonholonomic schema (stage owner)"
 PENDING_LM = "needs a rule in the landmarks schema (stage owner)"
 PENDING_LOC = "needs a rule in the localizer schema (stage owner)"
 PENDING_CH4 = "needs footprint() in the drift_data/adaptive schemas (stage owner)"
@@ -63,17 +62,18 @@ HAND = [
     ("runtime.device=tpu", ("runtime.device",), None),
     ("runtime.workers=-1", ("runtime.workers",), None),
     ("relay_explorer.horizon_s=inf", ("relay_explorer.horizon_s",), None),
-    ("relay_explorer.horizon_s=1e9", ("relay_explorer.horizon_s",), PENDING_RELAY),
+    ("relay_explorer.horizon_s=1e9", ("relay_explorer.horizon_s",), None),
     ("relay_explorer.dt=100", ("relay_explorer.dt",), None),
     ("relay_explorer.montecarlo.draws=100000000", ("relay_explorer.montecarlo.draws",), None),
     ("relay_explorer.x_r_init=[nan,-5.15]", ("relay_explorer.x_r_init",), None),
     ("relay_explorer.omega=nan", ("relay_explorer.omega",), None),
     ("nonholonomic.dt=inf", ("nonholonomic.dt",), None),
     ("nonholonomic.projection.lo=[nan,-2.0,-6.3]", ("nonholonomic.projection.lo",), None),
-    ("nonholonomic.circle.settle_s=100", ("nonholonomic.circle.settle_s",), PENDING_NH),
-    ("nonholonomic.circle.dt=100", ("nonholonomic.circle.dt",), PENDING_NH),
-    ("world.region_radius=2.0", ("world.region_radius",), PENDING_NH),  # regions overlap
-    ("world.landmarks=[[0,0],[0.5,0],[6,0],[4.5,2.6],[1.5,2.6]]", ("world.landmarks",), PENDING_NH),  # U-turn
+    ("nonholonomic.circle.settle_s=100", ("nonholonomic.circle.settle_s",), None),
+    ("nonholonomic.circle.dt=100", ("nonholonomic.circle.dt",), None),
+    ("world.region_radius=2.0", ("world.region_radius",), None),  # regions overlap
+    ("world.landmarks=[[0,0],[6,0],[0.5,1.7],[6,1.8],[0,3.4]]", ("nonholonomic.reference.order",), None),
+    ("nonholonomic.reference.order=[0,1,0,1,2]", ("nonholonomic.reference.order",), None),  # a U-turn
     ("world.landmarks=[[0,0],[3,nan]]", ("world.landmarks",), None),
     ("nonholonomic.montecarlo.draws=100000000", ("nonholonomic.montecarlo.draws",), None),
     ("landmarks.camera.width=100000", ("landmarks.camera.width",), PENDING_LM),
