@@ -42,7 +42,7 @@ hydra:
     subdir: ${hydra.job.num}
   callbacks:
     check_run_config:   # paths and top-level keys, before Hydra creates its run dir
-      _target_: pipeline.config.CheckRunConfig
+      _target_: pipeline.config.check_run_config
     tracking:
       _target_: pipeline.callbacks.TrackingSetup
     sweep_summary:

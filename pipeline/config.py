@@ -16,6 +16,9 @@ runs, and the top-level keys against :class:`RunConfig` (:func:`validate_run`):
 
 Any failure becomes one :class:`ConfigError` whose message is a single line naming
 the full dotted key (and, for a value interpolated from elsewhere, its source key).
+The top-level keys (seed, target, ``paths.*``: writable or creatable directories, not
+the project root) are checked by ``runner.plan`` and, before Hydra creates its run
+directory, by the :func:`check_run_config` callback.
 """
 
 from __future__ import annotations
@@ -34,7 +37,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -348,19 +350,24 @@ class MonteCarloConfig:
                        "(time and memory grow linearly: the paper preset uses 1000)")
 
 
-class CheckRunConfig(Callback):
-    """Hydra callback: check the top-level keys (:func:`validate_run`) before Hydra
-    creates its run or sweep directory under ``paths.outputs``, so that a bad path is
-    one line and exit 2 (as ``pipeline.__main__`` reports a :class:`ConfigError`), not a
-    traceback from ``mkdir``, and leaves nothing behind. Registered first under
-    ``hydra.callbacks`` in ``conf/config.yaml``. (Hydra turns an exception raised in a
-    callback into a warning, so this exits itself.)"""
+def check_run_config() -> Any:
+    """The Hydra callback (``hydra.callbacks`` in ``conf/config.yaml``, listed first) that
+    checks the top-level keys (:func:`validate_run`) before Hydra creates its run or sweep
+    directory under ``paths.outputs``: a bad path is then one line and exit 2, as
+    ``pipeline.__main__`` reports a :class:`ConfigError`, not a traceback from ``mkdir``,
+    and nothing is left behind. Hydra turns an exception raised in a callback into a
+    warning, so the check exits itself. (A factory, so that importing this module, which
+    every stage schema does, does not import Hydra.)"""
+    from hydra.experimental.callback import Callback
 
-    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
-        _check_composed(config)
+    class CheckRunConfig(Callback):
+        def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+            _check_composed(config)
 
-    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
-        _check_composed(config)
+        def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+            _check_composed(config)
+
+    return CheckRunConfig()
 
 
 def _check_composed(config: DictConfig) -> None:
