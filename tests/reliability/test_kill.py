@@ -1,8 +1,8 @@
 """kill -9 at seeded random moments of a smoke run, each followed by a rerun (issue 15).
 
-A moment is a seeded stage computation of the run (the 1st to the 4th of its 4 stages)
-and a seeded delay after it began (0 to 1 s: inside that stage's work, its write-out
-or its commit, or the next stage's). Every rerun must exit 0 and leave a store equal,
+A moment is a stage computation of the run (trial i: the (i mod 4 + 1)-th of its 4
+stages) and a seeded random delay after it began (0 to 1 s: inside that stage's work,
+its write-out or its commit, or the next stage's). Every rerun must exit 0 and leave a store equal,
 file by file, to an uninterrupted run's (timing fields aside), with no corrupt entry and
 no crash leftover. The runs are children forked from one warm interpreter
 (``cli_fork.py``), so no kill is wasted on the start-up imports.
@@ -24,7 +24,7 @@ def _trials(h, tmp_path, n: int, tracking: str = "none") -> dict:
     for i in range(n):
         d = tmp_path / f"trial{i}"
         argv = h.cli_args(d, f"target={h.TARGET}", tracking=tracking)
-        kill = {"store": str(d / "data"), "nth": rng.randint(1, STAGES), "delay": rng.uniform(0.0, 1.0)}
+        kill = {"store": str(d / "data"), "nth": 1 + i % STAGES, "delay": rng.uniform(0.0, 1.0)}
         steps += [[{"id": f"kill{i}", "argv": argv, "kill": kill}], [{"id": f"rerun{i}", "argv": argv}]]
     return h.forked(tmp_path, steps)
 
