@@ -79,15 +79,20 @@ def _racer(root: str, counter: str) -> None:
     Store(root).get_or_compute("s", "k", {}, compute)
 
 
-def test_two_processes_racing_on_one_key_compute_once(tmp_path):
-    counter = tmp_path / "count.txt"
+def _race(root: Path, counter: Path) -> None:
+    """Two processes asking for one key at once; both must succeed."""
     ctx = mp.get_context("spawn")
-    procs = [ctx.Process(target=_racer, args=(str(tmp_path / "store"), str(counter))) for _ in range(2)]
+    procs = [ctx.Process(target=_racer, args=(str(root), str(counter))) for _ in range(2)]
     for p in procs:
         p.start()
     for p in procs:
         p.join(30)
         assert p.exitcode == 0
+
+
+def test_two_processes_racing_on_one_key_compute_once(tmp_path):
+    counter = tmp_path / "count.txt"
+    _race(tmp_path / "store", counter)
     assert counter.read_text().count("computed") == 1
     assert Store(tmp_path / "store").manifest("s", "k") is not None
 
@@ -291,28 +296,12 @@ def test_directories_get_the_umask_mode_not_0700(tmp_path):
     assert stat.S_IMODE(tmp.stat().st_mode) == 0o755 and tmp.name.startswith(".x-")
 
 
-def _repairer(root: str, counter: str) -> None:
-    def compute(out: Path):
-        with open(counter, "a") as f:
-            f.write("computed\n")
-        time.sleep(0.5)
-        return _write(out)
-
-    Store(root).get_or_compute("s", "k", {}, compute)
-
-
 def test_two_processes_finding_one_damaged_entry_quarantine_and_recompute_it_once(tmp_path):
     root = tmp_path / "store"
     res = Store(root).get_or_compute("s", "k", {}, _write)
     (res.path / "a.txt").write_text("damaged")
     counter = tmp_path / "count.txt"
-    ctx = mp.get_context("spawn")
-    procs = [ctx.Process(target=_repairer, args=(str(root), str(counter))) for _ in range(2)]
-    for p in procs:
-        p.start()
-    for p in procs:
-        p.join(30)
-        assert p.exitcode == 0
+    _race(root, counter)
     assert counter.read_text().count("computed") == 1
     assert len(list((root / QUARANTINE / "s").iterdir())) == 1
     assert (res.path / "a.txt").read_text() == "x"
