@@ -24,7 +24,6 @@ directory, by the :func:`check_run_config` callback.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import functools
 import math
 import os
@@ -42,6 +41,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from pipeline.errors import ConfigError
 from pipeline.store import VERIFY_LEVELS
+from pipeline.suggest import did_you_mean, unknown_key_hint
 
 T = TypeVar("T")
 SEED_MAX = 2**32 - 1  # numpy's legacy seeding and most libraries accept [0, 2**32)
@@ -228,7 +228,7 @@ def validate(schema: type[T], node: DictConfig | Mapping[str, Any] | None, key: 
         sub = str(getattr(err, "full_key", None) or "")
         msg = str(getattr(err, "msg", None) or err).strip().splitlines()[0]
         where = _join(key, sub) if sub else key
-        raise ConfigError(f"{where}{_source(raw, sub.split('[')[0])}: {msg}") from None
+        raise ConfigError(f"{where}{_source(raw, sub.split('[')[0])}: {msg}{unknown_key_hint(err)}") from None
     found = next(_problems(obj, key), None) or _memory_problem(obj, key)
     if found is not None:
         full, rule = found
@@ -308,7 +308,7 @@ class RunConfig:
 
 # top-level nodes checked elsewhere (or free-form): where their schema lives
 OTHER_TOP_LEVEL = {
-    "tracking": "mlflow | none, or the node of pipeline.tracking's schema",
+    "tracking": "conf/tracking (mlflow | none): pipeline.tracking.TrackingConfig, checked by runner.plan",
     "runtime": "pipeline.runtime.RuntimeConfig, checked by runner.plan",
     "sweep": "read by pipeline.callbacks.SweepSummary",
     "paper": "conf/paper: the dissertation's numbers, printed by the report",
@@ -323,9 +323,8 @@ def validate_run(cfg: DictConfig, stages: Iterable[str]) -> RunConfig:
     known = sorted({*own, *OTHER_TOP_LEVEL, *stages})
     for key in cfg:
         if key not in known:
-            close = difflib.get_close_matches(str(key), known, n=1)
-            hint = f"did you mean {close[0]}?" if close else f"known: {', '.join(known)}"
-            raise ConfigError(f"{key}: unknown top-level key ({hint})")
+            hint = did_you_mean(key, known) or f" (known: {', '.join(known)})"
+            raise ConfigError(f"{key}: unknown top-level key{hint}")
     return validate(RunConfig, OmegaConf.masked_copy(cfg, [k for k in cfg if k in own]), "")
 
 

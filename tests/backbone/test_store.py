@@ -268,6 +268,7 @@ def _hold_lock(lock: str, ready, release) -> None:
 def test_leftovers_of_a_killed_run_are_removed_unless_their_key_is_being_computed(tmp_path):
     (tmp_path / "s" / ".tmp-dead-1234abcd" / "x").mkdir(parents=True)
     (tmp_path / "s" / ".tmp-busy-5678abcd").mkdir()
+    (tmp_path / "s" / ".dead.tracking.json").write_text("{}")  # the tracker's record of an entry: kept
     ctx = mp.get_context("spawn")
     ready, release = ctx.Event(), ctx.Event()
     holder = ctx.Process(target=_hold_lock, args=(str(tmp_path / "s" / ".busy.lock"), ready, release))
@@ -280,7 +281,7 @@ def test_leftovers_of_a_killed_run_are_removed_unless_their_key_is_being_compute
         release.set()
         holder.join(30)
     names = sorted(p.name for p in (tmp_path / "s").iterdir() if not p.name.endswith(".lock"))
-    assert names == [".tmp-busy-5678abcd", "k"]
+    assert names == [".dead.tracking.json", ".tmp-busy-5678abcd", "k"]
 
 
 def test_directories_get_the_umask_mode_not_0700(tmp_path):

@@ -12,9 +12,10 @@ step run at the same time, steps one after the other. A job is ``{"id", "argv",
 "kill"}``; ``kill`` (optional) is ``{"store", "nth", "delay"}``: SIGKILL ``delay``
 seconds after the ``nth`` stage computation of a run on a fresh store began, seen as the
 ``nth`` stage directory appearing in ``store`` (so the moment follows the run's
-progress, not the machine's load). With ``refuse_compute`` a run that passes validation stops at
-its first store access (exit :data:`ACCEPTED`), so a bad input that is not rejected up
-front computes nothing.
+progress, not the machine's load), or ``{"path", "delay"}``: ``delay`` seconds after
+``path`` appeared (e.g. the MLflow DB, to kill while it is created). With
+``refuse_compute`` a run that passes validation stops at its first store access (exit
+:data:`ACCEPTED`), so a bad input that is not rejected up front computes nothing.
 
 ``RESULTS.json``: ``{id: {"code", "killed", "wall_s", "out", "err"}}``.
 """
@@ -64,17 +65,23 @@ def _child(argv: list[str], out: Path, err: Path) -> None:
 
 class _Killer:
     """When to SIGKILL a job: ``delay`` s after its ``nth`` stage computation started (the
-    store makes ``<store>/<stage>/`` before it computes a stage there)."""
+    store makes ``<store>/<stage>/`` before it computes a stage there), or after ``path``
+    appeared."""
 
-    def __init__(self, store: str, nth: int, delay: float) -> None:
-        self.store, self.nth, self.delay = Path(store), nth, delay
+    def __init__(self, delay: float, store: str = "", nth: int = 1, path: str = "") -> None:
+        self.store, self.nth, self.path, self.delay = Path(store), nth, Path(path), delay
         self.at: float | None = None
 
+    def _began(self) -> bool:
+        if self.path != Path():
+            return os.path.lexists(self.path)
+        if not self.store.is_dir():
+            return False
+        return len([p for p in self.store.iterdir() if p.is_dir() and not p.name.startswith(".")]) >= self.nth
+
     def due(self, now: float) -> bool:
-        if self.at is None and self.store.is_dir():
-            stages = [p for p in self.store.iterdir() if p.is_dir() and not p.name.startswith(".")]
-            if len(stages) >= self.nth:
-                self.at = now + self.delay
+        if self.at is None and self._began():
+            self.at = now + self.delay
         return self.at is not None and now >= self.at
 
 
@@ -112,10 +119,15 @@ def run_step(jobs: list[dict], logs: Path) -> dict[str, dict]:
 def main() -> None:
     src, dst = Path(sys.argv[1]), Path(sys.argv[2])
     plan = json.loads(src.read_text())
-    from pipeline.stage import registry
+    from pipeline.stage import registry, resolve
     from pipeline.store import Store
 
-    registry()  # import every stage module once, before forking
+    for stage in registry().values():  # import every stage's code and mlflow once, before forking
+        for ref in (stage.run, stage.report):
+            if ref is not None:
+                resolve(ref)
+    import mlflow.store.db.utils  # noqa: F401
+    import mlflow.tracking  # noqa: F401
     if plan.get("refuse_compute"):
         Store.get_or_compute = _refuse  # type: ignore[method-assign]
     results: dict[str, dict] = {}

@@ -130,31 +130,32 @@ def corrupt_entries(data: Path) -> list[str]:
     return problems + [f"leftover {p.relative_to(data)}" for p in data.rglob(".tmp-*")]
 
 
-def mlflow_db_problem(outputs: Path) -> str | None:
-    """Why ``outputs/mlflow.db`` is not an MLflow DB at its schema head (None if it is)."""
+def tracking_problems(run: Path) -> list[str]:
+    """Why the MLflow DB of a run's ``outputs/`` is not at its schema head, and the store
+    entries of ``data/`` without a finished run in it (their ``.<key>.tracking.json``)."""
     import sqlite3
 
     from mlflow.store.db.utils import _get_latest_schema_revision
 
-    db = outputs / "mlflow.db"
-    if not db.is_file():
-        return "no mlflow.db"
-    try:
-        with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as con:
-            version = con.execute("select version_num from alembic_version").fetchone()
-    except sqlite3.Error as err:
-        return f"unreadable: {err}"
-    head = _get_latest_schema_revision()
-    return None if version and version[0] == head else f"schema {version} is not the head {head}"
-
-
-def tracking_is_crash_safe() -> bool:
-    """Whether the tracking module creates and migrates its DB under a lock, checking the
-    schema head (the backbone's part of issue 15): the MLflow assertions of this suite
-    run only then."""
     from pipeline import tracking
 
-    return hasattr(tracking, "prepare_sqlite")
+    db, uri = run / "outputs" / "mlflow.db", tracking.default_uri(run / "outputs")
+    if not db.is_file():
+        return ["no mlflow.db"]
+    try:
+        with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as con:
+            (version,) = con.execute("select version_num from alembic_version").fetchone()
+            status = dict(con.execute("select run_uuid, status from runs").fetchall())
+    except (sqlite3.Error, TypeError) as err:
+        return [f"mlflow.db unreadable: {err}"]
+    head = _get_latest_schema_revision()
+    problems = [] if version == head else [f"mlflow.db schema {version} is not the head {head}"]
+    for entry in store_entries(run / "data"):
+        stage, key = entry.rsplit("/", 1)
+        rec = tracking.read_record(tracking.record_path(run / "data", stage, key)).get(uri, {})
+        if rec.get("state") != "finished" or status.get(rec.get("run_id")) != "FINISHED":
+            problems.append(f"{entry}: no finished MLflow run ({rec or 'no record'})")
+    return problems
 
 
 @pytest.fixture(scope="session")
@@ -172,5 +173,4 @@ def h() -> SimpleNamespace:
     return SimpleNamespace(ROOT=ROOT, TARGET=TARGET, cli_args=cli_args, dwell=dwell, forked=forked,
                            smoke_config=smoke_config, tree=tree, store_entries=store_entries,
                            run_records=run_records, artifact_differences=artifact_differences,
-                           corrupt_entries=corrupt_entries, mlflow_db_problem=mlflow_db_problem,
-                           tracking_is_crash_safe=tracking_is_crash_safe)
+                           corrupt_entries=corrupt_entries, tracking_problems=tracking_problems)

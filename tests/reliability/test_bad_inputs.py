@@ -5,9 +5,10 @@ The cases are generated from the schemas: every numeric key of every stage (and 
 is out of range, and a huge value where an upper bound or a memory footprint applies;
 plus the hand-written cases of the issue (top-level keys, paths, cross-field rules).
 
-Every generated case goes through ``runner.plan`` (what the CLI calls, in-process and
-fast). Through the real CLI go all hand-written cases and a seeded sample of the
-generated ones, at least 60 in all (``DWELL_BAD_INPUTS=all``: every generated case),
+Every generated case goes through the checks of :func:`pipeline.config.validate`
+in-process (the whole of it where OmegaConf's type check decides). Through the real CLI
+go all hand-written cases and a seeded sample of the generated ones (one per stage and
+kind, every kind present), at least 60 in all (``DWELL_BAD_INPUTS=all``: every generated case),
 2 at a time as processes forked from one warm interpreter (``cli_fork.py``); one case
 also runs as a plain ``python -m pipeline`` subprocess, to show both see the same.
 """
@@ -32,7 +33,7 @@ from pipeline.runtime import RuntimeConfig
 from pipeline.stage import registry
 
 HUGE = 10**12
-SAMPLE_PER_GROUP = 1  # generated cases per (stage, kind) through the CLI
+CLI_CASES = 62  # through the CLI: every hand-written case and a seeded sample of generated ones
 PARALLEL = 2  # CLI cases at a time
 
 # (override, keys the line may name, why it is expected to fail on this branch or None).
@@ -51,7 +52,7 @@ HAND = [
     ("target=nope", ("target",), None),
     ("force=[nope]", ("force",), None),
     ("verify=sometimes", ("verify",), None),
-    ("tracking=wandb", ("tracking",), "unknown tracking values: the backbone's issue 13"),
+    ("tracking=wandb", ("tracking",), None),
     ("paths.data=", ("paths.data",), None),
     ("paths.outputs=", ("paths.outputs",), None),
     ("paths.data=.", ("paths.data",), None),  # the project root (the CLI runs there)
@@ -190,13 +191,21 @@ def test_every_generated_bad_value_is_rejected_naming_its_key(h):
     assert len(cases) >= 200 and kinds >= {"nan", "inf", "-1", "huge"}, (len(cases), kinds)
     schemas = _schemas()
     nodes = {name: OmegaConf.to_container(base[name], resolve=True) for name in schemas}
+    objs = {name: config.validate(schema, nodes[name], name) for name, schema in schemas.items()}
     failures = []
     for key, bad, _, _ in cases:
         name, *rel = key.split(".")
-        node = copy.deepcopy(nodes[name])
-        _set_item(node, rel, bad)
         try:
-            config.validate(schemas[name], node, name)
+            if _type_breaking(bad, getattr(objs[name], rel[0]) if len(rel) == 1 else None):
+                node = copy.deepcopy(nodes[name])  # OmegaConf's type check: the whole validate
+                _set_item(node, rel, bad)
+                config.validate(schemas[name], node, name)
+            else:  # what validate checks after OmegaConf's merge (that merge is slow: 0.1 s a node)
+                trial = copy.deepcopy(objs[name])
+                _set(trial, ".".join(rel), bad)
+                found = next(config._problems(trial, name), None) or config._memory_problem(trial, name)
+                if found is not None:
+                    raise ConfigError(f"{found[0]}: {found[1]}")
             failures.append(f"{key}={render(bad)}: accepted")
         except ConfigError as err:
             if not str(err).startswith(key) or "\n" in str(err):
@@ -204,22 +213,57 @@ def test_every_generated_bad_value_is_rejected_naming_its_key(h):
     assert not failures, f"{len(failures)} of {len(cases)}:\n" + "\n".join(failures)
 
 
+def _type_breaking(bad, current) -> bool:
+    """Whether OmegaConf's merge rejects ``bad`` for a top-level field holding ``current``
+    (a non-integer for an int field); nested fields go through the object check."""
+    return isinstance(current, int) and not isinstance(current, bool) and not (
+        isinstance(bad, int) or (isinstance(bad, float) and bad.is_integer()))
+
+
 # ----------------------------------------------------------------------------- CLI level
 def cli_cases(cfg) -> dict[str, tuple[str, tuple[str, ...], str]]:
     """``{id: (override(s), keys the line may name, kind)}`` for the CLI battery."""
     cases = {f"hand:{o}": (o, keys, "hand") for o, keys, _ in HAND}
-    generated = generated_cases(cfg)
+    raw = OmegaConf.to_container(cfg, resolve=False)
+    generated = [c for c in generated_cases(cfg) if not _interpolated(raw, c[0])]  # set elsewhere
     if os.environ.get("DWELL_BAD_INPUTS") != "all":
         groups: dict[tuple[str, str], list] = {}
         for case in generated:
             groups.setdefault((case[0].split(".")[0], case[2]), []).append(case)
         rng = random.Random(15)
-        generated = [c for group in groups.values()
-                     for c in rng.sample(group, min(SAMPLE_PER_GROUP, len(group)))]
+        picks = [rng.choice(group) for group in groups.values()]
+        rng.shuffle(picks)
+        firsts = list({c[2]: c for c in reversed(picks)}.values())  # the first case of each kind
+        picks = firsts + [c for c in picks if c not in firsts]
+        generated = picks[:max(CLI_CASES - len(HAND), 0)]
     for key, bad, kind, target in generated:
         override = f"{key}={render(bad)}"
-        cases[f"gen:{override}"] = (f"{override} target={target}", (key,), kind)
+        cases[f"gen:{override}"] = (f"{_hydra_override(cfg, key, bad)} target={target}", (key,), kind)
     return cases
+
+
+def _interpolated(raw, key: str) -> bool:
+    """Whether a node above ``key`` in the unresolved config is an interpolation
+    (``planner.loop: ${nonholonomic}``): the user sets such a key at its source."""
+    for part in key.split(".")[:-1]:
+        raw = raw.get(part) if isinstance(raw, dict) else None
+        if isinstance(raw, str):
+            return True
+    return False
+
+
+def _hydra_override(cfg, key: str, bad) -> str:
+    """``key=bad`` as a user would write it, where ``key`` (a schema default) is absent
+    from the composed ``cfg``: its deepest present ancestor set to a dict
+    (``++a.b={c:{d:bad}}``)."""
+    parts = key.split(".")
+    have = max(i for i in range(1, len(parts) + 1) if OmegaConf.select(cfg, ".".join(parts[:i])) is not None)
+    if have == len(parts):
+        return f"{key}={render(bad)}"
+    value = render(bad)
+    for part in reversed(parts[have + 1:]):
+        value = f"{{{part}:{value}}}"
+    return f"++{'.'.join(parts[:have + 1])}={value}"
 
 
 def _argv(override: str, tmp: Path) -> list[str]:

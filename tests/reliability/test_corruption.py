@@ -6,7 +6,8 @@ ever published.
 - Through the CLI, on copies of an uninterrupted run's store: a truncated, deleted or
   garbage artifact (npz, parquet, json) and a truncated manifest are each quarantined
   with one warning line naming the file and recomputed; the store ends equal to the
-  uninterrupted run's; a crash leftover is removed.
+  uninterrupted run's; a crash leftover is removed. A garbage MLflow DB is moved aside
+  with one warning, and every entry (cached ones included) ends recorded in the new one.
 - With the real report stage (and a one-table stand-in stage): a truncated table in the
   report entry or in a rendered section is repaired before it is published.
 """
@@ -29,6 +30,8 @@ from pipeline.config import param
 from pipeline.errors import DataError
 from pipeline.stage import Section, Stage
 from pipeline.stages import report as report_stage
+from pipeline.stages.report import compute as report_compute
+from pipeline.stages.report import schema as report_schema
 from pipeline.store import MANIFEST, QUARANTINE, Store
 
 
@@ -116,6 +119,9 @@ ROUNDS = {  # stage -> (file, damage, what the warning says); one damaged file p
 }
 
 
+TRACKED = "classes 2"  # the round that also has a garbage MLflow DB (moved aside, entries logged again)
+
+
 def test_every_corruption_class_is_quarantined_with_one_warning_and_recomputed(h, reference, tmp_path):
     ref_data = reference
     jobs, damaged = [], {}
@@ -127,7 +133,11 @@ def test_every_corruption_class_is_quarantined_with_one_warning_and_recomputed(h
         leftover = d / "data" / "drift_data" / ".tmp-0123456789abcdef-dead0000"  # a killed run's
         (leftover / "part").mkdir(parents=True)
         damaged[name] = d
-        jobs.append({"id": name, "argv": h.cli_args(d, f"target={h.TARGET}")})
+        (d / "outputs").mkdir()
+        if name == TRACKED:  # a garbage MLflow DB, and entries it never recorded
+            (d / "outputs" / "mlflow.db").write_bytes(b"\x00garbage" * 512)
+        tracking = "mlflow" if name == TRACKED else "none"
+        jobs.append({"id": name, "argv": h.cli_args(d, f"target={h.TARGET}", tracking=tracking)})
     results = h.forked(tmp_path, [jobs])  # the rounds run side by side
     problems = []
     for name, d in damaged.items():
@@ -148,6 +158,9 @@ def test_every_corruption_class_is_quarantined_with_one_warning_and_recomputed(h
         if quarantined != sorted(ROUNDS[name]):
             problems.append(f"{name}: quarantined {quarantined}")
         found = h.corrupt_entries(d / "data") + h.artifact_differences(ref_data, d / "data")
+        if name == TRACKED:
+            db = [line for line in r["err"].splitlines() if "tracking DB" in line and "moved to" in line]
+            found += h.tracking_problems(d) + ([] if len(db) == 1 else [f"DB warnings: {db}"])
         problems += [f"{name}: {p}" for p in found]
     assert not problems, "\n".join(problems)
 
@@ -176,10 +189,11 @@ STAGES = {"a": Stage(name="a", schema=P, run=_run_a, report=_section_a), "report
 @pytest.fixture
 def report_run(monkeypatch, tmp_path):
     monkeypatch.setattr(runner, "registry", lambda: STAGES)
-    monkeypatch.setattr(report_stage, "registry", lambda: STAGES)
+    for module in (report_compute, report_schema):
+        monkeypatch.setattr(module, "registry", lambda: STAGES)
 
     def run(**over):
-        base = {"target": "report", "force": False, "tracking": "none",
+        base = {"target": "report", "force": False, "tracking": {"backend": "none"},
                 "paths": {"data": str(tmp_path / "data"), "outputs": str(tmp_path / "out")},
                 "a": {"value": 2.0}, "report": {"sections": [], "paper": {}}}
         return runner.run(OmegaConf.merge(OmegaConf.create(base), OmegaConf.create(over)), "exp")
@@ -202,7 +216,8 @@ def test_a_truncated_table_in_the_report_is_repaired_never_published(report_run,
     again = run(**({"force": ["report"]} if force else {}))
     assert not again["report"].cached and again["report"].key == first["report"].key
     assert _published(tmp).read_bytes() == good
-    assert f"{entry}/tables/table_a.csv: " in caplog.text and "moved the entry to" in caplog.text
+    if not force:  # forced, the section is re-rendered without being looked at
+        assert f"{entry}/tables/table_a.csv: " in caplog.text and "moved the entry to" in caplog.text
     namespace, key = entry.relative_to(tmp / "data").as_posix().rsplit("/", 1)
     assert Store(tmp / "data").problem(namespace, key, "full") is None
 
