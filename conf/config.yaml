@@ -31,6 +31,7 @@ target: report        # a stage name or a list of them
 force: false          # true, or a list of stage names to recompute (their report sections too)
 seed: 0               # every stage's seed interpolates this
 verbose: false        # true: third-party INFO logs (Lightning, matplotlib...) too
+verify: quick         # quick | full: how a store hit is checked (pipeline/store.py)
 runtime:              # how a run uses the machine; never part of a cache key (pipeline/runtime.py)
   workers: 0          # parallel worker processes (rendering, training); 0: one per available CPU
   threads: 0          # torch threads per process; 0: available CPUs / workers
@@ -53,6 +54,8 @@ hydra:
   job:
     name: dwell
   callbacks:
+    check_run_config:   # paths and top-level keys, before Hydra creates its run dir
+      _target_: pipeline.config.check_run_config
     run_dir:
       _target_: pipeline.callbacks.RunDirGuard
     tracking:

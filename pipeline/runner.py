@@ -23,7 +23,7 @@ from omegaconf import DictConfig, ListConfig
 
 from pipeline import console, provenance
 from pipeline import runtime as rt
-from pipeline.config import to_plain, validate
+from pipeline.config import to_plain, validate, validate_run
 from pipeline.errors import ConfigError
 from pipeline.provenance import Invocation
 from pipeline.stage import NoTracking, Stage, StageContext, registry, resolve
@@ -62,6 +62,7 @@ def _as_list(value: Any) -> list[str]:
 def plan(cfg: DictConfig, stages: Mapping[str, Stage]) -> Plan:
     """Validate ``target``, every needed stage config, ``force``, ``runtime`` and
     ``tracking``; no side effects."""
+    validate_run(cfg, stages)
     order: list[str] = []
     configs: dict[str, Any] = {}
     inputs: dict[str, tuple[str, ...]] = {}
@@ -184,7 +185,7 @@ def run(cfg: DictConfig, experiment: str, invocation: Invocation | None = None) 
     inv = invocation or Invocation(experiment)
     stages = registry()
     p = plan(cfg, stages)
-    store = Store(cfg.paths.data)
+    store = Store(cfg.paths.data, verify=cfg.get("verify", "quick"))
     tracker = Tracker(p.tracking, cfg.paths.outputs, cfg.paths.data, inv)
     results: dict[str, Result] = {}
     published: Path | None = None
@@ -235,7 +236,8 @@ def _run_stage(stage: Stage, stages: Mapping[str, Stage], p: Plan, store: Store,
     if force or store.manifest(name, key) is None:
         tracker.connect()  # import mlflow and open its DB before the stage's clock starts
     try:
-        res = store.get_or_compute(name, key, record, compute, force=force)
+        res = store.get_or_compute(name, key, record, compute, force=force,
+                                   inputs=[results[d] for d in p.inputs[name]])
     except BaseException as err:
         tracker.end_stage(handle, name, key, None, error=err)
         raise

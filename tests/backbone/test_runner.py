@@ -159,7 +159,7 @@ def test_editing_a_stage_function_body_recomputes_it(monkeypatch, tmp_path):
         module = importlib.util.module_from_spec(spec)
         monkeypatch.setitem(sys.modules, "dwell_fake_stage", module)
         spec.loader.exec_module(module)
-        stages = {"a": Stage(name="a", schema=P, run=module.run)}
+        stages = {**STAGES, "a": Stage(name="a", schema=P, run=module.run)}  # the config names b, c, d too
         monkeypatch.setattr(runner, "registry", lambda: stages)
         return runner.run(_cfg(tmp_path, target="a"), "exp")["a"]
 

@@ -1,0 +1,45 @@
+"""kill -9 at seeded random moments of a tracked smoke run, each followed by a rerun
+(issue 15).
+
+Trial 0 is killed while the MLflow DB is being created (a seeded delay after
+``outputs/mlflow.db`` appears); trial i > 0 during its i-th stage computation (of 4), a
+seeded delay of 0 to 1 s after it began: inside that stage's work, its write-out, its
+store commit, its tracking record, or the next stage's. Every rerun must exit 0 and
+leave a store equal, file by file, to an uninterrupted run's (timing fields aside), with
+no corrupt entry and no crash leftover, an MLflow DB at its schema head, and every
+store entry recorded as a finished run in it (stages whose record the kill lost are
+logged again from their manifests). The runs are children forked from one warm
+interpreter (``cli_fork.py``), so no kill is wasted on the start-up imports.
+"""
+
+from __future__ import annotations
+
+import random
+
+KILLS = 5
+STAGES = 4  # in h.TARGET
+
+
+def test_kill_9_at_random_moments_then_a_rerun_completes_with_identical_artifacts_and_records(
+        h, reference, tmp_path):
+    rng = random.Random(15)
+    steps = []
+    for i in range(KILLS):
+        d = tmp_path / f"trial{i}"
+        argv = h.cli_args(d, f"target={h.TARGET}", tracking="mlflow")
+        kill = {"path": str(d / "outputs" / "mlflow.db"), "delay": rng.uniform(0.0, 0.3)} if i == 0 else \
+            {"store": str(d / "data"), "nth": 1 + (i - 1) % STAGES, "delay": rng.uniform(0.0, 1.0)}
+        steps += [[{"id": f"kill{i}", "argv": argv, "kill": kill}], [{"id": f"rerun{i}", "argv": argv}]]
+    results = h.forked(tmp_path, steps)
+    assert all(results[f"kill{i}"]["killed"] for i in range(KILLS)), {
+        k: (r["code"], round(r["wall_s"], 1)) for k, r in results.items()}
+    problems = []
+    for i in range(KILLS):
+        rerun, d = results[f"rerun{i}"], tmp_path / f"trial{i}"
+        if rerun["code"] != 0 or "Traceback" in rerun["err"]:
+            problems.append(f"rerun {i}: exit {rerun['code']}: {rerun['err'][-1500:]}")
+            continue
+        found = h.corrupt_entries(d / "data") + h.artifact_differences(reference, d / "data")
+        found += h.tracking_problems(d)
+        problems += [f"trial {i}: {p}" for p in found]
+    assert not problems, "\n".join(problems)
