@@ -97,13 +97,13 @@ def _field_problem(f: dataclasses.Field, value: Any) -> str | None:
     return None
 
 
-def _problems(obj: Any, prefix: str) -> Iterator[tuple[str, str]]:
+def problems_of(obj: Any, prefix: str = "") -> Iterator[tuple[str, str]]:
     """``(full_key, rule)`` for every field rule and ``problems()`` rule ``obj`` breaks."""
     for f in dataclasses.fields(obj):
         key = _join(prefix, f.name)
         value = getattr(obj, f.name)
         if dataclasses.is_dataclass(value):
-            yield from _problems(value, key)
+            yield from problems_of(value, key)
         elif (problem := _field_problem(f, value)) is not None:
             yield key, problem
     problems = getattr(obj, "problems", None)
@@ -229,7 +229,7 @@ def validate(schema: type[T], node: DictConfig | Mapping[str, Any] | None, key: 
         msg = str(getattr(err, "msg", None) or err).strip().splitlines()[0]
         where = _join(key, sub) if sub else key
         raise ConfigError(f"{where}{_source(raw, sub.split('[')[0])}: {msg}{unknown_key_hint(err)}") from None
-    found = next(_problems(obj, key), None) or _memory_problem(obj, key)
+    found = next(problems_of(obj, key), None) or _memory_problem(obj, key)
     if found is not None:
         full, rule = found
         rel = full[len(key) + 1:] if key else full

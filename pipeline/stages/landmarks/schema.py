@@ -12,7 +12,7 @@ import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
-from pipeline.config import _bound_problems, param
+from pipeline.config import param, problems_of
 from pipeline.vision import PILLAR_HALF_WIDTH, ROBOT_RADIUS
 
 SPLITS = ("train", "val", "test")
@@ -184,9 +184,7 @@ class LandmarksConfig:
         # dataclass fields only)
         for group in ("appearance", "sets"):
             for name, item in getattr(self, group).items():
-                for message in _bound_problems(item, f"{group}.{name}"):
-                    key, _, rule = message.partition(": ")
-                    yield key, rule
+                yield from problems_of(item, f"{group}.{name}")
         for split in SPLITS:
             if not any(s.split == split for s in self.sets.values()):
                 yield "sets", f"the {split!r} split is empty: give it at least one set"

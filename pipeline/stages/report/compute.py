@@ -160,8 +160,8 @@ def _section_key(stage: Stage, path: Path, cfg: ReportConfig) -> tuple[str, str]
     return key, code
 
 
-def _section(store_root: Path, name: str, path: Path, cfg: ReportConfig, force: bool) -> tuple[str, Path]:
-    """Render (or fetch) the section of stage ``name`` in the store at ``store_root``.
+def _section(store: Store, name: str, path: Path, cfg: ReportConfig, force: bool) -> tuple[str, Path]:
+    """Render (or fetch) the section of stage ``name`` in ``store``.
 
     A module-level function so a worker process can run it: the store's per-key lock
     and atomic rename make concurrent sections safe.
@@ -174,8 +174,8 @@ def _section(store_root: Path, name: str, path: Path, cfg: ReportConfig, force: 
         render_section(name, stage.section(stage_cfg, path, cfg.paper), tmp, cfg.figure_formats)
         return {}
 
-    result = Store(store_root).get_or_compute(f"{SECTIONS}/{name}", key, {"input": path.name, "code": code},
-                                              render, force=force)
+    result = store.get_or_compute(f"{SECTIONS}/{name}", key, {"input": path.name, "code": code}, render,
+                                  force=force)
     return name, result.path
 
 
@@ -193,12 +193,11 @@ def run(cfg: ReportConfig, ctx: StageContext) -> dict[str, float]:
     spread over ``runtime.workers`` spawned processes (drawing is CPU-bound matplotlib;
     spawned, not forked, because this process may hold torch's thread pools)."""
     stages = registry()
-    root = ctx.store.root
     todo = {name: ("report" in ctx.forced or name in ctx.forced) for name in ctx.inputs}
     dirs: dict[str, Path] = {}
     for name, force in list(todo.items()):
         key, _ = _section_key(stages[name], ctx.inputs[name], cfg)
-        if not force and ctx.store.manifest(f"{SECTIONS}/{name}", key) is not None:
+        if not force and ctx.store.problem(f"{SECTIONS}/{name}", key, ctx.store.verify) is None:
             dirs[name] = ctx.store.path(f"{SECTIONS}/{name}", key)
             del todo[name]
     workers = ctx.runtime.workers_for(len(todo))
@@ -206,12 +205,13 @@ def run(cfg: ReportConfig, ctx: StageContext) -> dict[str, float]:
         bar.update(len(dirs))
         if workers == 1:
             for name, force in todo.items():
-                dirs[name] = _section(root, name, ctx.inputs[name], cfg, force)[1]
+                dirs[name] = _section(ctx.store, name, ctx.inputs[name], cfg, force)[1]
                 bar.update(1)
         else:
             with ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
                                      initializer=_import_stages) as pool:
-                futures = [pool.submit(_section, root, name, ctx.inputs[name], cfg, force)
+                store = Store(ctx.store.root, ctx.store.verify)  # picklable: no recipes yet
+                futures = [pool.submit(_section, store, name, ctx.inputs[name], cfg, force)
                            for name, force in todo.items()]
                 for future in as_completed(futures):
                     name, path = future.result()
