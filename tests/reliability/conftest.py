@@ -77,7 +77,12 @@ def run_records(outputs: Path) -> list[dict]:
     return [json.loads(f.read_text()) for f in files]
 
 
-TIMING = "wall_s"  # fields (JSON keys, npz arrays, table columns) holding a measured duration
+# in the names of the fields (JSON keys, npz arrays, columns) that hold a measured duration
+TIMING = ("wall_s", "cpu_s")
+
+
+def _timed(name: str) -> bool:
+    return any(t in name for t in TIMING)
 
 
 def _without_timing(path: Path):
@@ -85,26 +90,26 @@ def _without_timing(path: Path):
     if path.suffix == ".json":
         def strip(value):
             if isinstance(value, dict):
-                return {k: strip(v) for k, v in value.items() if TIMING not in k}
+                return {k: strip(v) for k, v in value.items() if not _timed(k)}
             return [strip(v) for v in value] if isinstance(value, list) else value
         return strip(json.loads(path.read_text()))
     if path.suffix == ".npz":
         import numpy as np
 
         with np.load(path) as z:
-            return {k: z[k].tobytes() for k in z.files if TIMING not in k}
+            return {k: z[k].tobytes() for k in z.files if not _timed(k)}
     if path.suffix in (".csv", ".parquet"):
         import pandas as pd
 
         df = pd.read_csv(path) if path.suffix == ".csv" else pd.read_parquet(path)
-        return df[[c for c in df.columns if TIMING not in c]].to_csv(index=False)
+        return df[[c for c in df.columns if not _timed(c)]].to_csv(index=False)
     return path.read_bytes()
 
 
 def artifact_differences(ref: Path, other: Path) -> list[str]:
     """Entries and files of the store ``other`` that differ from the store ``ref``: by
-    sha256, unless the only difference is a timing field (``wall_s``: durations are
-    measured, not computed)."""
+    sha256, unless the only difference is a timing field (``wall_s``, ``cpu_s``: durations
+    are measured, not computed)."""
     a, b = store_entries(ref), store_entries(other)
     problems = [f"{e}: missing" for e in sorted(set(a) - set(b))]
     problems += [f"{e}: unexpected" for e in sorted(set(b) - set(a))]

@@ -36,53 +36,50 @@ HUGE = 10**12
 CLI_CASES = 62  # through the CLI: every hand-written case and a seeded sample of generated ones
 PARALLEL = 2  # CLI cases at a time
 
-# (override, keys the line may name, why it is expected to fail on this branch or None).
+# (override, keys the line may name).
 # The world.landmarks zigzag and the order [0,1,0,1,2] make the tour reverse (a U-turn).
 # {file} is a regular file in the case's own directory.
-PENDING_LM = "needs a rule in the landmarks schema (stage owner)"
-PENDING_LOC = "needs a rule in the localizer schema (stage owner)"
-PENDING_CH4 = "needs footprint() in the drift_data/adaptive schemas (stage owner)"
 HAND = [
-    ("seed=-1", ("seed",), None),
-    ("seed=nan", ("seed",), None),
-    ("seed=99999999999", ("seed",), None),
-    ("+foo=1", ("foo",), None),
-    ("+sed=1", ("sed",), None),
-    ("target=[]", ("target",), None),
-    ("target=nope", ("target",), None),
-    ("force=[nope]", ("force",), None),
-    ("verify=sometimes", ("verify",), None),
-    ("tracking=wandb", ("tracking",), None),
-    ("paths.data=", ("paths.data",), None),
-    ("paths.outputs=", ("paths.outputs",), None),
-    ("paths.data=.", ("paths.data",), None),  # the project root (the CLI runs there)
-    ("paths.data={file}", ("paths.data",), None),
-    ("paths.data={file}/store", ("paths.data",), None),
-    ("paths.outputs={file}", ("paths.outputs",), None),
-    ("paths.outputs={file}/out", ("paths.outputs",), None),
-    ("runtime.device=tpu", ("runtime.device",), None),
-    ("runtime.workers=-1", ("runtime.workers",), None),
-    ("relay_explorer.horizon_s=inf", ("relay_explorer.horizon_s",), None),
-    ("relay_explorer.horizon_s=1e9", ("relay_explorer.horizon_s",), None),
-    ("relay_explorer.dt=100", ("relay_explorer.dt",), None),
-    ("relay_explorer.montecarlo.draws=100000000", ("relay_explorer.montecarlo.draws",), None),
-    ("relay_explorer.x_r_init=[nan,-5.15]", ("relay_explorer.x_r_init",), None),
-    ("relay_explorer.omega=nan", ("relay_explorer.omega",), None),
-    ("nonholonomic.dt=inf", ("nonholonomic.dt",), None),
-    ("nonholonomic.projection.lo=[nan,-2.0,-6.3]", ("nonholonomic.projection.lo",), None),
-    ("nonholonomic.circle.settle_s=100", ("nonholonomic.circle.settle_s",), None),
-    ("nonholonomic.circle.dt=100", ("nonholonomic.circle.dt",), None),
-    ("world.region_radius=2.0", ("world.region_radius",), None),  # regions overlap
-    ("world.landmarks=[[0,0],[6,0],[0.5,1.7],[6,1.8],[0,3.4]]", ("nonholonomic.reference.order",), None),
-    ("nonholonomic.reference.order=[0,1,0,1,2]", ("nonholonomic.reference.order",), None),  # a U-turn
-    ("world.landmarks=[[0,0],[3,nan]]", ("world.landmarks",), None),
-    ("nonholonomic.montecarlo.draws=100000000", ("nonholonomic.montecarlo.draws",), None),
-    ("landmarks.camera.width=100000", ("landmarks.camera.width",), PENDING_LM),
-    ("landmarks.splits.train.sequences=10000000", ("landmarks.splits.train.sequences",), PENDING_LM),
-    ("localizer.batch_size=100000000", ("localizer.batch_size",), PENDING_LOC),
-    ("adaptive.gains.Gamma_W=inf", ("adaptive.gains.Gamma_W",), None),
-    ("adaptive.horizon_s=1e12", ("adaptive.horizon_s",), PENDING_CH4),
-    ("drift_data.horizon_s=1e12", ("drift_data.horizon_s",), PENDING_CH4),
+    ("seed=-1", ("seed",)),
+    ("seed=nan", ("seed",)),
+    ("seed=99999999999", ("seed",)),
+    ("+foo=1", ("foo",)),
+    ("+sed=1", ("sed",)),
+    ("target=[]", ("target",)),
+    ("target=nope", ("target",)),
+    ("force=[nope]", ("force",)),
+    ("verify=sometimes", ("verify",)),
+    ("tracking=wandb", ("tracking",)),
+    ("paths.data=", ("paths.data",)),
+    ("paths.outputs=", ("paths.outputs",)),
+    ("paths.data=.", ("paths.data",)),  # the project root (the CLI runs there)
+    ("paths.data={file}", ("paths.data",)),
+    ("paths.data={file}/store", ("paths.data",)),
+    ("paths.outputs={file}", ("paths.outputs",)),
+    ("paths.outputs={file}/out", ("paths.outputs",)),
+    ("runtime.device=tpu", ("runtime.device",)),
+    ("runtime.workers=-1", ("runtime.workers",)),
+    ("relay_explorer.horizon_s=inf", ("relay_explorer.horizon_s",)),
+    ("relay_explorer.horizon_s=1e9", ("relay_explorer.horizon_s",)),
+    ("relay_explorer.dt=100", ("relay_explorer.dt",)),
+    ("relay_explorer.montecarlo.draws=100000000", ("relay_explorer.montecarlo.draws",)),
+    ("relay_explorer.x_r_init=[nan,-5.15]", ("relay_explorer.x_r_init",)),
+    ("relay_explorer.omega=nan", ("relay_explorer.omega",)),
+    ("nonholonomic.dt=inf", ("nonholonomic.dt",)),
+    ("nonholonomic.projection.lo=[nan,-2.0,-6.3]", ("nonholonomic.projection.lo",)),
+    ("nonholonomic.circle.settle_s=100", ("nonholonomic.circle.settle_s",)),
+    ("nonholonomic.circle.dt=100", ("nonholonomic.circle.dt",)),
+    ("world.region_radius=2.0", ("world.region_radius",)),  # regions overlap
+    ("world.landmarks=[[0,0],[6,0],[0.5,1.7],[6,1.8],[0,3.4]]", ("nonholonomic.reference.order",)),
+    ("nonholonomic.reference.order=[0,1,0,1,2]", ("nonholonomic.reference.order",)),  # a U-turn
+    ("world.landmarks=[[0,0],[3,nan]]", ("world.landmarks",)),
+    ("nonholonomic.montecarlo.draws=100000000", ("nonholonomic.montecarlo.draws",)),
+    ("landmarks.camera.width=100000", ("landmarks.camera.width",)),
+    ("landmarks.sets.train_circle.sequences=10000000", ("landmarks.sets.train_circle.sequences",)),
+    ("localizer.batch_size=100000000", ("localizer.batch_size",)),
+    ("adaptive.gains.Gamma_W=inf", ("adaptive.gains.Gamma_W",)),
+    ("adaptive.horizon_s=1e12", ("adaptive.horizon_s",)),
+    ("drift_data.horizon_s=1e12", ("drift_data.horizon_s",)),
 ]
 
 
@@ -125,7 +122,7 @@ def _overflows(obj, prefix: str, key: str, value) -> bool:
     check (as :func:`pipeline.config.validate` applies it)."""
     trial = copy.deepcopy(obj)
     _set(trial, key[len(prefix) + 1:], value)
-    valid = next(config._problems(trial, prefix), None) is None
+    valid = next(config.problems_of(trial, prefix), None) is None
     return valid and config._memory_problem(trial, prefix) is not None
 
 
@@ -203,7 +200,7 @@ def test_every_generated_bad_value_is_rejected_naming_its_key(h):
             else:  # what validate checks after OmegaConf's merge (that merge is slow: 0.1 s a node)
                 trial = copy.deepcopy(objs[name])
                 _set(trial, ".".join(rel), bad)
-                found = next(config._problems(trial, name), None) or config._memory_problem(trial, name)
+                found = next(config.problems_of(trial, name), None) or config._memory_problem(trial, name)
                 if found is not None:
                     raise ConfigError(f"{found[0]}: {found[1]}")
             failures.append(f"{key}={render(bad)}: accepted")
@@ -223,7 +220,7 @@ def _type_breaking(bad, current) -> bool:
 # ----------------------------------------------------------------------------- CLI level
 def cli_cases(cfg) -> dict[str, tuple[str, tuple[str, ...], str]]:
     """``{id: (override(s), keys the line may name, kind)}`` for the CLI battery."""
-    cases = {f"hand:{o}": (o, keys, "hand") for o, keys, _ in HAND}
+    cases = {f"hand:{o}": (o, keys, "hand") for o, keys in HAND}
     raw = OmegaConf.to_container(cfg, resolve=False)
     generated = [c for c in generated_cases(cfg) if not _interpolated(raw, c[0])]  # set elsewhere
     if os.environ.get("DWELL_BAD_INPUTS") != "all":
@@ -322,9 +319,7 @@ def _outcome(battery, case: str) -> str | None:
     return _verdict(result, cases[case][1], before, after)
 
 
-@pytest.mark.parametrize("override, keys", [
-    pytest.param(o, keys, marks=[pytest.mark.xfail(strict=True, reason=pending)] if pending else [], id=o)
-    for o, keys, pending in HAND])
+@pytest.mark.parametrize("override, keys", HAND, ids=[o for o, _ in HAND])
 def test_a_bad_input_is_one_line_naming_the_key_exit_2_and_nothing_written(battery, override, keys):
     verdict = _outcome(battery, f"hand:{override}")
     assert verdict is None, verdict

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import re
 from pathlib import Path
 
 import numpy as np
@@ -164,8 +165,8 @@ def test_zero_disturbance_tables_have_no_nan(tmp_path):
 def test_bad_configs_are_one_line_errors_naming_the_key(overrides, key):
     with pytest.raises(ConfigError) as err:
         smoke_config(*overrides)
-    msg = str(err.value)
-    assert msg.startswith(key + ":") and "\n" not in msg
+    msg = str(err.value)  # "<key>: <rule>", or "<key> (set by <the key interpolated into it>): <rule>"
+    assert re.match(rf"{re.escape(key)}( \(set by [\w.]+\))?: ", msg) and "\n" not in msg
 
 
 def test_footprint_names_the_draws_that_cannot_fit():

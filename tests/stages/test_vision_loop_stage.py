@@ -7,6 +7,7 @@ import dataclasses
 import functools
 import json
 import logging
+import re
 import shutil
 from pathlib import Path
 
@@ -191,7 +192,8 @@ def test_a_checkpoint_from_another_world_is_a_one_line_error(inputs, tmp_path, f
 def test_bad_configs_are_one_line_errors(overrides, key):
     with pytest.raises(ConfigError) as err:
         smoke_config(*overrides)
-    assert str(err.value).startswith(key + ":") and "\n" not in str(err.value)
+    msg = str(err.value)  # "<key>: <rule>", or "<key> (set by <the key interpolated into it>): <rule>"
+    assert re.match(rf"{re.escape(key)}( \(set by [\w.]+\))?: ", msg) and "\n" not in msg
 
 
 def test_footprint_counts_every_combination():
