@@ -25,6 +25,7 @@ from pipeline.config import validate  # noqa: E402
 from pipeline.sim import nonholonomic as nh  # noqa: E402
 from pipeline.sim.disturbance import SinusoidDisturbance  # noqa: E402
 from pipeline.stages.nonholonomic import compute as stage  # noqa: E402
+from pipeline.stages.nonholonomic import params  # noqa: E402
 from pipeline.stages.nonholonomic.schema import NonholonomicConfig  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,7 +61,7 @@ def main() -> None:
     if args.dt:
         cfg = dataclasses.replace(cfg, dt=args.dt)
     ref = stage.desired_reference(cfg)
-    cp, bp, pl = stage.controller_params(cfg), stage.bound_params(cfg), stage.plant(cfg)
+    cp, bp, pl = params.controller_params(cfg), params.bound_params(cfg), params.plant(cfg)
     dist = stage.disturbances(cfg, args.draws)
     q0 = np.tile(ref.q_d[0] + np.asarray(cfg.initial_error, float), (args.draws, 1))
     horizon = float(ref.t[-1])

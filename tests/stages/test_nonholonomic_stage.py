@@ -16,7 +16,7 @@ from omegaconf import OmegaConf
 from pipeline.config import validate
 from pipeline.errors import ConfigError, DataError
 from pipeline.stage import AUDIT_COLUMNS, StageContext
-from pipeline.stages.nonholonomic import STAGE, compute, present
+from pipeline.stages.nonholonomic import STAGE, compute, params, present
 from pipeline.stages.nonholonomic.schema import NonholonomicConfig
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -109,7 +109,7 @@ def test_halving_dt_changes_the_tables_little(smoke):
         ev = pd.DataFrame(res.events)
         tr = {**res.trace, "q_d": ref.q_d[::2]}
         tables.append((compute.dwell_table(ev, float(res.t[-1])),
-                       present.error_rows(tr, tr["q_d"], res.t, ev, compute.bound_params(cfg))))
+                       present.error_rows(tr, tr["q_d"], res.t, ev, params.bound_params(cfg))))
     (d1, e1), (d2, e2) = tables
     assert d1["interval"].tolist() == d2["interval"].tolist()
     np.testing.assert_allclose(d1["observed_s"], d2["observed_s"], atol=2 * cfg.dt)

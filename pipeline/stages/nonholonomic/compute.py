@@ -1,8 +1,9 @@
 """Stage ``nonholonomic``, compute side: build the chapter-3 switched loop from the config,
 run its Monte Carlo batch and the (3-80) circle mode, and the dwell-time tables.
 
-The pure builders (:func:`controller_params`, :func:`bound_params`, :func:`plant`,
-:func:`reference`, :func:`disturbances`), :func:`simulate` and the table builders
+The builders (:mod:`.params`: :func:`controller_params`, :func:`bound_params`,
+:func:`plant`; here :func:`desired_reference`, :func:`disturbances`), :func:`simulate` and the
+table builders
 (:func:`dwell_table`, :func:`draw_ratios`, :func:`montecarlo_table`) are also what the
 ``planner`` and ``vision_loop`` stages call. Artifacts: ``trace.npz`` (draw 0's signals),
 ``events.parquet`` (every switch of every draw, with its dwell-time bound),
@@ -26,6 +27,7 @@ from pipeline.sim import nonholonomic as nh
 from pipeline.sim.disturbance import SinusoidDisturbance, spawned_disturbance
 from pipeline.sim.unicycle import circle_reference, simulate_circle_tracking
 from pipeline.stage import StageContext
+from pipeline.stages.nonholonomic.params import bound_params, controller_params, plant
 from pipeline.stages.nonholonomic.schema import NonholonomicConfig, SwitchedLoopConfig
 
 NOT_CERTIFIABLE = "not certifiable"
@@ -34,48 +36,6 @@ PLAN = "plan.npz"  # the planner stage's reference (PLANNER_CONTRACT: the fields
 
 
 # ----------------------------------------------------------------------------- build
-def controller_params(cfg: SwitchedLoopConfig) -> nh.ControllerParams:
-    c, d = cfg.controller, cfg.disturbance
-    return nh.ControllerParams(
-        k_s=c.k_s,
-        k_n2=c.k_n2,
-        k1_hat=c.k1_hat,
-        k2_hat=c.k2_hat,
-        alpha0=c.alpha0,
-        alpha1=c.alpha1,
-        eps1=c.eps1,
-        alpha2=c.alpha2,
-        alpha3=c.alpha3,
-        eps2=c.eps2,
-        dbar3=d.dbar[2],
-        dbar4=d.dbar4,
-    )
-
-
-def bound_params(cfg: SwitchedLoopConfig) -> bnd.BoundParams:
-    c, b = cfg.controller, cfg.bounds
-    return bnd.BoundParams(
-        k_s=c.k_s,
-        k_n2=c.k_n2,
-        k1_hat=c.k1_hat,
-        k2_hat=c.k2_hat,
-        alpha0=c.alpha0,
-        eps1=c.eps1,
-        alpha2=c.alpha2,
-        eps2=c.eps2,
-        dbar=float(np.linalg.norm(cfg.disturbance.dbar)),
-        c=b.c,
-        e_M=b.e_M,
-        e_T=b.e_T,
-    )
-
-
-def plant(cfg: SwitchedLoopConfig) -> nh.Plant:
-    p = cfg.projection
-    box = nh.ProjectionBox(lo=np.asarray(p.lo, float), hi=np.asarray(p.hi, float), layer=p.layer)
-    return nh.Plant(centers=np.asarray(cfg.landmarks, float), radius=cfg.region_radius, box=box)
-
-
 def desired_reference(cfg: SwitchedLoopConfig, dt: float | None = None, plan: Path | None = None
                       ) -> nh.Reference:
     """The desired trajectory (3-6) on the loop's RK4 half-step grid: the landmark tour of

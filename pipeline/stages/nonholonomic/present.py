@@ -18,11 +18,11 @@ from pipeline.stages.nonholonomic.compute import (
     HOLD_TOL,
     MC_LABELS,
     NOT_CERTIFIABLE,
-    bound_params,
     draw_ratios,
     dwell_table,
     montecarlo_table,
 )
+from pipeline.stages.nonholonomic.params import bound_params
 from pipeline.stages.nonholonomic.schema import NonholonomicConfig, SwitchedLoopConfig
 
 

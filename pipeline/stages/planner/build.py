@@ -18,12 +18,12 @@ HEADING_MARGIN = 0.5  # rad
 
 def switch_model(cfg: PlannerConfig) -> dw.SwitchModel:
     """The prediction constants of the loop the planner serves."""
-    from pipeline.stages.nonholonomic import compute as loop_stage
+    from pipeline.stages.nonholonomic.params import bound_params
 
     loop = cfg.loop
     d = loop.disturbance.dbar
     return dw.SwitchModel(
-        bp=loop_stage.bound_params(loop),
+        bp=bound_params(loop),
         alpha1=loop.controller.alpha1,
         alpha3=loop.controller.alpha3,
         dbar_xy=float(np.hypot(d[0], d[1])),

@@ -32,6 +32,8 @@ from pipeline.sim import nonholonomic as nh
 from pipeline.sim.unicycle import wrap_angle
 from pipeline.stage import StageContext
 from pipeline.stages.nonholonomic import compute as loop
+from pipeline.stages.nonholonomic.params import bound_params, controller_params
+from pipeline.stages.nonholonomic.params import plant as loop_plant
 from pipeline.stages.vision_loop.measure import CameraFeedback, Combo
 from pipeline.stages.vision_loop.schema import CAMERA_VARIANTS, VisionLoopConfig
 from pipeline.stages.vision_loop.tables import budget_table, interval_ordinals, loop_table
@@ -113,7 +115,7 @@ def plant(cfg: VisionLoopConfig, world: World) -> nh.Plant:
     """The loop's plant inside the rendered world's walls (a draw that reaches them is lost)."""
     lm = np.asarray(world.spec.landmarks, float)
     walls = np.stack([lm.min(axis=0) - world.spec.wall_margin, lm.max(axis=0) + world.spec.wall_margin])
-    return dataclasses.replace(loop.plant(cfg.loop), arena=walls)
+    return dataclasses.replace(loop_plant(cfg.loop), arena=walls)
 
 
 def run(cfg: VisionLoopConfig, ctx: StageContext) -> dict[str, float]:
@@ -159,7 +161,7 @@ def run(cfg: VisionLoopConfig, ctx: StageContext) -> dict[str, float]:
                             predict=predict, appearance=appearance, instants=instants, noise=noise,
                             filter_params=fp, keep_rows=set(recorded), progress=bar.update)
         t0 = time.perf_counter()
-        res = nh.simulate(ref, q0, loop.controller_params(lc), loop.bound_params(lc), plant(cfg, world), dist,
+        res = nh.simulate(ref, q0, controller_params(lc), bound_params(lc), plant(cfg, world), dist,
                           record=recorded, feedback=fb)
     bar.close()
     wall = time.perf_counter() - t0
@@ -171,7 +173,7 @@ def write(cfg: VisionLoopConfig, out: Path, combos: list[Combo], ref: nh.Referen
           fb: CameraFeedback, timing: dict[str, float]) -> dict[str, float]:
     """The artifacts and metrics of a finished batch."""
     D, lc, log, every = cfg.montecarlo.draws, cfg.loop, fb.log, fb.every
-    bp = loop.bound_params(lc)
+    bp = bound_params(lc)
     t_end, steps = float(res.t[-1]), len(res.t) - 1
     np.savez(out / "trace.npz", t=res.t, q_d=ref.q_d[::2], **res.trace)
     events = pd.DataFrame({f: res.events[f] for f in nh.EVENT_FIELDS}).astype(

@@ -10,7 +10,8 @@ import pandas as pd
 from pipeline import plotting
 from pipeline.artifacts import load_npz, read_json, read_parquet
 from pipeline.stage import Section
-from pipeline.stages.nonholonomic.compute import HOLD_TOL, bound_params, draw_ratios
+from pipeline.stages.nonholonomic.compute import HOLD_TOL, draw_ratios
+from pipeline.stages.nonholonomic.params import bound_params
 from pipeline.stages.nonholonomic.present import draw_regions
 from pipeline.stages.vision_loop.measure import Combo
 from pipeline.stages.vision_loop.schema import VisionLoopConfig
