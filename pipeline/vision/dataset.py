@@ -24,7 +24,6 @@ blocks of rows into the memory map) and then call :func:`finalize`;
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -36,6 +35,7 @@ import pandas as pd
 
 from pipeline.artifacts import read_json, read_parquet
 from pipeline.errors import DataError
+from pipeline.store import file_sha256
 
 FORMAT_VERSION = 2
 IMAGES, INDEX, INTRINSICS, META = "images.npy", "index.parquet", "intrinsics.json", "dataset.json"
@@ -47,15 +47,6 @@ _DTYPES = {"frame": "int64", "split": "string", "condition": "string", "set": "s
 SPLITS = ("train", "val", "test")
 INTRINSICS_KEYS = ("width", "height", "fov_deg", "fx", "fy", "cx", "cy", "near", "far",
                    "mount_height", "mount_yaw")
-_CHUNK = 1 << 24
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as fh:
-        while block := fh.read(_CHUNK):
-            h.update(block)
-    return h.hexdigest()
 
 
 def allocate_images(root: Path, n: int, height: int, width: int) -> np.memmap:
@@ -101,7 +92,7 @@ def finalize(root: Path, index: pd.DataFrame, intrinsics: Mapping[str, Any],
     shape = list(np.load(root / IMAGES, mmap_mode="r").shape)
     meta = {"format_version": FORMAT_VERSION, "frames": shape[0], "image_shape": shape[1:],
             "landmarks": landmarks.tolist(),
-            "sha256": {name: _sha256(root / name) for name in (IMAGES, INDEX, INTRINSICS)}}
+            "sha256": {name: file_sha256(root / name) for name in (IMAGES, INDEX, INTRINSICS)}}
     (root / META).write_text(json.dumps(meta, indent=2, sort_keys=True))
 
 
@@ -169,7 +160,7 @@ class LandmarkDataset:
             path = root / name
             if not path.is_file():
                 raise DataError(f"{path}: missing")
-            if verify and _sha256(path) != sums.get(name):
+            if verify and file_sha256(path) != sums.get(name):
                 raise DataError(f"{path}: checksum mismatch (corrupt or truncated file)")
         try:
             images = np.load(root / IMAGES, mmap_mode="r")
