@@ -197,10 +197,12 @@ def train_jobs(jobs: Sequence[TrainJob], pool: Executor | None = None) -> list[t
 
 
 @contextmanager
-def job_pool(workers: int) -> Iterator[Executor | None]:
-    """``workers`` spawned processes for :func:`train_jobs` (None, i.e. in-process, below 2)."""
+def job_pool(workers: int, initializer: Callable[[], None] | None = None) -> Iterator[Executor | None]:
+    """``workers`` spawned processes for :func:`train_jobs` (None, i.e. in-process, below 2),
+    each running ``initializer`` first."""
     if workers < 2:
         yield None
         return
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
+                             initializer=initializer) as pool:
         yield pool

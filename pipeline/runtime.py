@@ -9,7 +9,10 @@ CPUs of its affinity mask, or SLURM's ``SLURM_CPUS_PER_TASK`` where that is smal
 
 from __future__ import annotations
 
+import ctypes
 import os
+import signal
+import sys
 from dataclasses import dataclass
 
 from pipeline.config import param
@@ -77,3 +80,18 @@ def torch_device(runtime: Runtime) -> str:
     if runtime.device == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     return runtime.device
+
+
+def die_with_parent() -> None:
+    """Worker-process initialiser: end this process when its parent dies.
+
+    A run killed with SIGKILL cannot stop its pool, so without this its spawned or forked
+    workers live on as orphans, still computing (Linux: ``PR_SET_PDEATHSIG``; elsewhere a
+    no-op). If the parent died before the call, exit at once.
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    pr_set_pdeathsig = 1
+    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+    if os.getppid() == 1:
+        os._exit(1)

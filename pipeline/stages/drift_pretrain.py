@@ -118,6 +118,7 @@ def run(cfg: DriftPretrainConfig, ctx: StageContext) -> dict[str, float]:
 
     from models.drift import Scaling, init_net, net_to_arrays
     from models.lm import TrainJob, job_pool, train_jobs
+    from pipeline.runtime import die_with_parent
 
     cases = cfg.trained + cfg.random
     nets = {case: {} for case in cases}
@@ -144,7 +145,7 @@ def run(cfg: DriftPretrainConfig, ctx: StageContext) -> dict[str, float]:
             keys.append((case, seed))
     workers = ctx.runtime.workers_for(len(jobs)) if ctx.runtime else 1
     ctx.log.info("pre-training %d networks (%d process(es))", len(jobs), workers)
-    with job_pool(workers) as pool:
+    with job_pool(workers, die_with_parent) as pool:
         results = train_jobs(jobs, pool)
     metrics, curves = {}, {case: {} for case in cfg.trained}
     for (case, seed), (net, res) in zip(keys, results):

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.runtime import die_with_parent
 from pipeline.vision import PILLAR_HALF_WIDTH, ROBOT_RADIUS
 from pipeline.vision import render as r
 from pipeline.vision.appearance import AppearanceDraws, AppearanceModel, apply_appearance, draw_appearance
@@ -270,6 +271,7 @@ _WORKER: RenderSet | None = None
 
 def _init_worker(spec: WorldSpec, cam: r.Camera, mount: Mount) -> None:
     global _WORKER
+    die_with_parent()
     _WORKER = RenderSet(spec, cam, mount)
 
 

@@ -1,5 +1,12 @@
 """Execution settings: what the process may use, never part of a key."""
 
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
 import pytest
 
 from pipeline import runtime as rt
@@ -19,3 +26,45 @@ def test_automatic_values_follow_affinity_and_slurm(monkeypatch):
 @pytest.mark.parametrize("workers, tasks, used", [(4, 2, 2), (4, 9, 4), (1, 5, 1), (3, 0, 1)])
 def test_workers_for_never_exceeds_the_tasks_or_the_setting(workers, tasks, used):
     assert rt.Runtime(workers, 1, "cpu", 1).workers_for(tasks) == used
+
+
+PARENT = """
+import sys, time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pipeline.runtime import die_with_parent
+
+def work(_):
+    import os
+    print(os.getpid(), flush=True)
+    time.sleep(120)
+
+if __name__ == "__main__":
+    with ProcessPoolExecutor(1, mp_context=get_context("spawn"), initializer=die_with_parent) as pool:
+        pool.submit(work, 0)
+        time.sleep(120)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_a_worker_ends_when_its_run_is_killed(tmp_path):
+    """kill -9 of a run must not leave its pool's workers computing as orphans."""
+    script = tmp_path / "parent.py"
+    script.write_text(PARENT)
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
+                              cwd=Path(__file__).resolve().parents[2])
+    worker = int(parent.stdout.readline())
+    os.kill(parent.pid, signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and _alive(worker):
+        time.sleep(0.1)
+    assert not _alive(worker)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"

@@ -26,6 +26,7 @@ from models.drift import DriftNet, net_from_arrays, output_weights
 from models.lm import TrainJob, job_pool, run_job
 from pipeline.artifacts import load_npz
 from pipeline.errors import DataError
+from pipeline.runtime import die_with_parent
 from pipeline.sim import adaptive as sim
 from pipeline.sim.vdp import drift
 from pipeline.stage import StageContext
@@ -141,7 +142,7 @@ def simulate(cfg: AdaptiveConfig, nets: list[DriftNet], ctx: StageContext, worke
         len(cfg.cases),
         workers,
     )
-    with job_pool(workers) as pool:
+    with job_pool(workers, die_with_parent) as pool:
         log, done, final = sim.closed_loop(
             nets,
             state,

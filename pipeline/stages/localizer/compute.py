@@ -43,7 +43,7 @@ import torch
 
 from models.localizer import LocalizerSpec, predict_poses, saliency, save_localizer
 from pipeline.errors import DataError
-from pipeline.runtime import torch_device
+from pipeline.runtime import die_with_parent, torch_device
 from pipeline.stage import StageContext
 from pipeline.stages.localizer.schema import VARIANTS, LocalizerConfig
 from pipeline.vision import evaluation as ev
@@ -89,6 +89,7 @@ _TICKS = None  # a worker process's queue for epoch ticks (set by its initialize
 
 def _init_worker(queue) -> None:
     global _TICKS
+    die_with_parent()
     _TICKS = queue
 
 

@@ -20,6 +20,7 @@ import pandas as pd
 from pipeline import plotting
 from pipeline.artifacts import read_csv, read_json
 from pipeline.config import validate
+from pipeline.runtime import die_with_parent
 from pipeline.stage import (
     AUDIT_COLUMNS,
     AUDIT_DEFAULTS,
@@ -179,8 +180,10 @@ def _section(store: Store, name: str, path: Path, cfg: ReportConfig, force: bool
     return name, result.path
 
 
-def _import_stages() -> None:
-    """Worker initialiser: register every stage (a spawned process starts bare)."""
+def _init_worker() -> None:
+    """Worker initialiser: end with the run; register every stage (a spawned process starts
+    bare)."""
+    die_with_parent()
     import pipeline.stages  # noqa: F401
 
 
@@ -209,7 +212,7 @@ def run(cfg: ReportConfig, ctx: StageContext) -> dict[str, float]:
                 bar.update(1)
         else:
             with ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
-                                     initializer=_import_stages) as pool:
+                                     initializer=_init_worker) as pool:
                 store = Store(ctx.store.root, ctx.store.verify)  # picklable: no recipes yet
                 futures = [pool.submit(_section, store, name, ctx.inputs[name], cfg, force)
                            for name, force in todo.items()]
