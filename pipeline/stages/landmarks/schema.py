@@ -148,7 +148,9 @@ class SetConfig:
 @dataclass
 class LandmarksConfig:
     seed: int = param(0, ge=0)
-    landmarks: list[list[float]] = param([[0.0, 0.0]], doc="Section 3.4, conf/world")
+    # the room is built around the landmarks and the tour planned through them: bounded so
+    # that validation's own planning of the frames stays small
+    landmarks: list[list[float]] = param([[0.0, 0.0]], ge=-1000, le=1000, doc="m, Section 3.4, conf/world")
     region_radius: float = param(0.8, gt=0, doc="m, feedback region radius")
     world_seed: int = param(0, ge=0, doc="landmark patterns and clutter layout")
     clutter: int = param(12, ge=0, le=200)
@@ -180,6 +182,8 @@ class LandmarksConfig:
             yield "circle.dt", f"1 / (frame_rate_hz * dt) must be a whole number of steps (got {steps:g})"
         if any(not 0 <= j < len(self.landmarks) for j in self.tour.order):
             yield "tour.order", f"indices must lie in [0, {len(self.landmarks)})"
+        if self.tour.pass_offset_m >= self.region_radius:  # as nonholonomic checks its copy
+            yield "tour.pass_offset_m", f"must be < region_radius = {self.region_radius:g} (to enter regions)"
         # entries of the dict nodes: their bounds and rules (validation recurses into
         # dataclass fields only)
         for group in ("appearance", "sets"):

@@ -59,9 +59,9 @@ class DataConfig:
     """What the localizer is configured for, interpolated from ``landmarks`` and checked
     here (the encoder's resolution, the batch against the training frames)."""
 
-    width: int = param(96, ge=1)
-    height: int = param(96, ge=1)
-    landmarks: list[list[float]] = param([[0.0, 0.0]])
+    width: int = param(96, ge=1, le=1024, doc="pixels (landmarks.camera.width's range)")
+    height: int = param(96, ge=1, le=1024, doc="pixels (landmarks.camera.height's range)")
+    landmarks: list[list[float]] = param([[0.0, 0.0]], ge=-1000, le=1000, doc="m (as landmarks.landmarks)")
     sets: dict[str, Any] = field(default_factory=dict)   # landmarks.sets (validated there)
 
     def train_frames(self) -> int:
