@@ -6,6 +6,10 @@ otherwise ``mu`` grows by ``mu_inc`` and the step is re-solved, until ``mu`` exc
 ``mu_max`` (then training stops). Training stops when the training MSE falls below
 ``goal`` or after ``max_fail`` consecutive epochs without a new best validation MSE;
 the parameters with the best validation MSE are returned (as ``trainlm`` does).
+``mu`` never shrinks below the smallest normal double (an underflow to 0 would leave a
+failed step unable to raise it: the loop would never end). A training whose start MSE
+or Jacobian is not finite raises :class:`pipeline.errors.TrainingDiverged`, one line
+naming the stage and the key to look at (``LMOptions.key``).
 
 :func:`levenberg_marquardt` is generic (any residual/Jacobian function);
 :func:`train_drift_net` applies it to the drift DNN with a random 70/15/15 split;
@@ -27,6 +31,9 @@ from scipy.linalg.blas import dsyrk
 from threadpoolctl import threadpool_limits
 
 from models.drift import DriftNet, Scaling, flatten, jacobian_scaled, predict_scaled, unflatten
+from pipeline.errors import TrainingDiverged
+
+MU_MIN = float(np.finfo(float).tiny)  # the damping's floor
 
 
 @dataclass(frozen=True)
@@ -40,6 +47,7 @@ class LMOptions:
     mu_max: float = 1e10
     max_fail: int = 6
     max_epochs: int = 1000
+    key: str = "lm"  # the config node of these options ("<stage>.lm"), named by a divergence error
 
 
 @dataclass(frozen=True)
@@ -64,10 +72,12 @@ def levenberg_marquardt(
     p0: np.ndarray,
     options: LMOptions,
     held_out: EvalFn | None = None,
+    label: str = "",
 ) -> LMResult:
     """Minimise ``mean(r(p)^2)``; ``held_out(p) -> (val_mse, test_mse)`` drives early stopping.
 
-    ``jacobian(p)`` is ``dr/dp``; it is evaluated once per accepted step only.
+    ``jacobian(p)`` is ``dr/dp``; it is evaluated once per accepted step only. ``label``
+    names the training in a divergence error (e.g. ``"case A seed 0"``).
     """
     start, cpu = time.perf_counter(), time.process_time()
     p = np.asarray(p0, dtype=float).copy()
@@ -75,6 +85,10 @@ def levenberg_marquardt(
     perf = float(r @ r) / r.size
     mu, fails, stop, epoch = options.mu, 0, "max_epochs", 0
     val, test = held_out(p) if held_out else (np.nan, np.nan)
+    first = {"train": perf, **({"validation": val, "test": test} if held_out else {})}
+    if not np.isfinite(list(first.values())).all():
+        mse = ", ".join(f"{k} {v:g}" for k, v in first.items())
+        raise _diverged(options, label, 0, f"start MSE {mse}", "its data are not finite")
     best_val, best_p, best_epoch = val, p.copy(), 0
     curve, mus = [(perf, val, test)], [mu]
     eye = np.eye(p.size)
@@ -83,6 +97,10 @@ def levenberg_marquardt(
             stop = "goal"
             break
         jac = jacobian(p)
+        if not np.isfinite(jac).all():
+            raise _diverged(options, label, epoch, "the Jacobian is not finite",
+                            f"raise {options.key}.mu (now {options.mu:g}) or {options.key}.mu_dec "
+                            f"(now {options.mu_dec:g})")
         jj, je = gram(jac), jac.T @ r
         while mu <= options.mu_max:
             trial = p - np.linalg.solve(jj + mu * eye, je)
@@ -90,7 +108,7 @@ def levenberg_marquardt(
             perf_new = float(r_new @ r_new) / r_new.size
             if perf_new < perf:
                 p, r, perf = trial, r_new, perf_new
-                mu *= options.mu_dec
+                mu = max(mu * options.mu_dec, MU_MIN)
                 break
             mu *= options.mu_inc
         if mu > options.mu_max:
@@ -121,6 +139,11 @@ def levenberg_marquardt(
     )
 
 
+def _diverged(options: LMOptions, label: str, epoch: int, what: str, fix: str) -> TrainingDiverged:
+    where = ", ".join(filter(None, (label, f"epoch {epoch}")))
+    return TrainingDiverged(f"{options.key.split('.')[0]}: LM training diverged ({where}: {what}); {fix}")
+
+
 def gram(jac: np.ndarray) -> np.ndarray:
     """``J^T J`` by BLAS ``syrk`` (half the flops of a general product, symmetric result)."""
     upper = dsyrk(1.0, jac, trans=1)
@@ -144,8 +167,10 @@ def train_drift_net(
     rng: np.random.Generator,
     options: LMOptions,
     split: tuple[float, float, float] = (0.70, 0.15, 0.15),
+    label: str = "",
 ) -> tuple[DriftNet, LMResult]:
-    """Fit ``net`` (its weights are the start point) to ``(x, y)`` in physical units.
+    """Fit ``net`` (its weights are the start point) to ``(x, y)`` in physical units
+    (``label`` names the training in a divergence error).
 
     The input and target scalings are re-fitted to the data first (mapminmax), so the
     MSE, the goal and the curve are in scaled target units.
@@ -166,13 +191,14 @@ def train_drift_net(
         err = (predict_scaled(unflatten(net, p), x[i_out]) - ys[i_out]) ** 2
         return float(np.mean(err[: i_va.size])), float(np.mean(err[i_va.size :]))
 
-    result = levenberg_marquardt(residuals, jacobian, flatten(net), options, held_out if i_va.size else None)
+    result = levenberg_marquardt(residuals, jacobian, flatten(net), options, held_out if i_va.size else None,
+                                 label)
     return unflatten(net, result.params), result
 
 
 @dataclass(frozen=True)
 class TrainJob:
-    """One :func:`train_drift_net` call; ``rng`` draws its split."""
+    """One :func:`train_drift_net` call; ``rng`` draws its split; ``label`` names it."""
 
     net: DriftNet
     x: np.ndarray
@@ -180,13 +206,14 @@ class TrainJob:
     rng: np.random.Generator
     options: LMOptions
     split: tuple[float, float, float] = (0.70, 0.15, 0.15)
+    label: str = ""
 
 
 def run_job(job: TrainJob) -> tuple[DriftNet, LMResult]:
     """Train one job on one BLAS thread (multithreaded BLAS is far slower for these sizes
     on a shared machine, and ``LMResult.wall_s`` is then a single-core time)."""
     with threadpool_limits(1, user_api="blas"):
-        return train_drift_net(job.net, job.x, job.y, job.rng, job.options, job.split)
+        return train_drift_net(job.net, job.x, job.y, job.rng, job.options, job.split, job.label)
 
 
 def train_jobs(jobs: Sequence[TrainJob], pool: Executor | None = None) -> list[tuple[DriftNet, LMResult]]:

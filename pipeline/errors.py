@@ -11,3 +11,8 @@ class ConfigError(DwellError, ValueError):
 
 class DataError(DwellError):
     """An input file is missing, truncated or corrupt; the message names the file."""
+
+
+class TrainingDiverged(DwellError):
+    """A training's loss, step or data became NaN or infinite; the message names the stage
+    and the key most likely responsible (a learning rate, a damping, a gain)."""

@@ -38,11 +38,12 @@ class LMConfig:
     max_epochs: int = param(1000, ge=1, le=10**5, doc="trainlm: epoch cap")
     split: list[float] = param([0.70, 0.15, 0.15], ge=0, doc="section 4.5: train/val/test fractions")
 
-    def options(self):
-        """The :class:`models.lm.LMOptions` of this node."""
+    def options(self, key: str):
+        """The :class:`models.lm.LMOptions` of this node, found at ``key`` in the config."""
         from models.lm import LMOptions
 
         return LMOptions(
+            key=key,
             goal=self.goal,
             mu=self.mu,
             mu_dec=self.mu_dec,
@@ -108,8 +109,10 @@ def _load(path, case, seeds):
         raise DataError(f"{path / f'data_{case}.npz'}: no data for seeds {missing}; recompute drift_data")
     rows = [have.index(s) for s in seeds]
     x, f = data["x"][rows], data["f"][rows]
-    if x.ndim != 3 or x.shape != f.shape or x.shape[2] != 2 or not np.isfinite(x).all():
-        raise DataError(f"{path / f'data_{case}.npz'}: expected finite x and f of shape (seeds, N, 2)")
+    if x.ndim != 3 or x.shape != f.shape or x.shape[2] != 2 or not (
+            np.isfinite(x).all() and np.isfinite(f).all()):
+        raise DataError(f"{path / f'data_{case}.npz'}: expected finite x and f of shape (seeds, N, 2); "
+                        "recompute drift_data")
     return x, f
 
 
@@ -141,7 +144,8 @@ def run(cfg: DriftPretrainConfig, ctx: StageContext) -> dict[str, float]:
             x, f = data[0][j], data[1][j]
             net0 = init_net(rng, 2, cfg.dnn.layers, cfg.dnn.activations, Scaling.fit(x), Scaling.fit(f))
             # the split continues the stream that drew the initial weights
-            jobs.append(TrainJob(net0, x, f, rng, cfg.lm.options(), tuple(cfg.lm.split)))
+            jobs.append(TrainJob(net0, x, f, rng, cfg.lm.options("drift_pretrain.lm"), tuple(cfg.lm.split),
+                                 f"case {case} seed {seed}"))
             keys.append((case, seed))
     workers = ctx.runtime.workers_for(len(jobs)) if ctx.runtime else 1
     ctx.log.info("pre-training %d networks (%d process(es))", len(jobs), workers)

@@ -34,16 +34,12 @@ from torch.utils.data import BatchSampler, DataLoader, RandomSampler, Sequential
 
 from models.localizer import Localizer, LocalizerSpec, to_input
 from models.pose_loss import LearnedWeightPoseLoss, orientation_error_deg, position_error
-from pipeline.errors import DwellError
+from pipeline.errors import TrainingDiverged
 
 # Lightning's hints that do not apply to an in-memory, single-device run
 for _msg in (r".*does not have many workers.*", r".*GPU available but not used.*",
              r".*Trying to infer the `batch_size`.*", r".*LeafSpec.*", r".*TPU available.*"):
     warnings.filterwarnings("ignore", message=_msg)
-
-
-class TrainingDiverged(DwellError):
-    """The loss became NaN or infinite (one line naming the likely key)."""
 
 
 @dataclass(frozen=True)

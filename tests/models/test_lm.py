@@ -1,10 +1,12 @@
 """Levenberg-Marquardt: trainlm conventions, agreement with scipy's MINPACK LM, small fits."""
 
 import numpy as np
+import pytest
 from scipy.optimize import least_squares
 
 from models.drift import Scaling, flatten, init_net, jacobian_scaled, predict, predict_scaled, unflatten
-from models.lm import LMOptions, gram, levenberg_marquardt, split_indices, train_drift_net
+from models.lm import MU_MIN, LMOptions, gram, levenberg_marquardt, split_indices, train_drift_net
+from pipeline.errors import TrainingDiverged
 
 
 def _curve_problem():
@@ -92,13 +94,19 @@ def test_validation_failures_stop_and_return_best():
     assert res.stop == "validation" and res.best_epoch == 1 and res.epochs == 7
 
 
-def test_drift_net_reaches_goal():
+def _vdp_fit(n: int = 600):
+    """A drift net of Figure 4-2 and Van der Pol-like data ``(net, x, y)``."""
     rng = np.random.default_rng(0)
-    x = rng.uniform(-3, 3, size=(600, 2))
+    x = rng.uniform(-3, 3, size=(n, 2))
     y = np.stack([x[:, 0] - x[:, 0] ** 3 / 3 - x[:, 1], x[:, 0]], axis=1)
     net = init_net(
         rng, 2, [10, 5, 8, 2], ["tansig", "logsig", "tansig", "linear"], Scaling.fit(x), Scaling.fit(y)
     )
+    return net, x, y
+
+
+def test_drift_net_reaches_goal():
+    net, x, y = _vdp_fit()
     fitted, res = train_drift_net(net, x, y, np.random.default_rng(1), LMOptions())
     assert res.stop == "goal" and res.curve[-1, 0] < 1e-3
     assert res.curve.shape == (res.epochs + 1, 3)
@@ -112,3 +120,35 @@ def test_split_and_gram():
     assert np.array_equal(np.sort(np.concatenate([i_tr, i_va, i_te])), np.arange(100))
     jac = np.random.default_rng(1).normal(size=(30, 7))
     assert np.allclose(gram(jac), jac.T @ jac)
+
+
+def test_non_finite_data_is_one_line_naming_the_stage_and_the_training():
+    net, x, y = _vdp_fit(100)
+    y[7, 1] = np.nan
+    with pytest.raises(TrainingDiverged) as err:
+        train_drift_net(net, x, y, np.random.default_rng(1), LMOptions(key="drift_pretrain.lm"),
+                        label="case A seed 3")
+    assert str(err.value).startswith(
+        "drift_pretrain: LM training diverged (case A seed 3, epoch 0: start MSE")
+    assert "data are not finite" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_a_non_finite_jacobian_is_one_line_naming_the_damping():
+    resid, jac = _curve_problem()
+
+    def nan_jac(p):
+        return jac(p) * np.nan
+
+    options = LMOptions(key="adaptive.retraining.lm")
+    with pytest.raises(TrainingDiverged, match=r"^adaptive: LM .*retraining\.lm\.mu \(now 0\.001\)"):
+        levenberg_marquardt(resid, nan_jac, np.array([1.0, -0.5, 0.0]), options)
+
+
+def test_a_damping_that_would_underflow_stops_at_its_floor_and_training_ends():
+    """From mu = 1e-320 the first accepted step takes mu to 0; at 0 a failed step could never
+    raise it again (the loop never ended). At the floor it grows until mu_max stops."""
+    resid, jac = _curve_problem()
+    res = levenberg_marquardt(resid, jac, np.array([1.0, -0.5, 0.0]),
+                              LMOptions(mu=1e-320, goal=0.0, max_epochs=100))
+    assert res.mu[1] == MU_MIN and res.stop == "mu_max"
+    assert np.allclose(res.params, [2.5, -1.3, 0.4], atol=1e-8)

@@ -25,7 +25,7 @@ import numpy as np
 from models.drift import DriftNet, net_from_arrays, output_weights
 from models.lm import TrainJob, job_pool, run_job
 from pipeline.artifacts import load_npz
-from pipeline.errors import DataError
+from pipeline.errors import DataError, TrainingDiverged
 from pipeline.runtime import die_with_parent
 from pipeline.sim import adaptive as sim
 from pipeline.sim.vdp import drift
@@ -75,14 +75,20 @@ def policy_of(cfg: AdaptiveConfig) -> sim.Policy:
 
 def _retrainer(cfg: AdaptiveConfig, runs: list[tuple[int, str]], pool, tracking) -> sim.RetrainFn:
     """Requests -> thunks; each training's split is seeded by (seed, case letter, iteration)."""
-    options, split = cfg.retraining.lm.options(), tuple(cfg.retraining.lm.split)
+    options, split = cfg.retraining.lm.options("adaptive.retraining.lm"), tuple(cfg.retraining.lm.split)
 
     def retrain(requests: list[sim.Request]):
         thunks = []
         for req in requests:
             seed, case = runs[req.run]
+            label = f"case {case} seed {seed} retraining {req.iteration}"
+            if len(req.x) < 2 or not (np.isfinite(req.x).all() and np.isfinite(req.f).all()):
+                raise TrainingDiverged(
+                    f"adaptive: the closed loop diverged before LM retraining ({label}: "
+                    f"{len(req.x)} steady samples, not all finite); lower adaptive.gains.Gamma_W "
+                    f"(now {cfg.gains.Gamma_W:g}) or adaptive.dt (now {cfg.dt:g})")
             rng = np.random.default_rng([seed, CASES.index(case), req.iteration])
-            job = TrainJob(req.net, req.x, req.f, rng, options, split)
+            job = TrainJob(req.net, req.x, req.f, rng, options, split, label)
             get = pool.submit(run_job, job).result if pool is not None else (lambda job=job: run_job(job))
 
             def result(get=get, seed=seed, case=case, it=req.iteration):
