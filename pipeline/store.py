@@ -15,7 +15,9 @@ hash of every file with ``verify=full``, and of an input entry's files before a 
 that reads it is computed (:meth:`Store.get_or_compute`'s ``inputs``), once per process. An entry that
 fails is moved to ``<root>/.quarantine/`` (never deleted), with a one-line warning
 naming the file, and recomputed. Temporary directories of crashed runs (``.tmp-*``)
-whose lock is free are removed the first time a process touches their stage.
+whose lock is free, and temporary files ``.<name>.<pid>.tmp`` (written, then renamed
+into place: the tracker's records) whose writer is gone, are removed the first time a
+process touches their stage.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 import secrets
 import shutil
 import time
@@ -53,6 +56,7 @@ _CHUNK = 1 << 20
 log = logging.getLogger("dwell.store")
 # entry dir -> (manifest identity, level) verified in this process; only passes are kept
 _VERIFIED: dict[str, tuple[tuple[int, int], str]] = {}
+_WRITER_TMP = re.compile(r"^\..+\.(\d+)\.tmp$")  # a file of process <pid> about to be renamed
 _SWEPT: set[str] = set()  # stage dirs whose crash leftovers this process has removed
 
 
@@ -125,6 +129,17 @@ def check_files(root: Path, files: Mapping[str, Mapping[str, Any]], level: str =
         if not ok:
             return f"{rel}: content differs from its sha256 in the manifest"
     return None
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` exists (on this machine)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's
+        return True
+    return True
 
 
 def make_tempdir(parent: Path, prefix: str) -> Path:
@@ -209,17 +224,23 @@ class Store:
             yield
 
     def _remove_leftovers(self, stage: str) -> None:
-        """Delete ``.tmp-<key>-*`` directories under ``stage`` whose key's lock is free:
-        what a killed run left behind (a live run holds the lock of what it writes)."""
+        """Delete what a killed run left under ``stage``: ``.tmp-<key>-*`` directories whose
+        key's lock is free (a live run holds the lock of what it writes) and
+        ``.<name>.<pid>.tmp`` files whose process is gone."""
         where = self.root / stage
         if str(where) in _SWEPT:
             return
         _SWEPT.add(str(where))
         try:
-            leftovers = [p for p in where.iterdir() if p.name.startswith(".tmp-") and p.is_dir()]
+            found = list(where.iterdir())
         except OSError:
             return
-        for tmp in leftovers:
+        for tmp in found:
+            match = _WRITER_TMP.match(tmp.name)
+            if match and tmp.is_file() and not _alive(int(match[1])):
+                tmp.unlink(missing_ok=True)
+                log.info("store: removed %s, left by an interrupted run", tmp)
+        for tmp in (p for p in found if p.name.startswith(".tmp-") and p.is_dir()):
             key = tmp.name[len(".tmp-"):].split("-", 1)[0]
             try:
                 with FileLock(str(where / f".{key}.lock"), timeout=0):

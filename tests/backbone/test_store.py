@@ -270,9 +270,15 @@ def test_leftovers_of_a_killed_run_are_removed_unless_their_key_is_being_compute
     (tmp_path / "s" / ".tmp-busy-5678abcd").mkdir()
     (tmp_path / "s" / ".dead.tracking.json").write_text("{}")  # the tracker's record of an entry: kept
     ctx = mp.get_context("spawn")
+    gone = ctx.Process(target=int)
+    gone.start()
+    gone.join(30)
+    # a record being written by a process that was killed (gone) and by a live one (kept)
+    (tmp_path / "s" / f".dead.tracking.json.{gone.pid}.tmp").write_text("{")
     ready, release = ctx.Event(), ctx.Event()
     holder = ctx.Process(target=_hold_lock, args=(str(tmp_path / "s" / ".busy.lock"), ready, release))
     holder.start()
+    (tmp_path / "s" / f".busy.tracking.json.{holder.pid}.tmp").write_text("{")
     try:
         assert ready.wait(30)
         store_mod._SWEPT.clear()  # a new process
@@ -281,7 +287,8 @@ def test_leftovers_of_a_killed_run_are_removed_unless_their_key_is_being_compute
         release.set()
         holder.join(30)
     names = sorted(p.name for p in (tmp_path / "s").iterdir() if not p.name.endswith(".lock"))
-    assert names == [".dead.tracking.json", ".tmp-busy-5678abcd", "k"]
+    busy = f".busy.tracking.json.{holder.pid}.tmp"
+    assert names == [busy, ".dead.tracking.json", ".tmp-busy-5678abcd", "k"]
 
 
 def test_directories_get_the_umask_mode_not_0700(tmp_path):

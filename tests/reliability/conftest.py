@@ -126,13 +126,15 @@ def artifact_differences(ref: Path, other: Path) -> list[str]:
 
 
 def corrupt_entries(data: Path) -> list[str]:
-    """Entries of a store that fail a full check, and crash leftovers (``.tmp-*``)."""
+    """Entries of a store that fail a full check, and crash leftovers (``.tmp-*``
+    directories, ``.<name>.<pid>.tmp`` files)."""
     from pipeline.store import Store
 
     store = Store(data)
     problems = [f"{e}: {p}" for e in store_entries(data)
                 if (p := store.problem(*e.rsplit("/", 1), level="full")) is not None]
-    return problems + [f"leftover {p.relative_to(data)}" for p in data.rglob(".tmp-*")]
+    leftovers = {*data.rglob(".tmp-*"), *data.rglob(".*.tmp")}
+    return problems + [f"leftover {p.relative_to(data)}" for p in sorted(leftovers)]
 
 
 def tracking_problems(run: Path) -> list[str]:
