@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import re
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +13,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from pipeline.config import validate
-from pipeline.errors import ConfigError, DataError
+from pipeline.errors import DataError
 from pipeline.stage import AUDIT_COLUMNS, StageContext
 from pipeline.stages.nonholonomic import STAGE, compute, params, present
 from pipeline.stages.nonholonomic.schema import NonholonomicConfig
@@ -162,11 +161,8 @@ def test_zero_disturbance_tables_have_no_nan(tmp_path):
     (["nonholonomic.reference.pass_offset_m=0.9"], "nonholonomic.reference.pass_offset_m"),
     (["nonholonomic.reference.source=plan"], "nonholonomic.reference.source"),
 ])
-def test_bad_configs_are_one_line_errors_naming_the_key(overrides, key):
-    with pytest.raises(ConfigError) as err:
-        smoke_config(*overrides)
-    msg = str(err.value)  # "<key>: <rule>", or "<key> (set by <the key interpolated into it>): <rule>"
-    assert re.match(rf"{re.escape(key)}( \(set by [\w.]+\))?: ", msg) and "\n" not in msg
+def test_bad_configs_are_one_line_errors_naming_the_key(overrides, key, one_line_config_error):
+    one_line_config_error(lambda: smoke_config(*overrides), key)
 
 
 def test_footprint_names_the_draws_that_cannot_fit():

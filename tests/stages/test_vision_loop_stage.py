@@ -7,7 +7,6 @@ import dataclasses
 import functools
 import json
 import logging
-import re
 import shutil
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from omegaconf import OmegaConf
 from models.localizer import Localizer, LocalizerSpec, save_localizer
 from pipeline import runner
 from pipeline.config import validate
-from pipeline.errors import ConfigError, DataError
+from pipeline.errors import DataError
 from pipeline.runtime import Runtime
 from pipeline.stage import AUDIT_COLUMNS, StageContext
 from pipeline.stages.vision_loop import STAGE, compute, measure, present, tables
@@ -189,11 +188,8 @@ def test_a_checkpoint_from_another_world_is_a_one_line_error(inputs, tmp_path, f
      "vision_loop.world_landmarks"),
     (["vision_loop.variants=[truth,sonar]"], "vision_loop.variants"),
 ])
-def test_bad_configs_are_one_line_errors(overrides, key):
-    with pytest.raises(ConfigError) as err:
-        smoke_config(*overrides)
-    msg = str(err.value)  # "<key>: <rule>", or "<key> (set by <the key interpolated into it>): <rule>"
-    assert re.match(rf"{re.escape(key)}( \(set by [\w.]+\))?: ", msg) and "\n" not in msg
+def test_bad_configs_are_one_line_errors(overrides, key, one_line_config_error):
+    one_line_config_error(lambda: smoke_config(*overrides), key)
 
 
 def test_footprint_counts_every_combination():
