@@ -89,7 +89,8 @@ import json, sys, time
 from pathlib import Path
 from pipeline.store import MANIFEST, Store
 root, level = Path(sys.argv[1]), sys.argv[2]
-entries = [m.parent for m in root.rglob(MANIFEST) if ".quarantine" not in m.parts]
+entries = [m.parent for m in root.rglob(MANIFEST)  # complete entries: not quarantined, not a crash's .tmp-*
+           if ".quarantine" not in m.parts and not m.parent.name.startswith(".")]
 store = Store(root)
 t0 = time.perf_counter()
 bad = [e for e in entries if store.problem(e.parent.relative_to(root).as_posix(), e.name, level)]

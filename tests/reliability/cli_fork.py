@@ -126,8 +126,19 @@ def main() -> None:
         for ref in (stage.run, stage.report):
             if ref is not None:
                 resolve(ref)
+    # mlflow, what the entry point imports, and Hydra's run machinery with its plugins discovered
+    import hydra._internal.hydra  # noqa: F401
+    import hydra._internal.utils  # noqa: F401
     import mlflow.store.db.utils  # noqa: F401
     import mlflow.tracking  # noqa: F401
+    from hydra.core.plugins import Plugins
+
+    import pipeline.callbacks  # noqa: F401
+    import pipeline.console  # noqa: F401
+    import pipeline.provenance  # noqa: F401
+    import pipeline.runner  # noqa: F401
+    import pipeline.suggest  # noqa: F401
+    Plugins.instance()
     if plan.get("refuse_compute"):
         Store.get_or_compute = _refuse  # type: ignore[method-assign]
     results: dict[str, dict] = {}

@@ -22,9 +22,12 @@ TARGET = "[drift_data,drift_pretrain,adaptive,relay_explorer]"
 
 def cli_args(tmp: Path, *overrides: str, tracking: str = "none") -> list[str]:
     """The arguments of ``python -m pipeline`` on the smoke preset (no tracking unless
-    asked), with its store and outputs under ``tmp``."""
+    asked), with its store and outputs under ``tmp``. In-process trainings
+    (``runtime.workers=1``): the results are the same for any worker count, and starting
+    a pool of spawned processes costs more than the smoke trainings themselves (the pools
+    ending with a killed run are tested in ``tests/backbone/test_runtime.py``)."""
     return ["experiment=smoke", f"tracking={tracking}", f"paths.data={tmp / 'data'}",
-            f"paths.outputs={tmp / 'outputs'}", *overrides]
+            f"paths.outputs={tmp / 'outputs'}", "runtime.workers=1", *overrides]
 
 
 def dwell(tmp: Path, *overrides: str, timeout: float = 600) -> subprocess.CompletedProcess:

@@ -3,7 +3,10 @@ exit 0 (the first use of the MLflow DB is migrated once, under its lock), every 
 computed once (the other run waits on its lock and reuses it), the store equals an
 uninterrupted single run's, and the DB is at its schema head with every entry recorded.
 ``DWELL_CONCURRENCY_TRIALS`` sets the number of pairs (CI: 1; the issue's goal is 10 of
-10)."""
+10); the test prints ``concurrency: N pairs tried, M passed`` (seen with ``-s``):
+
+    DWELL_CONCURRENCY_TRIALS=10 .venv/bin/python -m pytest -s tests/reliability/test_concurrency.py
+"""
 
 from __future__ import annotations
 
@@ -17,9 +20,9 @@ def test_two_tracked_runs_on_a_fresh_store_both_succeed_and_compute_each_stage_o
                                                            tracking="mlflow")}
               for side in "ab"] for i in range(PAIRS)]
     results = h.forked(tmp_path, steps)
-    problems = []
+    problems, failed = [], 0
     for i in range(PAIRS):
-        d = tmp_path / f"pair{i}"
+        d, before = tmp_path / f"pair{i}", len(problems)
         for side in "ab":
             r = results[f"pair{i}{side}"]
             if r["code"] != 0 or "Traceback" in r["err"]:
@@ -34,4 +37,6 @@ def test_two_tracked_runs_on_a_fresh_store_both_succeed_and_compute_each_stage_o
         found = h.corrupt_entries(d / "data") + h.artifact_differences(reference, d / "data")
         found += h.tracking_problems(d)
         problems += [f"pair {i}: {p}" for p in found]
+        failed += len(problems) > before
+    print(f"concurrency: {PAIRS} pairs tried, {PAIRS - failed} passed")
     assert not problems, "\n".join(problems)
