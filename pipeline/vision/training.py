@@ -28,6 +28,7 @@ import lightning as L
 import numpy as np
 import pandas as pd
 import torch
+import torch.nn.functional as F
 from lightning.pytorch.callbacks import Callback, EarlyStopping, LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from torch.utils.data import BatchSampler, DataLoader, RandomSampler, SequentialSampler, TensorDataset
@@ -69,7 +70,11 @@ def augment_batch(images: torch.Tensor, poses: torch.Tensor, aug: Augmentation, 
                   gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
     """An augmented batch: uint8 frames (B, H, W, 3) -> float input (B, 3, H, W) in [0, 1]
     (:func:`models.localizer.to_input`) and poses (B, 3) with the heading turned by the
-    horizontal shifts."""
+    horizontal shifts.
+
+    Written for CPU cost (it runs on every training batch): the shift is one replicate pad
+    and a slice per image, the three photometric gains are one fused multiply-add, and the
+    sensor noise is one grey field per image added to all three channels."""
     x = to_input(images)
     b, dev = len(x), x.device
 
@@ -80,23 +85,24 @@ def augment_batch(images: torch.Tensor, poses: torch.Tensor, aug: Augmentation, 
         s = aug.shift_px
         du, dv = torch.randint(-s, s + 1, (2, b), generator=gen, device=dev)
         h, w = x.shape[2:]
-        # output pixel j shows input pixel j - shift (clamped: edges repeat); content moving
-        # right by du is the camera turning left (counter-clockwise) by atan(du / f)
-        rows = (torch.arange(h, device=dev) - dv[:, None]).clamp(0, h - 1)
-        cols = (torch.arange(w, device=dev) - du[:, None]).clamp(0, w - 1)
-        x = torch.gather(x, 2, rows[:, None, :, None].expand(b, 3, h, w))
-        x = torch.gather(x, 3, cols[:, None, None, :].expand(b, 3, h, w))
+        # output pixel j shows input pixel j - shift (edges repeat); content moving right by
+        # du is the camera turning left (counter-clockwise) by atan(du / f)
+        padded = F.pad(x, (s, s, s, s), mode="replicate")
+        x = torch.stack([padded[i, :, s - r:s - r + h, s - c:s - c + w]
+                         for i, (r, c) in enumerate(zip(dv.tolist(), du.tolist()))])
         turn = torch.atan(du.to(poses.dtype) / focal_px)
         poses = torch.cat([poses[:, :2], torch.atan2(torch.sin(poses[:, 2:] + turn[:, None]),
                                                      torch.cos(poses[:, 2:] + turn[:, None]))], dim=1)
-    if aug.contrast > 0:
+    if aug.contrast > 0 or aug.brightness > 0 or aug.colour > 0:
+        # ((x - m) c + m) g = x (c g) + m (1 - c) g: contrast c about the image mean m, then
+        # the brightness and per-channel gains g, in one pass over the pixels
+        c = torch.exp(aug.contrast * u(b, 1, 1, 1))
+        g = torch.exp(aug.brightness * u(b, 1, 1, 1) + aug.colour * u(b, 3, 1, 1))
         mean = x.mean(dim=(1, 2, 3), keepdim=True)
-        x = mean + (x - mean) * torch.exp(aug.contrast * u(b, 1, 1, 1))
-    if aug.brightness > 0 or aug.colour > 0:
-        x = x * torch.exp(aug.brightness * u(b, 1, 1, 1) + aug.colour * u(b, 3, 1, 1))
+        x = torch.addcmul(mean * (1 - c) * g, x, c * g)
     if aug.noise_std > 0:
         std = aug.noise_std / 255.0 * (u(b, 1, 1, 1) + 1) / 2
-        x = x + std * torch.randn(x.shape, generator=gen, device=dev)
+        x = x + std * torch.randn((b, 1, *x.shape[2:]), generator=gen, device=dev)
     return x.clamp_(0.0, 1.0), poses
 
 
