@@ -1,19 +1,12 @@
 # @package _global_
-# The camera experiment (stages landmarks + localizer) sized for a shared 2-core CPU
-# session: the paper preset's resolution, test sets, variants and seeds, with fewer
-# training sequences (4 instead of 10 per family and landmark), a narrower encoder
-# (widths 8..64, 64-d features instead of 16..128, 256-d) and 3 epochs instead of 15.
-# Report: the two ch. 3 camera sections only.
+# The camera experiment (stages landmarks + localizer) and the vision loop, sized for a
+# shared 2-core CPU session: the paper preset in everything (its rendered dataset, so the
+# `landmarks` entry is shared with `experiment=paper`; model, variants, seeds, test
+# conditions) except the training length: 4 epochs instead of 15 (the cosine schedule
+# still decays to 0 over them). Report: the ch. 3 camera sections.
 defaults:
   - override /fidelity: paper
-landmarks:
-  sets:
-    train_circle: {sequences: 4}
-    train_free: {sequences: 4}
 localizer:
-  model:
-    widths: [8, 16, 32, 64]
-    feat_dim: 64
-  max_epochs: 3
+  max_epochs: 4
 report:
-  sections: [landmarks, localizer]
+  sections: [landmarks, localizer, vision_loop]

@@ -10,10 +10,10 @@ model:
   widths: [16, 32, 64, 128]    # ResNet-style stages (AtLoc: ResNet-34, 64..512; here CPU-sized)
   blocks: 1                    # basic residual blocks per stage
   feat_dim: 256                # pooled feature vector (AtLoc: 2048)
-  pool_grid: 1                 # 1: global average pooling, as AtLoc
+  pool_grid: 3                 # 3 x 3 average grid (AtLoc: 1, global); chosen on val (deviations)
   dropout: 0.1                 # AtLoc uses 0.5 on 2048-d features; 0.1 on our 256-d (deviations)
   stem: stride4                # one 5x5 stride-4 convolution (half the CPU time of pool)
-  anchors: false               # true: position as a mixture over the landmark centres (deviations)
+  anchors: true                # position as a mixture over the landmark centres; chosen on val (deviations)
 loss_init:                     # Sec. 3.4: alpha_0 = 0, beta_0 = 0, gamma_0 = -2
   alpha: ${paper.ch3.atloc_loss_init.alpha}
   beta: ${paper.ch3.atloc_loss_init.beta}
