@@ -9,7 +9,9 @@ leave a store equal, file by file, to an uninterrupted run's (timing fields asid
 no corrupt entry and no crash leftover, an MLflow DB at its schema head, and every
 store entry recorded as a finished run in it (stages whose record the kill lost are
 logged again from their manifests). The runs are children forked from one warm
-interpreter (``cli_fork.py``), so no kill is wasted on the start-up imports.
+interpreter (``cli_fork.py``), so no kill is wasted on the start-up imports; trials run
+2 at a time, each on its own store and outputs (a kill follows its run's progress, not
+the clock of the other).
 """
 
 from __future__ import annotations
@@ -18,18 +20,23 @@ import random
 
 KILLS = 5
 STAGES = 4  # in h.TARGET
+PARALLEL = 2  # trials at a time
 
 
 def test_kill_9_at_random_moments_then_a_rerun_completes_with_identical_artifacts_and_records(
         h, reference, tmp_path):
     rng = random.Random(15)
-    steps = []
+    trials = []
     for i in range(KILLS):
         d = tmp_path / f"trial{i}"
         argv = h.cli_args(d, f"target={h.TARGET}", tracking="mlflow")
         kill = {"path": str(d / "outputs" / "mlflow.db"), "delay": rng.uniform(0.0, 0.3)} if i == 0 else \
             {"store": str(d / "data"), "nth": 1 + (i - 1) % STAGES, "delay": rng.uniform(0.0, 1.0)}
-        steps += [[{"id": f"kill{i}", "argv": argv, "kill": kill}], [{"id": f"rerun{i}", "argv": argv}]]
+        trials.append(({"id": f"kill{i}", "argv": argv, "kill": kill}, {"id": f"rerun{i}", "argv": argv}))
+    steps = []
+    for first in range(0, KILLS, PARALLEL):  # the kills of a group side by side, then their reruns
+        group = trials[first:first + PARALLEL]
+        steps += [[kill for kill, _ in group], [rerun for _, rerun in group]]
     results = h.forked(tmp_path, steps)
     assert all(results[f"kill{i}"]["killed"] for i in range(KILLS)), {
         k: (r["code"], round(r["wall_s"], 1)) for k, r in results.items()}
