@@ -116,8 +116,9 @@ def unflatten(net: DriftNet, p: np.ndarray) -> DriftNet:
     return replace(net, weights=tuple(weights), biases=tuple(biases))
 
 
-def _forward_scaled(net: DriftNet, xs: np.ndarray) -> list[np.ndarray]:
-    """Layer outputs [xs, a_1, ..., a_out] for scaled inputs ``xs`` (N, n_in)."""
+def layer_outputs(net: DriftNet, xs: np.ndarray) -> list[np.ndarray]:
+    """Layer outputs [xs, a_1, ..., a_out] for scaled inputs ``xs`` (N, n_in), i.e.
+    ``net.x_scale.forward(x)``."""
     outs = [xs]
     for w, b, act in zip(net.weights, net.biases, net.activations):
         outs.append(ACTIVATIONS[act][0](outs[-1] @ w + b))
@@ -126,7 +127,7 @@ def _forward_scaled(net: DriftNet, xs: np.ndarray) -> list[np.ndarray]:
 
 def predict_scaled(net: DriftNet, x: np.ndarray) -> np.ndarray:
     """The network output in scaled target units for raw states ``x`` (N, n)."""
-    return _forward_scaled(net, net.x_scale.forward(x))[-1]
+    return layer_outputs(net, net.x_scale.forward(x))[-1]
 
 
 def predict(net: DriftNet, x: np.ndarray) -> np.ndarray:
@@ -136,14 +137,14 @@ def predict(net: DriftNet, x: np.ndarray) -> np.ndarray:
 
 def features(net: DriftNet, x: np.ndarray) -> np.ndarray:
     """``sigma(Phi_i(x))`` of (4-3)/(4-9): last hidden layer and a 1, shape (N, L)."""
-    hidden = _forward_scaled(net, net.x_scale.forward(x))[-2]
+    hidden = layer_outputs(net, net.x_scale.forward(x))[-2]
     return np.concatenate([hidden, np.ones((hidden.shape[0], 1))], axis=1)
 
 
 def estimate_jacobian(net: DriftNet, w: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``d(W^T sigma(Phi_i(x)))/dx`` (N, n_out, n_in): the state Jacobian of the drift estimate
     with inner layers ``net`` and output weights ``w`` (L x n_out), by the chain rule."""
-    outs = _forward_scaled(net, net.x_scale.forward(x))
+    outs = layer_outputs(net, net.x_scale.forward(x))
     # d h / d x for the current layer h, (N, width, n_in); the input scaling first
     grad = np.broadcast_to(np.diag(net.x_scale.gain), (x.shape[0], x.shape[1], x.shape[1]))
     for layer in range(len(net.weights) - 1):
@@ -161,16 +162,17 @@ def output_weights(net: DriftNet) -> np.ndarray:
 
 
 def jacobian_scaled(
-    net: DriftNet, x: np.ndarray, targets_scaled: np.ndarray
+    net: DriftNet, x: np.ndarray, targets_scaled: np.ndarray, outs: list[np.ndarray] | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Residuals ``r = out - t`` (n_out*N,) and ``dr/dp`` (n_out*N, n_params) by backpropagation.
 
     Rows are output-major (all samples of output 0, then output 1, ...), columns as in
     :func:`flatten`. The Jacobian is returned in Fortran order (each parameter's column
     contiguous): it is filled in place, parameter block by parameter block, and BLAS
-    forms ``J^T J`` from it without a copy.
+    forms ``J^T J`` from it without a copy. ``outs``: :func:`layer_outputs` of ``x`` where the
+    caller has them already (the trainer evaluates the Jacobian at its last residuals' point).
     """
-    outs = _forward_scaled(net, net.x_scale.forward(x))
+    outs = layer_outputs(net, net.x_scale.forward(x)) if outs is None else outs
     n, n_out = x.shape[0], outs[-1].shape[1]
     resid = (outs[-1] - targets_scaled).T.ravel()
     jac_t = np.empty((net.n_params, n_out, n))  # the transpose, C order

@@ -26,7 +26,7 @@ import numpy as np
 from scipy.linalg.blas import dsyrk
 from threadpoolctl import threadpool_limits
 
-from models.drift import DriftNet, Scaling, flatten, jacobian_scaled, predict_scaled, unflatten
+from models.drift import DriftNet, Scaling, flatten, jacobian_scaled, layer_outputs, unflatten
 
 
 @dataclass(frozen=True)
@@ -123,8 +123,8 @@ def levenberg_marquardt(
 
 def gram(jac: np.ndarray) -> np.ndarray:
     """``J^T J`` by BLAS ``syrk`` (half the flops of a general product, symmetric result)."""
-    upper = dsyrk(1.0, jac, trans=1)
-    return np.triu(upper) + np.triu(upper, 1).T
+    upper = dsyrk(1.0, jac, trans=1)  # the lower triangle stays 0
+    return upper + np.triu(upper, 1).T
 
 
 def split_indices(
@@ -153,17 +153,22 @@ def train_drift_net(
     net = DriftNet(net.weights, net.biases, net.activations, Scaling.fit(x), Scaling.fit(y))
     ys = net.y_scale.forward(y)
     i_tr, i_va, i_te = split_indices(rng, x.shape[0], split)
+    i_out = np.concatenate([i_va, i_te])
+    # the scaled inputs are fixed during training; LM evaluates the Jacobian at the point of
+    # its last residuals (the accepted step), whose layer outputs are kept for it
+    xs_tr, xs_out, ys_tr, ys_out = net.x_scale.forward(x[i_tr]), net.x_scale.forward(x[i_out]), ys[i_tr], ys[i_out]
+    last: dict = {}
 
     def residuals(p: np.ndarray) -> np.ndarray:
-        return (predict_scaled(unflatten(net, p), x[i_tr]) - ys[i_tr]).T.ravel()
+        last["p"], last["outs"] = p, layer_outputs(unflatten(net, p), xs_tr)
+        return (last["outs"][-1] - ys_tr).T.ravel()
 
     def jacobian(p: np.ndarray) -> np.ndarray:
-        return jacobian_scaled(unflatten(net, p), x[i_tr], ys[i_tr])[1]
-
-    i_out = np.concatenate([i_va, i_te])
+        outs = last["outs"] if last.get("p") is p else None
+        return jacobian_scaled(unflatten(net, p), x[i_tr], ys_tr, outs)[1]
 
     def held_out(p: np.ndarray) -> tuple[float, float]:
-        err = (predict_scaled(unflatten(net, p), x[i_out]) - ys[i_out]) ** 2
+        err = (layer_outputs(unflatten(net, p), xs_out)[-1] - ys_out) ** 2
         return float(np.mean(err[: i_va.size])), float(np.mean(err[i_va.size :]))
 
     result = levenberg_marquardt(residuals, jacobian, flatten(net), options, held_out if i_va.size else None)

@@ -301,13 +301,15 @@ class Policy:
     ``lag_rows[j]`` is the fixed deploy delay of retraining ``j + 1`` in sample rows
     (latency=paper); None deploys after the measured training wall time (``info["wall_s"]``,
     rounded up to the sample grid, at least one row). ``max_error``/``max_error_rate``
-    gate the retraining rows (:meth:`Log.steady`; inf: no gate). ``w_hat``: ``keep``
-    leaves W_hat continuous (only the inner layers change), ``reset`` sets it to the new
-    network's output layer. ``guard`` (ours) judges the new network on the rows measured
-    since its retraining started, data it never saw (:func:`guard_accepts`): ``none``
-    deploys it always, ``error`` only if its drift estimate beats the running one there,
-    ``slope`` only if it changes the error system's state Jacobian there by less than the
-    feedback gain k.
+    gate the retraining rows (:meth:`Log.steady`; inf: no gate). ``w_hat`` (the estimates
+    at a deployment, :func:`deployed_estimates`): ``keep`` leaves W_hat and theta_hat
+    continuous (only the inner layers change), ``reset`` sets W_hat to the new network's
+    output layer, ``model`` also sets theta_hat back to the estimate its targets were
+    formed with. ``guard`` (ours) judges the new network on the rows measured since its
+    retraining started, data it never saw (:func:`guard_accepts`): ``none`` deploys it
+    always, ``error`` only if the model it deploys explains the measured rates there
+    better than the running one, ``slope`` only if it changes the error system's state
+    Jacobian there by less than the feedback gain k.
     """
 
     period_rows: int
@@ -319,13 +321,23 @@ class Policy:
     guard: str = "none"
 
 
-def deployed_w_hat(mode: str, w_hat_now: np.ndarray, net: DriftNet) -> np.ndarray:
-    """W_hat right after ``net`` is deployed: unchanged (``keep``) or its output layer (``reset``)."""
+def deployed_estimates(
+    mode: str, w_hat_now: np.ndarray, theta_now: np.ndarray, net: DriftNet, theta_targets: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(W_hat, theta_hat)`` right after ``net`` is deployed. ``keep``: both unchanged (the
+    paper: only the inner layers change); ``reset``: W_hat becomes ``net``'s output layer;
+    ``model``: also theta_hat becomes ``theta_targets``, the estimate ``net``'s targets
+    ``x' - Y theta_targets`` were formed with, so the loop runs the pair the retraining
+    identified from the data (with ``reset``, theta_hat has moved on while the network
+    trained, and the pair no longer matches the measured rates: ``Y (theta_now -
+    theta_targets)`` is a step in the modelled rate at the deployment)."""
     if mode == "keep":
-        return w_hat_now.copy()
+        return w_hat_now.copy(), theta_now.copy()
     if mode == "reset":
-        return output_weights(net)
-    raise ValueError(f"unknown W_hat deployment mode {mode!r} (keep | reset)")
+        return output_weights(net), theta_now.copy()
+    if mode == "model":
+        return output_weights(net), theta_targets.copy()
+    raise ValueError(f"unknown W_hat deployment mode {mode!r} (keep | reset | model)")
 
 
 def guard_errors(
@@ -335,14 +347,17 @@ def guard_errors(
     w_new: np.ndarray,
     x: np.ndarray,
     target: np.ndarray,
+    target_new: np.ndarray | None = None,
 ) -> tuple[float, float]:
     """MSE of the running and of the new drift estimate ``W^T sigma(Phi(x))`` against
-    measured targets (NaN where there are no rows)."""
+    measured targets (``target_new`` for the new one where its theta_hat differs; NaN where
+    there are no rows)."""
     if x.shape[0] == 0:
         return np.nan, np.nan
+    target_new = target if target_new is None else target_new
     mse = [
-        float(np.mean((features(net, x) @ w - target) ** 2))
-        for net, w in ((running, w_running), (new, w_new))
+        float(np.mean((features(net, x) @ w - t) ** 2))
+        for net, w, t in ((running, w_running, target), (new, w_new, target_new))
     ]
     return mse[0], mse[1]
 
@@ -377,13 +392,15 @@ def guard_accepts(guard: str, k: float, mse_running: float, mse_new: float, slop
 
 @dataclass(frozen=True)
 class Request:
-    """A retraining to run: warm start ``net``, measured ``x`` and drift targets ``f``."""
+    """A retraining to run: warm start ``net``, measured ``x`` and drift targets ``f`` formed
+    with the estimate ``theta_hat``."""
 
     run: int
     iteration: int
     net: DriftNet
     x: np.ndarray
     f: np.ndarray
+    theta_hat: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -454,18 +471,20 @@ def closed_loop(
         for run in sorted(r for r, p in pending.items() if p[0] == row):
             _, req, start, samples, result = pending.pop(run)
             net, info = result()
-            w_new = deployed_w_hat(policy.w_hat, state.w_hat[run], net)
+            w_new, th_new = deployed_estimates(
+                policy.w_hat, state.w_hat[run], state.theta_hat[run], net, req.theta_hat
+            )
             checks = (np.nan, np.nan, np.nan)  # running MSE, new MSE, slope change
             if policy.guard != "none":
                 window = log.steady(start, row, run, *gate)
                 x_w = log.x[window, run]
-                target = log.measured_drift(window, run, state.theta_hat[run])
+                targets = (log.measured_drift(window, run, th) for th in (state.theta_hat[run], th_new))
                 held = (current[run], state.w_hat[run], net, w_new, x_w)
-                checks = (*guard_errors(*held, target), slope_change(*held))
+                checks = (*guard_errors(*held, *targets), slope_change(*held))
             accept = guard_accepts(policy.guard, gains.k, *checks)
             if accept:
                 stacked.replace(run, net)
-                state.w_hat[run] = w_new
+                state.w_hat[run], state.theta_hat[run] = w_new, th_new
                 current[run] = net
             done.append(Retraining(run, req.iteration, start, row, samples, info, accept, *checks))
             next_start[run] = row + policy.period_rows if req.iteration < policy.count else rows
@@ -474,8 +493,8 @@ def closed_loop(
         for run in starting:
             iteration = sum(r.run == run for r in done) + 1
             use = log.steady(0, row, run, *gate)
-            target = log.measured_drift(use, run, state.theta_hat[run])
-            requests.append(Request(run, iteration, current[run], log.x[use, run], target))
+            th = state.theta_hat[run].copy()
+            requests.append(Request(run, iteration, current[run], log.x[use, run], log.measured_drift(use, run, th), th))
             next_start[run] = rows
         for req, result in zip(requests, retrain(requests) if requests else []):
             if policy.lag_rows is None:  # the deploy row needs the measured wall time: wait for it

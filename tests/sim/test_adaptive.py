@@ -136,7 +136,7 @@ def test_true_drift_as_features_and_exact_g_track_to_zero():
     assert np.abs(log.e[late]).max() < 1e-2
 
 
-@pytest.mark.parametrize("mode", ["reset", "keep"])
+@pytest.mark.parametrize("mode", ["reset", "keep", "model"])
 def test_latency_paper_swaps_at_paper_times(mode):
     """The paper's schedule at a tenth of its time scale: 25 -> 37.4 s and 62.4 -> 68.3 s
     become 2.5 -> 3.74 s and 6.24 -> 6.83 s (a 250-row period, lags of 124 and 59 rows)."""
@@ -152,13 +152,21 @@ def test_latency_paper_swaps_at_paper_times(mode):
     samples = sorted((c.run, c.iteration, c.x.shape[0]) for c in calls)
     assert samples == [(0, 1, 249), (0, 2, 623), (1, 1, 249), (1, 2, 623)]  # every row so far but the last
     assert all(r.deployed for r in done) and final == [new, new]
-    row = done[0].deploy_row
-    if mode == "reset":  # W_hat becomes the new network's output layer
-        assert np.allclose(log.w_hat[row, 0], output_weights(new))
-    else:  # W_hat is continuous: one sample interval of (4-9) apart
+    first = next(r for r in done if r.run == 0 and r.iteration == 1)
+    row, start = first.deploy_row, first.start_row
+    req = next(c for c in calls if c.run == 0 and c.iteration == 1)
+    assert np.array_equal(req.theta_hat, log.theta_hat[start, 0])  # the targets' theta_hat
+    if mode == "keep":  # W_hat is continuous: one sample interval of (4-9) apart
         step = np.abs(log.w_hat[row, 0] - log.w_hat[row - 1, 0]).max()
         assert step < 0.05 * np.abs(log.w_hat[row - 1, 0]).max()
+    else:  # W_hat becomes the new network's output layer
+        assert np.allclose(log.w_hat[row, 0], output_weights(new))
     assert not np.allclose(log.w_hat[row - 1, 0], output_weights(new))
+    # theta_hat moved while the network trained; only `model` sets it back to the targets' one
+    th_step = np.abs(log.theta_hat[row, 0] - req.theta_hat).max()
+    moved = np.abs(log.theta_hat[row - 1, 0] - req.theta_hat).max()
+    assert moved > 1e-3
+    assert (th_step < 1e-3 * moved) == (mode == "model")
 
 
 def test_latency_measured_rounds_wall_time_up_to_the_sample_grid():
@@ -246,6 +254,9 @@ def test_guard_errors_compare_both_estimates():
     target = predict(net, x)
     run_mse, new_mse = sim.guard_errors(net, output_weights(net), other, output_weights(other), x, target)
     assert run_mse < 1e-20 and new_mse > 1.0
+    # each estimate against its own targets (`model` deploys another theta_hat with the new one)
+    both = sim.guard_errors(net, output_weights(net), other, output_weights(other), x, target, predict(other, x))
+    assert max(both) < 1e-20
     assert np.isnan(
         sim.guard_errors(net, output_weights(net), other, output_weights(other), x[:0], target[:0])[0]
     )

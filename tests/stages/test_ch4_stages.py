@@ -325,7 +325,7 @@ def test_missing_network_or_seed_is_a_data_error(smoke, tmp_path):
 
 def test_tuning_prefers_the_paper_unless_a_design_misses_fewer_goals():
     designs = {d.name: d for d in tune.grid()}
-    assert len(designs) == 24 and designs["paper"].departures == 0
+    assert len(designs) == 36 and designs["paper"].departures == 0
     paper, other = designs["paper"], tune.grid()[-1]
     ok = {"missed": 1, "mean_DNN3": 0.02}
     better_rmse = {"missed": 1, "mean_DNN3": 0.001}

@@ -18,9 +18,10 @@ from pipeline.stages.drift_pretrain import LMConfig
 
 CASES = ("A", "B", "C")
 LATENCIES = ("paper", "measured")
-# what W_hat becomes when a retrained DNN is deployed: keep (paper-literal, W_hat is a
-# continuous state of Theorem 4.1) or reset (the retrained network's output layer)
-W_HAT_MODES = ("keep", "reset")
+# the estimates when a retrained DNN is deployed: keep (paper-literal, W_hat and theta_hat
+# are continuous states of Theorem 4.1), reset (W_hat := the retrained network's output
+# layer) or model (also theta_hat := the estimate the retraining targets were formed with)
+W_HAT_MODES = ("keep", "reset", "model")
 # ours: judge a retrained DNN on the rows measured since its retraining started (never
 # trained on): none | error (its estimate must beat the running one there) | slope (it must
 # change the error system's state Jacobian there by less than the gain k)

@@ -31,7 +31,7 @@ from typing import Any
 CONF = Path(__file__).resolve().parents[3] / "conf"
 GATES = {"none": (None, None), "0.2/5": (0.2, 5.0)}  # max ||e||, max ||de/dt|| (1/s)
 GOALS = (1e-3, 1e-4)
-W_HAT = ("keep", "reset")
+W_HAT = ("keep", "reset", "model")
 GUARD = ("none", "error", "slope")
 PAPER = ("none", 1e-3, "keep", "none")  # section 4.5: no gate, goal 1e-3, W_hat continuous, no guard
 
