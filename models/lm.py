@@ -156,7 +156,8 @@ def train_drift_net(
     i_out = np.concatenate([i_va, i_te])
     # the scaled inputs are fixed during training; LM evaluates the Jacobian at the point of
     # its last residuals (the accepted step), whose layer outputs are kept for it
-    xs_tr, xs_out, ys_tr, ys_out = net.x_scale.forward(x[i_tr]), net.x_scale.forward(x[i_out]), ys[i_tr], ys[i_out]
+    xs_tr, xs_out = net.x_scale.forward(x[i_tr]), net.x_scale.forward(x[i_out])
+    ys_tr, ys_out = ys[i_tr], ys[i_out]
     last: dict = {}
 
     def residuals(p: np.ndarray) -> np.ndarray:

@@ -494,7 +494,8 @@ def closed_loop(
             iteration = sum(r.run == run for r in done) + 1
             use = log.steady(0, row, run, *gate)
             th = state.theta_hat[run].copy()
-            requests.append(Request(run, iteration, current[run], log.x[use, run], log.measured_drift(use, run, th), th))
+            target = log.measured_drift(use, run, th)
+            requests.append(Request(run, iteration, current[run], log.x[use, run], target, th))
             next_start[run] = rows
         for req, result in zip(requests, retrain(requests) if requests else []):
             if policy.lag_rows is None:  # the deploy row needs the measured wall time: wait for it

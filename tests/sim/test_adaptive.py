@@ -255,7 +255,8 @@ def test_guard_errors_compare_both_estimates():
     run_mse, new_mse = sim.guard_errors(net, output_weights(net), other, output_weights(other), x, target)
     assert run_mse < 1e-20 and new_mse > 1.0
     # each estimate against its own targets (`model` deploys another theta_hat with the new one)
-    both = sim.guard_errors(net, output_weights(net), other, output_weights(other), x, target, predict(other, x))
+    nets = (net, output_weights(net), other, output_weights(other))
+    both = sim.guard_errors(*nets, x, target, predict(other, x))
     assert max(both) < 1e-20
     assert np.isnan(
         sim.guard_errors(net, output_weights(net), other, output_weights(other), x[:0], target[:0])[0]
