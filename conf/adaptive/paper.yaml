@@ -22,14 +22,15 @@ retraining:
   period_s: ${paper.ch4.retraining_period_s}    # section 4.5: 25 s of data between retrainings
   # the retraining design below was chosen on tuning_seeds by pipeline.stages.adaptive.tune
   # (docs/deviations/ch4.md, "Retraining design"); the paper's settings are in brackets
-  max_error: 0.2                        # ours [none]: data gate, drop rows with ||e|| > 0.2
-  max_error_rate: 5.0                   #   or ||de/dt|| > 5 1/s (transients); null: no gate
+  max_error: null                       # [none] the data gate: drop rows with ||e|| above this
+  max_error_rate: null                  #   or ||de/dt|| above this (1/s); null: no gate (chosen)
   count: 2                              # section 4.5: DNN2 and DNN3
   latency: paper                        # paper: its durations (12.4 s, 5.9 s); measured: our LM wall time
   reference: ${paper.ch4.retraining}    # section 4.5: 25 -> 37.4 s and 62.4 -> 68.3 s
   deployment:
-    w_hat: reset                        # ours [keep: W_hat continuous]: the new network's output layer
-    guard: none                         # ours [none]: judge the new DNN on the rows measured since its
+    w_hat: model                        # ours [keep: W_hat, theta_hat continuous]: W_hat := the new network's
+                                        #   output layer, theta_hat := the one its targets were formed with
+    guard: slope                        # ours [none]: judge the new DNN on the rows measured since its
                                         #   retraining started: none | error | slope (pipeline/sim/adaptive.py)
   lm: ${drift_pretrain.lm}              # the same trainer and goal as pre-training (section 4.5)
 evaluation:

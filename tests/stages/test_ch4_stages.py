@@ -327,10 +327,12 @@ def test_tuning_prefers_the_paper_unless_a_design_misses_fewer_goals():
     designs = {d.name: d for d in tune.grid()}
     assert len(designs) == 36 and designs["paper"].departures == 0
     paper, other = designs["paper"], tune.grid()[-1]
-    ok = {"missed": 1, "mean_DNN3": 0.02}
-    better_rmse = {"missed": 1, "mean_DNN3": 0.001}
+    ok = {"missed": 1, "failed": 1, "mean_DNN3": 0.02}
+    better_rmse = {"missed": 1, "failed": 1, "mean_DNN3": 0.001}
     assert tune.choose([(other, better_rmse), (paper, ok)]) == paper
     assert tune.choose([(other, better_rmse), (paper, {**ok, "missed": 2})]) == other
+    # among designs missing as many goals, fewer failures (destabilised runs) come first
+    assert tune.choose([(other, {**better_rmse, "failed": 0}), (paper, ok)]) == other
     assert "drift_pretrain.lm.goal=0.001" in paper.overrides()
 
 

@@ -518,7 +518,8 @@ def report(cfg: AdaptiveConfig, artifact: Path, paper: dict[str, Any]) -> Sectio
             captions["fig_4_5"] = (
                 f"Figure 4-5: the entries of W_hat (4-9); at a deployment W_hat is "
                 f"`{cfg.retraining.deployment.w_hat}` (keep: continuous; reset: the new "
-                "network's output layer)."
+                "network's output layer; model: that, and theta_hat set back to the estimate "
+                "its targets were formed with)."
             )
             figures["fig_4_6"] = _fig_series(
                 t,

@@ -3,7 +3,8 @@
 Runs stage ``adaptive`` (and its inputs, through the stage store) on the TUNING seeds
 (``adaptive.tuning_seeds``, disjoint from the reported ones) for every design of the
 grid: data gate (none | ||e|| <= 0.2 and ||de/dt|| <= 5), LM goal (1e-3, the paper's |
-1e-4), W_hat at deployment (keep, the paper's | reset) and the deployment guard (none, as
+1e-4), the estimates at deployment (keep, the paper's | reset | model, see
+``pipeline.sim.adaptive.deployed_estimates``) and the deployment guard (none, as
 the paper | error | slope, see ``pipeline.sim.adaptive.Policy``). Prints one markdown row
 per design and the chosen one:
 
@@ -12,8 +13,8 @@ per design and the chosen one:
 
 The choice (:func:`choose`): fewest runs (seed x case) that miss a goal of the issue,
 i.e. that fail (max ||e|| after the settle time above the threshold) or where the
-ordering DNN1 > DNN2 > DNN3 does not hold; then fewest departures from the paper's
-settings; then the lowest mean RMSE e of DNN3. Extra arguments are Hydra overrides
+ordering DNN1 > DNN2 > DNN3 does not hold; then fewest failed runs; then fewest
+departures from the paper's settings; then the lowest mean RMSE e of DNN3. Extra arguments are Hydra overrides
 applied to every design.
 """
 
@@ -99,13 +100,14 @@ def score(
 
 
 def choose(results: list[tuple[Design, dict[str, Any]]]) -> Design:
-    """Fewest runs that fail or miss the DNN ordering, then closest to the paper's settings,
-    then the lowest mean RMSE e of the last DNN."""
+    """Fewest runs that fail or miss the DNN ordering, then fewest failed runs (a failure is
+    a destabilised loop, an unordered run is not), then closest to the paper's settings, then
+    the lowest mean RMSE e of the last DNN."""
 
     def key(item):
         d, s = item
         last = s.get("mean_DNN3", math.inf)
-        return (s["missed"], d.departures, last if math.isfinite(last) else math.inf)
+        return (s["missed"], s["failed"], d.departures, last if math.isfinite(last) else math.inf)
 
     return min(results, key=key)[0]
 
