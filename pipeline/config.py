@@ -203,44 +203,137 @@ def _source(raw: Any, key: str) -> str:
     return f" (set by {found.group(1)})" if found else ""
 
 
+class _Unsure(Exception):
+    """A value the direct conversion cannot vouch for: OmegaConf's structured merge decides."""
+
+
+_SCALARS = (int, float, bool, str, type(None))
+
+
+@functools.cache
+def _fields(schema: type) -> tuple[tuple[dataclasses.Field, Any], ...]:
+    hints = typing.get_type_hints(schema)
+    return tuple((f, hints[f.name]) for f in dataclasses.fields(schema))
+
+
+def _convert(hint: Any, value: Any, objects: bool) -> Any:
+    """``value`` as OmegaConf's structured merge and ``to_object`` (``objects``) or
+    ``to_container`` (not ``objects``: dataclasses become dicts) would give it, for the
+    plain cases: exact scalar types (an int where a float is expected becomes a float),
+    lists, string-keyed dicts, ``X | None`` and dataclasses. Anything else (a value
+    OmegaConf would convert or reject, an enum, a tuple, a string OmegaConf would read as
+    an interpolation or a missing value) raises :class:`_Unsure`."""
+    kind = type(value)
+    if hint is Any:
+        if kind in (list, dict):
+            return _convert(list[Any] if kind is list else dict[str, Any], value, objects)
+        if kind not in _SCALARS:
+            raise _Unsure
+        hint = kind
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(hint)
+        if len(args) != 2 or type(None) not in args:
+            raise _Unsure
+        return None if value is None else _convert(next(a for a in args if a is not type(None)), value, objects)
+    if hint is float and kind is int:
+        return float(value)
+    if hint in _SCALARS and hint is not str and kind is hint:
+        return value
+    if hint is str and kind is str:
+        if "${" in value or value == "???":
+            raise _Unsure
+        return value
+    if origin is list and kind is list:
+        item = (typing.get_args(hint) or (Any,))[0]
+        return [_convert(item, v, objects) for v in value]
+    if origin is dict and kind is dict and all(type(k) is str for k in value):
+        item = (typing.get_args(hint) or (str, Any))[1]
+        return {k: _convert(item, v, objects) for k, v in value.items()}
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+        if kind is hint:
+            value = {f.name: getattr(value, f.name) for f in dataclasses.fields(hint)}
+        elif kind is not dict:
+            raise _Unsure
+        return _dataclass(hint, value, objects)
+    raise _Unsure
+
+
+def _dataclass(schema: type, values: Mapping[str, Any], objects: bool) -> Any:
+    fields = _fields(schema)
+    if not set(values) <= {f.name for f, _ in fields}:
+        raise _Unsure  # an unknown key
+    out = {}
+    for f, hint in fields:
+        if not f.init:
+            raise _Unsure
+        if f.name in values:
+            value = values[f.name]
+        elif f.default is not dataclasses.MISSING:
+            value = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            value = f.default_factory()
+        else:
+            raise _Unsure  # a missing mandatory value
+        out[f.name] = _convert(hint, value, objects)
+    return schema(**out) if objects else out
+
+
 @functools.cache
 def _template(schema: type) -> DictConfig:
     """The structured config of ``schema`` (``OmegaConf.merge`` copies it, never changes it)."""
     return OmegaConf.structured(schema)
 
 
+def _structured(schema: type[T], plain: Any) -> T:
+    """``plain`` (a resolved container) through OmegaConf's structured merge: its type
+    checks and conversions, its errors."""
+    return OmegaConf.to_object(OmegaConf.merge(_template(schema), _coerce(schema, plain)))  # type: ignore[return-value]
+
+
 def validate(schema: type[T], node: DictConfig | Mapping[str, Any] | None, key: str) -> T:
     """Check ``node`` (the config at dotted ``key``; '' for the root) against ``schema``;
     return the schema object.
 
-    Raises :class:`ConfigError` with a one-line message naming the offending full key.
+    A plain node is converted directly (:func:`_convert`: what OmegaConf's structured
+    merge would give, at a fraction of its cost); one it cannot vouch for, and every
+    wrong key or type, goes through the merge (:func:`_structured`), whose message names
+    the key. Raises :class:`ConfigError` with a one-line message naming the offending
+    full key.
     """
     if node is None:
         raise ConfigError(f"{key}: missing config node (is conf/{key}/ present for this experiment?)")
-    raw = node
+
+    def raw() -> Any:  # the unresolved tree, for messages naming an interpolation's source
+        return OmegaConf.to_container(node, resolve=False) if OmegaConf.is_config(node) else node
+
     try:
-        if OmegaConf.is_config(node):  # resolve against the full tree before detaching
-            raw = OmegaConf.to_container(node, resolve=False)
-            node = OmegaConf.to_container(node, resolve=True)
-        merged = OmegaConf.merge(_template(schema), _coerce(schema, node))
-        obj = OmegaConf.to_object(merged)
+        # resolve against the full tree before detaching
+        plain = OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else node
+        try:
+            obj = _convert(schema, plain, objects=True)
+        except _Unsure:
+            obj = _structured(schema, plain)
     except OmegaConfBaseException as err:
         sub = str(getattr(err, "full_key", None) or "")
         msg = str(getattr(err, "msg", None) or err).strip().splitlines()[0]
         where = _join(key, sub) if sub else key
-        raise ConfigError(f"{where}{_source(raw, sub.split('[')[0])}: {msg}{unknown_key_hint(err)}") from None
+        raise ConfigError(f"{where}{_source(raw(), sub.split('[')[0])}: {msg}{unknown_key_hint(err)}") from None
     found = next(problems_of(obj, key), None) or _memory_problem(obj, key)
     if found is not None:
         full, rule = found
         rel = full[len(key) + 1:] if key else full
-        raise ConfigError(f"{full}{_source(raw, rel)}: {rule}")
-    return obj  # type: ignore[return-value]
+        raise ConfigError(f"{full}{_source(raw(), rel)}: {rule}")
+    return obj
 
 
 def to_plain(node: Any) -> Any:
     """A resolved, JSON-ready copy of a config node or schema object."""
     if dataclasses.is_dataclass(node) and not isinstance(node, type):
-        node = OmegaConf.structured(node)
+        try:
+            return _convert(type(node), node, objects=False)
+        except _Unsure:
+            node = OmegaConf.structured(node)
     if isinstance(node, DictConfig) or OmegaConf.is_config(node):
         return OmegaConf.to_container(node, resolve=True, enum_to_str=True)
     return node

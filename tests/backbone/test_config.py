@@ -2,6 +2,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import pytest
 from hydra import compose, initialize_config_dir
@@ -207,3 +208,43 @@ def test_every_key_of_the_shipped_config_is_known_to_the_top_level_schema(experi
         cfg = compose("config", overrides=[f"experiment={experiment}"])
     run = validate_run(cfg, registry())
     assert run.seed == 0 and run.verify == "quick"
+
+
+@pytest.mark.parametrize("experiment", ["smoke", "paper"])
+def test_the_direct_conversion_gives_what_the_structured_merge_gives(experiment):
+    """validate() converts plain nodes itself (_convert) instead of through OmegaConf's
+    structured merge (_structured); for every shipped stage config both must give equal
+    objects and byte-identical plain configs (so that no cache key changes)."""
+    from pipeline.store import canonical_json
+
+    with initialize_config_dir(str(PROJECT_ROOT / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=[f"experiment={experiment}"])
+    for name, stage in registry().items():
+        plain = OmegaConf.to_container(cfg[name], resolve=True)
+        direct = config._convert(stage.schema, plain, objects=True)
+        merged = config._structured(stage.schema, plain)
+        assert direct == merged, name
+        structured = OmegaConf.to_container(OmegaConf.structured(merged), resolve=True, enum_to_str=True)
+        assert canonical_json(config.to_plain(direct)) == canonical_json(structured), name
+
+
+@pytest.mark.parametrize("hint, value", [
+    (int, 1.0), (int, True), (float, "1"), (str, 3), (str, "${a.b}"), (str, "???"), (bool, 1),
+    (list[float], (1.0,)), (list[float], [1.0, "x"]), (Inner, {"radius": 1.0, "typo": 2}),
+    (Inner, None), (Any, Inner()),
+])
+def test_values_the_direct_conversion_cannot_vouch_for_go_to_the_structured_merge(hint, value):
+    with pytest.raises(config._Unsure):
+        config._convert(hint, value, objects=True)
+
+
+def test_defaults_are_converted_like_given_values():
+    @dataclass
+    class IntDefaults:
+        x: float = 1
+        xs: list[float] = param([1, 2])
+
+    plain = config.to_plain(validate(IntDefaults, OmegaConf.create({}), "s"))
+    assert plain == {"x": 1.0, "xs": [1.0, 2.0]} and type(plain["x"]) is float
+    structured = config.to_plain(OmegaConf.structured(IntDefaults()))
+    assert repr(config.to_plain(IntDefaults())) == repr(structured) == "{'x': 1.0, 'xs': [1.0, 2.0]}"
