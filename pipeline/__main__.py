@@ -14,7 +14,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.errors import HydraException, MissingConfigException
 from omegaconf import DictConfig
 
-from pipeline import console, runner
+from pipeline import composecache, console, runner
 from pipeline.callbacks import RunDirGuard, SweepSummary
 from pipeline.codehash import ROOT
 from pipeline.errors import ConfigError, DwellError
@@ -98,12 +98,14 @@ def composition_error(err: HydraException) -> str:
 def cli() -> None:
     """The ``dwell`` console script: :func:`main`, with paths anchored at the checkout
     (``DWELL_ROOT``), Hydra's multi-line composition errors as one line (unless
-    HYDRA_FULL_ERROR=1 asks for full traces), the stages after ``--help``, a hint after an
+    HYDRA_FULL_ERROR=1 asks for full traces), compositions kept across runs
+    (:mod:`pipeline.composecache`), the stages after ``--help``, a hint after an
     unresolved ``--cfg`` print, and a sweep's exit status from its jobs."""
     traces = os.environ.get("HYDRA_FULL_ERROR") == "1"
     os.environ["HYDRA_FULL_ERROR"] = "1"  # let composition errors reach us, unformatted
     os.environ.setdefault(ROOT_ENV, str(ROOT))  # anchor paths at the checkout, not the cwd
     args = sys.argv[1:]
+    composecache.install()
     try:
         main()
     except HydraException as err:

@@ -409,13 +409,13 @@ OTHER_TOP_LEVEL = {
 }
 
 
-def validate_run(cfg: DictConfig, stages: Iterable[str]) -> RunConfig:
-    """Check the top-level keys of ``cfg`` (all but the ``stages`` nodes) against
-    :class:`RunConfig`; unknown keys are rejected with the closest known one."""
+def validate_run(cfg: DictConfig, stages: Iterable[str], ignore: Iterable[str] = ()) -> RunConfig:
+    """Check the top-level keys of ``cfg`` (all but the ``stages`` nodes and ``ignore``)
+    against :class:`RunConfig`; unknown keys are rejected with the closest known one."""
     own = [f.name for f in dataclasses.fields(RunConfig)]
     known = sorted({*own, *OTHER_TOP_LEVEL, *stages})
     for key in cfg:
-        if key not in known:
+        if key not in known and key not in ignore:
             hint = did_you_mean(key, known) or f" (known: {', '.join(known)})"
             raise ConfigError(f"{key}: unknown top-level key{hint}")
     return validate(RunConfig, OmegaConf.masked_copy(cfg, [k for k in cfg if k in own]), "")
@@ -466,7 +466,7 @@ def _check_composed(config: DictConfig) -> None:
     from pipeline.stage import registry
 
     try:
-        validate_run(OmegaConf.masked_copy(config, [k for k in config if k != "hydra"]), registry())
+        validate_run(config, registry(), ignore=("hydra",))
     except ConfigError as err:
         print(f"config error: {err}", file=sys.stderr)
         sys.exit(2)

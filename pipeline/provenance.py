@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import platform
+import re
 import shutil
 import subprocess
 import time
@@ -71,16 +72,25 @@ def git_state(root: Path = ROOT) -> dict[str, Any]:
     return {"commit": commit, "dirty": None if status is None else bool(status)}
 
 
+@functools.cache
 def versions() -> dict[str, str]:
     """Python and the installed version of each of :data:`DISTRIBUTIONS` (read from the
-    package metadata, nothing imported)."""
+    package metadata, nothing imported; once per process)."""
     found = {"python": platform.python_version()}
     for dist in DISTRIBUTIONS:
         try:
-            found[dist] = metadata.version(dist)
+            found[dist] = _version(metadata.distribution(dist))
         except metadata.PackageNotFoundError:
             continue
     return found
+
+
+def _version(dist: metadata.Distribution) -> str:
+    """``dist.version`` from the metadata's header alone (``dist.version`` parses the
+    whole file, long description included: most of the cost of a cached run's provenance)."""
+    text = dist.read_text("METADATA") or dist.read_text("PKG-INFO") or ""
+    found = re.search(r"^Version:[ \t]*(.*?)[ \t]*$", text.partition("\n\n")[0], re.M)
+    return found.group(1) if found else dist.version
 
 
 def _cpu_model() -> str:

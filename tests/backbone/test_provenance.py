@@ -23,3 +23,10 @@ def test_git_state_versions_and_machine(tmp_path):
     versions = pv.versions()
     assert {"python", "numpy", "hydra-core"} <= set(versions)
     assert pv.machine()["cpus"] >= 1
+
+
+def test_versions_from_the_metadata_header_are_the_distributions_own():
+    from importlib import metadata
+
+    dists = list(metadata.distributions())
+    assert len(dists) > 10 and all(pv._version(d) == d.version for d in dists)
