@@ -4,10 +4,12 @@ cached <= 1.0 s, config error and --cfg job <= 0.6 s median wall on the 2-core m
 
     .venv/bin/python bench/bench_cli.py                       # smoke preset, temporary store
     .venv/bin/python bench/bench_cli.py --experiment paper --store data --outputs outputs
+    .venv/bin/python bench/bench_cli.py --against /work/main  # this checkout beside another
 
 The store is filled once (untimed) if it is not yet complete; every timed run must then
 find all stages cached. Commands run interleaved, round by round, so that a change in the
-machine's load hits all of them alike.
+machine's load hits all of them alike. ``--against`` times the same commands of another
+checkout (with its own ``.venv`` and its own temporary store) in the same rounds.
 """
 
 from __future__ import annotations
@@ -26,9 +28,9 @@ ROOT = Path(__file__).resolve().parents[1]
 GOALS = {"cached run": 1.0, "config error": 0.6, "--cfg job": 0.6}
 
 
-def _wall(cmd: list[str], expect: int) -> float:
+def _wall(cmd: list[str], expect: int, cwd: Path = ROOT) -> float:
     t0 = time.perf_counter()
-    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    res = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if res.returncode != expect:
         raise SystemExit(f"{' '.join(cmd)}: exit {res.returncode} (expected {expect})\n{res.stderr[-2000:]}")
@@ -40,42 +42,54 @@ def _all_cached(outputs: Path) -> bool:
     return bool(records) and not any(not r["cached"] for r in json.loads(records[-1].read_text()).values())
 
 
+def _commands(checkout: Path, py: str, experiment: str, data: Path, outputs: Path
+              ) -> dict[str, tuple[list[str], int, Path]]:
+    """The timed commands of one checkout, after filling its store (untimed)."""
+    run = [py, "-m", "pipeline", f"experiment={experiment}", f"paths.data={data}", f"paths.outputs={outputs}"]
+    _wall(run, 0, checkout)  # fill the store (or find it full)
+    _wall(run, 0, checkout)
+    if not _all_cached(outputs):
+        raise SystemExit(f"{checkout}: the second run still computed stages: not a cached run")
+    return {
+        "python -c pass": ([py, "-c", "pass"], 0, checkout),
+        'python -c "import hydra"': ([py, "-c", "import hydra"], 0, checkout),
+        "cached run": (run, 0, checkout),
+        "config error": ([*run, "relay_explorer.dt=-1"], 2, checkout),
+        "--cfg job": ([*run, "--cfg", "job"], 0, checkout),
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--experiment", default="smoke")
     ap.add_argument("--store", type=Path, help="paths.data (default: a temporary store)")
     ap.add_argument("--outputs", type=Path, help="paths.outputs (default: a temporary dir)")
     ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--against", type=Path, help="another checkout (with a .venv) to time beside this one")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-cli-"))
     data, outputs = (args.store or tmp / "data").resolve(), (args.outputs or tmp / "outputs").resolve()
-    py = sys.executable
-    run = [py, "-m", "pipeline", f"experiment={args.experiment}", f"paths.data={data}",
-           f"paths.outputs={outputs}"]
-    _wall(run, 0)  # fill the store (or find it full)
-    _wall(run, 0)
-    if not _all_cached(outputs):
-        raise SystemExit("the second run still computed stages: not a cached run")
-    commands = {
-        "python -c pass": ([py, "-c", "pass"], 0),
-        'python -c "import hydra"': ([py, "-c", "import hydra"], 0),
-        "cached run": (run, 0),
-        "config error": ([*run, "relay_explorer.dt=-1"], 2),
-        "--cfg job": ([*run, "--cfg", "job"], 0),
-    }
+    checkouts = {"": _commands(ROOT, sys.executable, args.experiment, data, outputs)}
+    if args.against:
+        other = args.against.resolve()
+        checkouts[f" [{other.name}]"] = _commands(other, str(other / ".venv" / "bin" / "python"),
+                                                  args.experiment, tmp / "other-data", tmp / "other-outputs")
+    commands = {name + label: spec for label, specs in checkouts.items() for name, spec in specs.items()}
     walls: dict[str, list[float]] = {name: [] for name in commands}
     for _ in range(args.rounds):
-        for name, (cmd, expect) in commands.items():
-            walls[name].append(_wall(cmd, expect))
-    hydra = statistics.median(walls['python -c "import hydra"'])
+        for name, (cmd, expect, cwd) in commands.items():
+            walls[name].append(_wall(cmd, expect, cwd))
     load = " ".join(f"{x:.1f}" for x in os.getloadavg())
     print(f"{args.experiment} preset, {args.rounds} rounds, {os.cpu_count()} CPUs, load average {load}")
-    print(f"{'command':28s} {'median_s':>9s} {'min_s':>7s} {'max_s':>7s} {'x hydra':>8s}  goal")
-    for name, values in walls.items():
-        goal, median = GOALS.get(name), statistics.median(values)
-        verdict = "" if goal is None else f"<= {goal:.1f} s: {'met' if median <= goal else 'NOT met'}"
-        spread = f"{min(values):7.3f} {max(values):7.3f}"
-        print(f"{name:28s} {median:9.3f} {spread} {median / hydra:8.2f}  {verdict}")
+    print(f"{'command':36s} {'median_s':>9s} {'min_s':>7s} {'max_s':>7s} {'x hydra':>8s}  goal")
+    for label in checkouts:
+        hydra = statistics.median(walls['python -c "import hydra"' + label])
+        for name in checkouts[label]:
+            values = walls[name + label]
+            goal, median = GOALS.get(name) if not label else None, statistics.median(values)
+            verdict = "" if goal is None else f"<= {goal:.1f} s: {'met' if median <= goal else 'NOT met'}"
+            spread = f"{min(values):7.3f} {max(values):7.3f}"
+            print(f"{name + label:36s} {median:9.3f} {spread} {median / hydra:8.2f}  {verdict}")
 
 
 if __name__ == "__main__":

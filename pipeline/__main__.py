@@ -1,5 +1,8 @@
 """``dwell [key=value ...]`` (or ``python -m pipeline``): run ``target`` (default: the
-full report). ``dwell --help`` lists the stages, the main keys and the presets."""
+full report). ``dwell --help`` lists the stages, the main keys and the presets.
+
+The runner, the stages and the tracker are imported when a run needs them, so that
+``--cfg`` and ``--help`` start as fast as Hydra itself."""
 
 from __future__ import annotations
 
@@ -8,25 +11,27 @@ import logging
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from hydra.errors import HydraException, MissingConfigException
 from omegaconf import DictConfig
 
-from pipeline import composecache, console, runner
-from pipeline.callbacks import RunDirGuard, SweepSummary
+from pipeline import composecache, console
 from pipeline.codehash import ROOT
-from pipeline.errors import ConfigError, DwellError
-from pipeline.provenance import Invocation
-from pipeline.stage import Stage, registry
 from pipeline.suggest import did_you_mean, unknown_key_hint
+
+if TYPE_CHECKING:
+    from pipeline.stage import Stage
 
 log = logging.getLogger("dwell")
 
 
 def _needs(stage: Stage) -> str:
     """What ``stage`` consumes; for inputs that depend on its config, with the defaults."""
+    from pipeline import runner
+
     if not callable(stage.inputs):
         return ", ".join(stage.inputs)
     try:
@@ -37,6 +42,8 @@ def _needs(stage: Stage) -> str:
 
 def stage_help() -> str:
     """The stages for ``--help``: name, description, what it consumes."""
+    from pipeline.stage import registry
+
     stages = registry()
     width = max(map(len, stages))
     lines = ["== Stages (target=<stage> runs it and the stages it consumes) =="]
@@ -52,6 +59,11 @@ ROOT_ENV = "DWELL_ROOT"  # paths.root in conf/config.yaml
 
 @hydra.main(version_base="1.3", config_path=str(ROOT / "conf"), config_name="config")
 def main(cfg: DictConfig) -> None:
+    from pipeline import runner
+    from pipeline.callbacks import RunDirGuard
+    from pipeline.errors import ConfigError, DwellError
+    from pipeline.provenance import Invocation
+
     hc = HydraConfig.get()
     console.set_verbose(bool(cfg.get("verbose", False)))
     multirun = hc.mode.name == "MULTIRUN"
@@ -119,6 +131,8 @@ def cli() -> None:
         raise
     if any(a in ("--cfg", "-c") or a.startswith("--cfg=") for a in args) and "--resolve" not in args:
         print("# ${...} are interpolations; add --resolve to print their values", file=sys.stderr)
+    from pipeline.callbacks import SweepSummary
+
     if SweepSummary.exit_code:
         sys.exit(SweepSummary.exit_code)
 

@@ -9,8 +9,6 @@ from typing import Any
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
-from pipeline.runner import existing_dirs
-
 log = logging.getLogger("dwell.sweep")
 
 
@@ -23,6 +21,8 @@ class RunDirGuard(Callback):
     existed: set[Path] = set()
 
     def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+        from pipeline.runner import existing_dirs
+
         RunDirGuard.existed = existing_dirs(Path(config.hydra.run.dir))
 
 

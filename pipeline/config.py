@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import json
 import math
 import os
 import re
@@ -39,8 +41,9 @@ from typing import Any, TypeVar
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from pipeline.codehash import code_hash, module_file
 from pipeline.errors import ConfigError
-from pipeline.store import VERIFY_LEVELS
+from pipeline.store import VERIFY_LEVELS, canonical_json
 from pipeline.suggest import did_you_mean, unknown_key_hint
 
 T = TypeVar("T")
@@ -235,7 +238,8 @@ def _convert(hint: Any, value: Any, objects: bool) -> Any:
         args = typing.get_args(hint)
         if len(args) != 2 or type(None) not in args:
             raise _Unsure
-        return None if value is None else _convert(next(a for a in args if a is not type(None)), value, objects)
+        inner = next(a for a in args if a is not type(None))
+        return None if value is None else _convert(inner, value, objects)
     if hint is float and kind is int:
         return float(value)
     if hint in _SCALARS and hint is not str and kind is hint:
@@ -291,15 +295,66 @@ def _structured(schema: type[T], plain: Any) -> T:
     return OmegaConf.to_object(OmegaConf.merge(_template(schema), _coerce(schema, plain)))  # type: ignore[return-value]
 
 
-def validate(schema: type[T], node: DictConfig | Mapping[str, Any] | None, key: str) -> T:
+class _Held:
+    """Digests of (schema, code hash of its module's closure, plain config) whose rules
+    held (field rules and ``problems()``; the memory check depends on the machine and
+    always runs), kept across processes in ``pipeline/__pycache__/``. A stage's rules are
+    pure functions of its config and code, so a config that passed with unchanged code
+    passes again: a cached run does not re-plan a tour or import numpy to check it."""
+
+    KEEP = 4096
+
+    def __init__(self) -> None:
+        self.digests: dict[str, None] | None = None  # ordered: the newest last
+
+    @staticmethod
+    def file() -> Path:
+        return PROJECT_ROOT / "pipeline" / "__pycache__" / "dwell-valid.json"
+
+    @staticmethod
+    def digest(schema: type, obj: Any) -> str:
+        name = f"{schema.__module__}:{schema.__qualname__}"
+        payload = canonical_json([name, code_hash([schema.__module__]), to_plain(obj)])
+        return hashlib.sha256(payload.encode()).hexdigest()
+
+    def _load(self) -> dict[str, None]:
+        if self.digests is None:
+            try:
+                self.digests = dict.fromkeys(json.loads(self.file().read_text()))
+            except (OSError, ValueError):
+                self.digests = {}
+        return self.digests
+
+    def __contains__(self, digest: str) -> bool:
+        return digest in self._load()
+
+    def add(self, digest: str) -> None:
+        digests = self._load()
+        digests[digest] = None
+        target = self.file()
+        try:
+            target.parent.mkdir(exist_ok=True)
+            tmp = target.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_text(json.dumps(list(digests)[-self.KEEP:]))
+            os.replace(tmp, target)
+        except OSError:  # a read-only checkout: check again next time
+            pass
+
+
+_HELD = _Held()
+
+
+def validate(schema: type[T], node: DictConfig | Mapping[str, Any] | None, key: str, memo: bool = False) -> T:
     """Check ``node`` (the config at dotted ``key``; '' for the root) against ``schema``;
     return the schema object.
 
     A plain node is converted directly (:func:`_convert`: what OmegaConf's structured
     merge would give, at a fraction of its cost); one it cannot vouch for, and every
     wrong key or type, goes through the merge (:func:`_structured`), whose message names
-    the key. Raises :class:`ConfigError` with a one-line message naming the offending
-    full key.
+    the key. With ``memo`` (stage configs, whose rules must not depend on anything but
+    the config), rules that held before for this config and code are not checked again
+    (:class:`_Held`). Raises :class:`ConfigError` with a one-line message naming the
+    offending full key.
     """
     if node is None:
         raise ConfigError(f"{key}: missing config node (is conf/{key}/ present for this experiment?)")
@@ -318,8 +373,14 @@ def validate(schema: type[T], node: DictConfig | Mapping[str, Any] | None, key: 
         sub = str(getattr(err, "full_key", None) or "")
         msg = str(getattr(err, "msg", None) or err).strip().splitlines()[0]
         where = _join(key, sub) if sub else key
-        raise ConfigError(f"{where}{_source(raw(), sub.split('[')[0])}: {msg}{unknown_key_hint(err)}") from None
-    found = next(problems_of(obj, key), None) or _memory_problem(obj, key)
+        source = _source(raw(), sub.split("[")[0])
+        raise ConfigError(f"{where}{source}: {msg}{unknown_key_hint(err)}") from None
+    digest = _HELD.digest(schema, obj) if memo and module_file(schema.__module__) else None
+    held = digest is not None and digest in _HELD
+    found = None if held else next(problems_of(obj, key), None)
+    if found is None and digest is not None and not held:
+        _HELD.add(digest)
+    found = found or _memory_problem(obj, key)
     if found is not None:
         full, rule = found
         rel = full[len(key) + 1:] if key else full

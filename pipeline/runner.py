@@ -76,7 +76,7 @@ def plan(cfg: DictConfig, stages: Mapping[str, Stage]) -> Plan:
         if name in visiting:
             raise ConfigError(f"{via}: stage graph has a cycle through {name!r}")
         visiting.add(name)
-        configs[name] = validate(stages[name].schema, cfg.get(name), name)
+        configs[name] = validate(stages[name].schema, cfg.get(name), name, memo=True)
         inputs[name] = stage_inputs(stages[name], configs[name])
         for dep in inputs[name]:
             visit(dep, f"{name}.inputs")

@@ -248,3 +248,30 @@ def test_defaults_are_converted_like_given_values():
     assert plain == {"x": 1.0, "xs": [1.0, 2.0]} and type(plain["x"]) is float
     structured = config.to_plain(OmegaConf.structured(IntDefaults()))
     assert repr(config.to_plain(IntDefaults())) == repr(structured) == "{'x': 1.0, 'xs': [1.0, 2.0]}"
+
+
+def test_stage_rules_that_held_are_not_checked_again_for_the_same_config_and_code(tmp_path, monkeypatch):
+    monkeypatch.setattr(config._Held, "file", staticmethod(lambda: tmp_path / "held.json"))
+    monkeypatch.setattr(config, "_HELD", config._Held())
+    schema = registry()["relay_explorer"].schema
+    with initialize_config_dir(str(PROJECT_ROOT / "conf"), version_base="1.3"):
+        node = compose("config", overrides=["experiment=smoke"]).relay_explorer
+    checked = []
+    real = config.problems_of
+    monkeypatch.setattr(config, "problems_of", lambda obj, key="": checked.append(key) or real(obj, key))
+    first = validate(schema, node, "relay_explorer", memo=True)
+    config._HELD = config._Held()  # as a new process: read back from the file
+    assert validate(schema, node, "relay_explorer", memo=True) == first
+    assert checked.count("relay_explorer") == 1
+    node.dt = 0.01  # another config: checked
+    validate(schema, node, "relay_explorer", memo=True)
+    with pytest.raises(ConfigError, match=r"^relay_explorer.dt: must be > 0"):
+        node.dt = -1.0  # never held
+        validate(schema, node, "relay_explorer", memo=True)
+    node.dt = first.dt
+    monkeypatch.setattr(config, "code_hash", lambda refs: "edited")  # other code: checked again
+    validate(schema, node, "relay_explorer", memo=True)
+    assert checked.count("relay_explorer") == 4
+    monkeypatch.setattr(config, "available_memory", lambda: 1.0)  # the memory check always runs
+    with pytest.raises(ConfigError, match="of memory, more than the 1 B available"):
+        validate(schema, node, "relay_explorer", memo=True)
