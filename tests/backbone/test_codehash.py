@@ -1,5 +1,6 @@
 """Keys follow the code: the stale-code test on a temporary copy of the project."""
 
+import os
 import shutil
 from pathlib import Path
 
@@ -64,3 +65,32 @@ def test_closure_follows_imports_inside_functions_and_relative_imports(tmp_path)
     assert codehash.code_hash(["pipeline.stage:run"], root=tmp_path) == before
     (pkg / "sub" / "helper.py").write_text("X = 2\n")
     assert codehash.code_hash(["pipeline.stage:run"], root=tmp_path) != before
+
+
+def test_the_parse_cache_kept_across_processes_serves_unchanged_files_and_reparses_edited_ones(
+        tmp_path, monkeypatch):
+    pkg = tmp_path / "pipeline"
+    pkg.mkdir()
+    stage = pkg / "stage.py"
+
+    def write(path: Path, text: str, age_s: int) -> None:  # older than the racy window: its stamp decides
+        path.write_text(text)
+        t = path.stat().st_mtime - age_s
+        os.utime(path, (t, t))
+
+    write(pkg / "__init__.py", "", 3600)
+    write(stage, "def run():\n    return 1\n", 3600)
+    monkeypatch.setattr(codehash, "_CACHE", codehash._ParseCache())
+    before = codehash.code_hash(["pipeline.stage"], root=tmp_path)
+    assert codehash._ParseCache.file(tmp_path).is_file()
+
+    def unparsable(path):
+        raise AssertionError(f"parsed {path} again")
+
+    monkeypatch.setattr(codehash, "_CACHE", codehash._ParseCache())  # as a new process
+    with monkeypatch.context() as m:
+        m.setattr(codehash, "_parse_file", unparsable)
+        assert codehash.code_hash(["pipeline.stage"], root=tmp_path) == before
+    write(stage, "def run():\n    return 2\n", 1800)  # same size, another body and stamp
+    monkeypatch.setattr(codehash, "_CACHE", codehash._ParseCache())
+    assert codehash.code_hash(["pipeline.stage"], root=tmp_path) != before
