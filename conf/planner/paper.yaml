@@ -24,6 +24,7 @@ search:
   stations: 12                  # entry/exit poses per region
   offsets_deg: [-35.0, 0.0, 35.0]
   loiter_angles: 16
+  via_points: 8                 # interior poses of pass-through visits (centre + a ring of 8)
   viewpoint_spacing_m: 0.3
   headings: 8
   shortlist: 48

@@ -31,6 +31,7 @@ from pipeline.planning.world import Raster, World
 
 POLICIES = ("coverage", "frontier")
 EVALUATIONS_PER_PICK = 40  # candidates tried per feasible one wanted, at most
+VIA_TRIES = 4  # interior poses tried per exit (shortest first) before falling back to the loiter
 LINGER_RAD = 0.5  # rad of heading kept free after every step for the loiter the tour may end on
 
 
@@ -57,6 +58,7 @@ class Spec:
     angles: int  # entry/exit stations per region boundary
     offsets: tuple[float, ...]  # rad, heading offsets of stations from the radial direction
     loiter_angles: int  # loiter poses per circle and direction
+    via_points: int  # interior poses per region for pass-through visits: the centre and a ring of this many
     viewpoint_spacing: float  # m
     headings: int  # viewpoint headings
     shortlist: int  # feasible candidates compared exactly per step (coverage policy)
@@ -139,6 +141,7 @@ class Stations:
         gam = np.arange(spec.loiter_angles) * TWO_PI / spec.loiter_angles
         self.loiter_sigma = np.repeat([1, -1], len(gam))
         self.loiter_angle = np.tile(gam, 2)
+        self.via = np.stack([self._via_poses(c[j]) for j in range(n)])  # (N, W, 3)
         self.loiter = np.stack(
             [
                 _circle_poses(
@@ -168,7 +171,17 @@ class Stations:
         self.loiter_exit = np.stack(
             [self._all_lengths(self.loiter[j], self.exits[j]) for j in range(n)]
         )  # (N, L, X)
+        self.via_exit = np.stack([self._all_lengths(self.via[j], self.exits[j]) for j in range(n)])  # (N, W, X)
         self.nx = self.exits.shape[1]
+
+    def _via_poses(self, center: np.ndarray) -> np.ndarray:
+        """Interior poses of a pass-through visit (entry -> pose -> exit): the centre and a ring
+        at half the loiter radius, each with ``spec.headings`` headings."""
+        s = self.spec
+        ang = np.arange(s.via_points) * TWO_PI / s.via_points
+        pts = np.vstack([center, center + 0.5 * s.loiter_radius * np.column_stack([np.cos(ang), np.sin(ang)])])
+        yaw = np.arange(s.headings) * TWO_PI / s.headings - np.pi
+        return np.column_stack([np.repeat(pts, len(yaw), 0), np.tile(yaw, len(pts))])
 
     def _gap(self, poses: np.ndarray) -> np.ndarray:
         """Distance from each pose to the nearest shrunk region: a lower bound on either leg."""
@@ -266,7 +279,8 @@ class _Engine:
     # ------------------------------------------------------------------ visits
     def visit_options(self, pose: np.ndarray, k: int, need: float):
         """Per exit of region k: the shortest inside path from ``pose`` of length >= ``need``,
-        through the loiter circle (la, lb, laps) or direct (la = -1)."""
+        through the loiter circle (la, lb, laps), direct (la = -1) or through an interior pose
+        (-2, w, 0)."""
         st, R = self.st, self.st.spec.loiter_radius
         to_loiter = st.inside.lengths(np.repeat(pose[None], len(st.loiter[k]), 0), st.loiter[k])
         best = np.full(st.nx, np.inf)
@@ -288,13 +302,27 @@ class _Engine:
         direct = st.inside.lengths(np.repeat(pose[None], st.nx, 0), st.exits[k])
         use = (direct >= need) & (direct <= best)
         choice[use] = (-1, -1, 0)
-        return np.where(use, direct, best), choice
+        best = np.where(use, direct, best)
+        # pass-through visits: entry -> interior pose -> exit, the shortest one that lasts the minimum
+        to_via = st.inside.lengths(np.repeat(pose[None], len(st.via[k]), 0), st.via[k])
+        via = to_via[:, None] + st.via_exit[k]  # (W, X)
+        via[via < need] = np.inf
+        for x in np.flatnonzero(via.min(axis=0) < best):
+            for w in np.argsort(via[:, x], kind="stable")[:VIA_TRIES]:
+                if via[w, x] >= best[x]:
+                    break
+                if self.visit_path(pose, k, x, (-2, w, 0)) is not None:
+                    best[x], choice[x] = via[w, x], (-2, w, 0)
+                    break
+        return best, choice
 
     def visit_path(self, pose: np.ndarray, k: int, x: int, choice: np.ndarray) -> list | None:
         """The visit from ``pose`` to exit x as (poses, length) parts, if free and inside."""
         st, R = self.st, self.st.spec.loiter_radius
         la, lb, laps = (int(v) for v in choice)
-        if la < 0:
+        if la == -2:  # pass-through visit via interior pose lb
+            parts = [self.segment(pose, st.via[k, lb], st.inside), self.segment(st.via[k, lb], st.exits[k, x], st.inside)]
+        elif la < 0:
             parts = [self.segment(pose, st.exits[k, x], st.inside)]
         else:
             sigma, a0 = int(st.loiter_sigma[la]), float(st.loiter_angle[la])
@@ -382,6 +410,8 @@ class _Engine:
         end = heading[-1]
         if heading.min() < lo or heading.max() > hi or not lo + LINGER_RAD <= end <= hi - LINGER_RAD:
             return None  # leave heading room for the loiter the tour may end on
+        if self._linger(st.entries.reshape(-1, 3)[e], m, 0.0, float(end)) is None:
+            return None  # the tour must be able to end in the region it arrives at
         cells = self.footprint(np.concatenate([p for p, _ in parts]))
         gain = int(self.uncovered[cells].sum())
         return {
@@ -438,7 +468,9 @@ class _Engine:
             rho2 = float(dw.arrival_rho_sq(res["rho2_dep"], L_out / s.speed, m))
             t = t_arr = t_dep + L_out / s.speed
             pose, k = res["entry"], res["region"]
-        linger = self._linger(pose, k, s.speed * (s.horizon - t))
+        linger = self._linger(pose, k, s.speed * (s.horizon - t), self.heading)
+        if linger is None:  # only the start region can get here (every step checks its ending)
+            raise PlanningError(f"no path keeps the vehicle inside region {k + 1} to end the tour there")
         for part in linger:
             pieces.add(*part)
         steps.append(
@@ -454,7 +486,9 @@ class _Engine:
         )
         return pieces.plan(steps)
 
-    def _linger(self, pose: np.ndarray, k: int, length: float) -> list[tuple[np.ndarray, float]]:
+    def _linger(
+        self, pose: np.ndarray, k: int, length: float, heading: float
+    ) -> list[tuple[np.ndarray, float]] | None:
         """End the tour inside region k: join a loiter circle and circle for ``length`` metres,
         or for as long as the heading may still turn inside its limits (the tour then ends
         early: a vehicle at constant speed cannot reverse its sense of rotation inside a region
@@ -467,7 +501,7 @@ class _Engine:
             join = self.segment(pose, st.loiter[k, la], st.inside)
             if join is None or not self.inside_ok(join[0], k):
                 continue
-            turned = self.heading + unwrapped_turn([join])
+            turned = heading + unwrapped_turn([join])
             room = (hi - turned[-1]) if sigma > 0 else (turned[-1] - lo)
             if turned.min() < lo or turned.max() > hi or room <= 0:
                 continue
@@ -477,8 +511,17 @@ class _Engine:
                 best, best_len = [join, (arc, R * sweep)], join[1] + R * sweep
             if best_len >= length:
                 break
-        if best is None:
-            raise PlanningError(f"no path keeps the vehicle inside region {k + 1} to end the tour there")
+        if best_len < length:  # or pass through an interior pose to an exit, if that lasts longer
+            via = st.inside.lengths(np.repeat(pose[None], len(st.via[k]), 0), st.via[k])[:, None] + st.via_exit[k]
+            order = np.argsort(np.where(via >= length, via, 2 * length + 1e3 - via), axis=None, kind="stable")
+            for w, x in zip(*np.unravel_index(order[:VIA_TRIES * st.nx], via.shape)):
+                parts = self.visit_path(pose, k, int(x), (-2, int(w), 0))
+                if parts is None or via[w, x] <= best_len:
+                    continue
+                turned = heading + unwrapped_turn(parts)
+                if lo <= turned.min() and turned.max() <= hi:
+                    best, best_len = parts, float(via[w, x])
+                    break
         return best
 
 

@@ -238,6 +238,7 @@ def small_spec(horizon: float, **kw) -> tours.Spec:
         angles=8,
         offsets=(-0.5, 0.5),
         loiter_angles=8,
+        via_points=4,
         viewpoint_spacing=0.6,
         headings=4,
         shortlist=8,

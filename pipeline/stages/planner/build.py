@@ -63,6 +63,7 @@ def spec(cfg: PlannerConfig, horizon: float) -> tours.Spec:
         angles=s.stations,
         offsets=tuple(float(np.radians(o)) for o in s.offsets_deg),
         loiter_angles=s.loiter_angles,
+        via_points=s.via_points,
         viewpoint_spacing=s.viewpoint_spacing_m,
         headings=s.headings,
         shortlist=s.shortlist,

@@ -47,6 +47,9 @@ class SearchConfig:
         [-35.0, 0.0, 35.0], gt=-90, lt=90, doc="station headings relative to the radial direction"
     )
     loiter_angles: int = param(16, ge=4, le=72, doc="loiter poses per circle and direction")
+    via_points: int = param(
+        8, ge=0, le=36, doc="interior poses of pass-through visits: the centre and a ring of this many"
+    )
     viewpoint_spacing_m: float = param(0.3, gt=0.05, doc="m, grid of excursion viewpoints")
     headings: int = param(8, ge=1, le=36, doc="viewpoint headings")
     shortlist: int = param(48, ge=1, le=2000, doc="feasible excursions compared exactly per step")
