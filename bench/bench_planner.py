@@ -23,7 +23,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from hydra import compose, initialize_config_dir  # noqa: E402
 
 from pipeline.config import validate  # noqa: E402
-from pipeline.planning.world import covered  # noqa: E402
+from pipeline.planning.world import covered, sweep_ceiling  # noqa: E402
 from pipeline.stages.planner import build, compute  # noqa: E402
 from pipeline.stages.planner.schema import PLANNERS, PlannerConfig  # noqa: E402
 
@@ -67,6 +67,11 @@ def main() -> None:
             print(f"{experiment:7} {name:10} {plan_s:8.2f} {goal:7.1f} {plan_s / goal:9.2f} {mc:7.2f} "
                   f"{plan_s / mc:8.2f} {cov[name]:9.3f} {cov[name] / cov['tour']:8.2f}")
         print(f"{experiment:7} CPU seconds of the three plans together (load-independent): {cpu:.2f}")
+        horizon = float(tour.t[-1])
+        for label, speed in (("the tour's speed", float(tour.v_d[0, 0])), ("c of (3-74)", cfg.loop.bounds.c)):
+            top = sweep_ceiling(speed * horizon, cfg.sensing_radius, denied.area)
+            print(f"{experiment:7} sweep ceiling at {label} ({speed:g} m/s): {top:.3f} = "
+                  f"{top / cov['tour']:.2f}x the tour (the 2x goal needs {2 * cov['tour']:.3f})")
 
 
 if __name__ == "__main__":

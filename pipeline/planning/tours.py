@@ -171,7 +171,8 @@ class Stations:
         self.loiter_exit = np.stack(
             [self._all_lengths(self.loiter[j], self.exits[j]) for j in range(n)]
         )  # (N, L, X)
-        self.via_exit = np.stack([self._all_lengths(self.via[j], self.exits[j]) for j in range(n)])  # (N, W, X)
+        # (N, W, X): interior pose -> exit
+        self.via_exit = np.stack([self._all_lengths(self.via[j], self.exits[j]) for j in range(n)])
         self.nx = self.exits.shape[1]
 
     def _via_poses(self, center: np.ndarray) -> np.ndarray:
@@ -179,7 +180,8 @@ class Stations:
         at half the loiter radius, each with ``spec.headings`` headings."""
         s = self.spec
         ang = np.arange(s.via_points) * TWO_PI / s.via_points
-        pts = np.vstack([center, center + 0.5 * s.loiter_radius * np.column_stack([np.cos(ang), np.sin(ang)])])
+        ring = 0.5 * s.loiter_radius * np.column_stack([np.cos(ang), np.sin(ang)])
+        pts = np.vstack([center, center + ring])
         yaw = np.arange(s.headings) * TWO_PI / s.headings - np.pi
         return np.column_stack([np.repeat(pts, len(yaw), 0), np.tile(yaw, len(pts))])
 
@@ -321,7 +323,10 @@ class _Engine:
         st, R = self.st, self.st.spec.loiter_radius
         la, lb, laps = (int(v) for v in choice)
         if la == -2:  # pass-through visit via interior pose lb
-            parts = [self.segment(pose, st.via[k, lb], st.inside), self.segment(st.via[k, lb], st.exits[k, x], st.inside)]
+            parts = [
+                self.segment(pose, st.via[k, lb], st.inside),
+                self.segment(st.via[k, lb], st.exits[k, x], st.inside),
+            ]
         elif la < 0:
             parts = [self.segment(pose, st.exits[k, x], st.inside)]
         else:
@@ -354,9 +359,10 @@ class _Engine:
         if not len(xi):
             return None
         cand = (xi, views[vi], st.in_arg[views[vi], mi], total[xi, vi, mi])
-        # the next visit costs at least its (3-78) minimum: charge it to the excursion
+        # the next visit costs at least its (3-78) minimum: charge it to the excursion, up to the
+        # end of the time budget (the last visit is not bound by it: time left then is spent anyway)
         after = dw.min_dwell(dw.arrival_rho_sq(rho2_dep[xi], cand[3] / s.speed, m), m) + s.margin_s
-        time = (L_in[xi] + cand[3]) / s.speed + after
+        time = np.minimum((L_in[xi] + cand[3]) / s.speed + after, s.horizon - t)
         # the coverage policy compares the first ``shortlist`` candidates that turn out feasible
         # (in proxy order); the frontier policy takes the first feasible one
         wanted = 1 if self.policy == "frontier" else s.shortlist
@@ -512,7 +518,8 @@ class _Engine:
             if best_len >= length:
                 break
         if best_len < length:  # or pass through an interior pose to an exit, if that lasts longer
-            via = st.inside.lengths(np.repeat(pose[None], len(st.via[k]), 0), st.via[k])[:, None] + st.via_exit[k]
+            to_via = st.inside.lengths(np.repeat(pose[None], len(st.via[k]), 0), st.via[k])
+            via = to_via[:, None] + st.via_exit[k]
             order = np.argsort(np.where(via >= length, via, 2 * length + 1e3 - via), axis=None, kind="stable")
             for w, x in zip(*np.unravel_index(order[:VIA_TRIES * st.nx], via.shape)):
                 parts = self.visit_path(pose, k, int(x), (-2, int(w), 0))

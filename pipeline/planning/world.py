@@ -121,6 +121,13 @@ def covered(xy: np.ndarray, radius: float, denied):
     return LineString(xy).buffer(radius, quad_segs=8).intersection(denied)
 
 
+def sweep_ceiling(length: float, radius: float, denied_area: float) -> float:
+    """The largest fraction of ``denied_area`` a disc of ``radius`` can cover along any path of
+    ``length``: the path's ``radius``-buffer has area at most 2 r L + pi r^2 (equality for a
+    straight path), whatever the dwell-time conditions, so no planner can exceed it."""
+    return min((2 * radius * length + np.pi * radius**2) / denied_area, 1.0)
+
+
 def coverage_curve(
     t: np.ndarray, xy: np.ndarray, radius: float, denied, points: int
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -14,7 +14,7 @@ from pipeline.planning import dwell as dw
 from pipeline.planning import tours
 from pipeline.planning.dubins import DubinsPlanner
 from pipeline.planning.reference import hann, timeline, to_reference
-from pipeline.planning.world import Raster, World, covered, problems
+from pipeline.planning.world import Raster, World, covered, problems, sweep_ceiling
 from pipeline.sim import nonholonomic as nh
 from pipeline.sim.bounds_ch3 import BoundParams
 from pipeline.sim.disturbance import sinusoid_disturbance
@@ -136,6 +136,12 @@ def test_world_denied_area_coverage_and_raster():
     assert w.denied.area == pytest.approx(9 * 5.6 - 5 * np.pi * 0.64 - 0.48, rel=2e-3)
     line = np.array([[2.0, -1.0], [4.0, -1.0]])  # clear of regions and obstacles
     assert covered(line, 0.2, w.denied).area == pytest.approx(2 * 0.2 * 2 + np.pi * 0.04, rel=1e-2)
+    ceiling = sweep_ceiling(2.0, 0.2, w.denied.area) * w.denied.area  # attained by the straight line
+    assert covered(line, 0.2, w.denied).area <= ceiling + 1e-12
+    assert covered(line, 0.2, w.denied).area == pytest.approx(ceiling, rel=1e-2)
+    bent = np.array([[2.0, -1.0], [3.0, -1.0], [2.5, -0.6]])  # 2.0 m that overlap themselves
+    assert covered(bent, 0.2, w.denied).area < ceiling
+    assert sweep_ceiling(1e6, 0.2, w.denied.area) == 1.0
     free = Raster.of(w.free(0.1), w.area.bounds, 0.05)
     assert free(np.array([3.0, 0.0]), np.array([1.3, -1.0])).tolist() == [False, True]  # obstacle, free
     assert not free(np.array([100.0]), np.array([0.0]))[0]

@@ -83,6 +83,9 @@ def test_planned_tour_is_certified_and_the_lawnmower_is_not(smoke):
     assert by.loc["lawnmower", "dwell_violations"] > 0 and by.loc["lawnmower", "worst_dwell_ratio_3_72"] > 1
     assert by.loc["tour", "dwell_violations"] == 0
     assert ((by["coverage_fraction"] > 0) & (by["coverage_fraction"] < 1)).all()
+    metrics = smoke[2]  # the sweep bound holds for every tour, and c's ceiling is above the tour speed's
+    assert (by["coverage_fraction"] <= metrics["coverage_ceiling_tour_speed"]).all()
+    assert metrics["coverage_ceiling_tour_speed"] < metrics["coverage_ceiling_c"]
     curves = pd.read_parquet(smoke[1] / "coverage.parquet")
     assert all((np.diff(c["fraction"]) >= -1e-12).all() for _, c in curves.groupby("planner"))
 

@@ -25,7 +25,7 @@ from pipeline.planning import dwell as dw
 from pipeline.planning import tours
 from pipeline.planning.dubins import DubinsPlanner
 from pipeline.planning.reference import timeline, to_reference
-from pipeline.planning.world import Raster, World, coverage_curve, covered
+from pipeline.planning.world import Raster, World, coverage_curve, covered, sweep_ceiling
 from pipeline.sim import nonholonomic as nh
 from pipeline.stage import StageContext
 from pipeline.stages.nonholonomic import compute as loop_stage
@@ -269,6 +269,7 @@ def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
     pd.concat(events, ignore_index=True).to_parquet(ctx.out / "events.parquet", index=False)
     pd.concat(curves, ignore_index=True).to_parquet(ctx.out / "coverage.parquet", index=False)
     by = table.set_index("planner")
+    area, r, budget = world.denied.area, cfg.sensing_radius, dw.longest_excursion(model)
     metrics = {
         "coverage_planned": float(by.loc["planned", "coverage_fraction"]),
         "coverage_tour": float(by.loc["tour", "coverage_fraction"]),
@@ -279,9 +280,14 @@ def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
         "planning_wall_s": float(by.loc["planned", "planning_wall_s"]),
         "predicted_min_slack_s": float(pred.loc[pred["closed"], "slack_s"].min()),
         # (3-72) at the least predicted departure error: the dwell budget of any excursion
-        "max_dwell_budget_s": dw.longest_excursion(model),
+        "max_dwell_budget_s": budget,
         "scale_departure": model.scale_departure,
         "scale_arrival": model.scale_arrival,
+        # what no planner can exceed over the time budget (sweep bound), at the hand-built tour's
+        # speed and at c of (3-74), which every speed stays below; and one excursion's share
+        "coverage_ceiling_tour_speed": sweep_ceiling(float(tour.v_d[0, 0]) * horizon, r, area),
+        "coverage_ceiling_c": sweep_ceiling(loop.bounds.c * horizon, r, area),
+        "excursion_ceiling_fraction": sweep_ceiling(cfg.limits.speed * budget, r, area),
     }
     (ctx.out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
     return metrics

@@ -338,15 +338,24 @@ def report(cfg: PlannerConfig, artifact_dir: Path, paper: dict) -> Section:
     def viol(n: str) -> int:
         return int(by.loc[n, "dwell_violations"])
 
+    ceiling_ratio = metrics["coverage_ceiling_c"] / by.loc["tour", "coverage_fraction"]
     sec.markdown = (
         "The dissertation leaves the exploration trajectory open (Remark 3.1) and names planning it under "
         "the dwell-time conditions as future work. The planner bounds the composite error at "
         "every switch by chaining (3-59), (3-68) and the re-initialisation (3-40), evaluates the chapter's "
-        "(3-72) maximum and (3-78) minimum from it, and builds a tour of loiter visits and Dubins excursions "
-        "(OMPL) that keeps both with margin while maximising the newly covered denied area per second. "
+        "(3-72) maximum and (3-78) minimum from it, and builds a tour of visits (passing through an interior "
+        "pose, or loitering) and Dubins excursions (OMPL) that keeps both with margin while maximising "
+        "the newly covered denied area per second. "
         f"Over {by.loc['tour', 'time_s']:.1f} s it covers {pct('planned')} of the denied area against "
         f"{pct('tour')} for the hand-built tour ({ratio:.2f}x), with {viol('planned')} dwell violations in "
         f"{cfg.draws} draws; the nearest-frontier planner covers {pct('frontier')}, and the lawnmower sweep "
-        f"{pct('lawnmower')} at the price of {viol('lawnmower')} violated intervals."
+        f"{pct('lawnmower')} at the price of {viol('lawnmower')} violated intervals. "
+        "No tour can exceed the sweep bound 2 r L + pi r^2 of a sensing disc of radius r along a path "
+        f"of length L: {100 * metrics['coverage_ceiling_tour_speed']:.1f} % at the hand-built tour's "
+        f"speed and {100 * metrics['coverage_ceiling_c']:.1f} % at c = {cfg.loop.bounds.c:g} m/s of (3-74), "
+        f"which every planned speed stays below ({ceiling_ratio:.2f}x "
+        "the hand-built tour, reached only by a path that never overlaps itself and never senses a region); "
+        f"one excursion of the (3-72) budget ({metrics['max_dwell_budget_s']:.2f} s at best) covers at most "
+        f"{100 * metrics['excursion_ceiling_fraction']:.1f} %."
     )
     return sec
