@@ -10,10 +10,10 @@ obstacles:                      # m, polygons; clear of the landmarks and of the
 start_region: 0                 # tours start in F_1, like the hand-built tour (Assumption 3.3)
 sensing_radius: 0.5             # m, sensor footprint (disc)
 limits:
-  speed: 0.6                    # m/s, v_d1; |v_1| must stay below c = 0.8 of (3-74) while phi = u (audited)
+  speed: ${nonholonomic.reference.speed}  # m/s, v_d1: the hand-built tour's; |v_1| < c = 0.8 of (3-74) while phi = u (audited)
   omega_max: 1.5                # rad/s, |v_d2| inside the regions; the hand-built tour's omega_peak
-  omega_u: 1.5                  # rad/s, |v_d2| on excursions (|v_1| ~ v_d1 + v_d2 x lateral error must stay < c)
-  smoothing_s: 1.0              # s, Hann smoothing of v_d2 (Assumption 3.5: v_d' bounded)
+  omega_u: 0.7                  # rad/s, |v_d2| on excursions: turning late in one, where delta_d^ (3-45) is small, drives |v_1| above c
+  smoothing_s: 0.7              # s, Hann smoothing of v_d2 (Assumption 3.5: v_d' bounded); moves the path < smoothing_m
 margins:
   tracking_m: 0.1               # m, regions shrunk / obstacles grown by the tracking error allowance
   smoothing_m: 0.06             # m, the planned path keeps tracking_m + this; smoothing moves it less (audited)

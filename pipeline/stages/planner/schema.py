@@ -19,13 +19,15 @@ LOOP_BLOCK = 250 * 40  # floats per draw the switched loop holds at once (250-st
 
 @dataclass
 class LimitsConfig:
-    speed: float = param(0.6, gt=0, doc="m/s, v_d1 of the planned tours; below c of (3-74) (Assumption 3.6)")
+    speed: float = param(
+        0.7, gt=0, doc="m/s, v_d1 of the planned tours (the tour's); below c of (3-74) (Assumption 3.6)"
+    )
     omega_max: float = param(
         1.5, gt=0, doc="rad/s, |v_d2| limit (Assumption 3.5); turning radius speed/omega_max"
     )
-    omega_u: float = param(1.5, gt=0, doc="rad/s, |v_d2| limit while phi = u: |v_1| grows with v_d2 (3-74)")
+    omega_u: float = param(0.7, gt=0, doc="rad/s, |v_d2| limit while phi = u: |v_1| grows with v_d2 (3-74)")
     smoothing_s: float = param(
-        1.0, gt=0, le=5, doc="s, raised-cosine smoothing of v_d2 (bounds v_d', Assumption 3.5)"
+        0.7, gt=0, le=5, doc="s, raised-cosine smoothing of v_d2 (bounds v_d', Assumption 3.5)"
     )
 
 
