@@ -135,8 +135,9 @@ class DubinsPlanner:
         planner.setProblemDefinition(pdef)
         planner.setGoalBias(GOAL_BIAS)
         # RRT* warns that Dubins distances are asymmetric: its tree is then not optimal, but each
-        # edge is still a forward Dubins motion, which is all we use (re-sampled and re-checked below)
-        self._ou.setLogLevel(self._ou.LOG_ERROR)
+        # edge is still a forward Dubins motion, which is all we use (re-sampled and re-checked below).
+        # A search that fails is reported by the result (None), not by OMPL's log
+        self._ou.setLogLevel(self._ou.LOG_NONE)
         planner.setup()
         count, solved_at = [0], [None]
 
