@@ -46,10 +46,17 @@ def _world(ax, cfg: PlannerConfig, shrunk: bool = True) -> None:
 
 
 def _shade(ax, poly, color: str, label: str | None) -> None:
-    geoms = getattr(poly, "geoms", [poly])
+    """Fill a (multi)polygon with its holes left open (a closed tour's coverage is a ring)."""
+    from matplotlib.patches import PathPatch
+    from matplotlib.path import Path as MPath
+    from shapely.geometry.polygon import orient
+
+    geoms = [g for g in getattr(poly, "geoms", [poly]) if g.geom_type == "Polygon" and not g.is_empty]
     for i, g in enumerate(geoms):
-        if g.geom_type == "Polygon" and not g.is_empty:
-            ax.fill(*g.exterior.xy, color=color, alpha=0.18, lw=0, label=label if i == 0 else None)
+        rings = [np.asarray(r.coords) for r in (orient(g).exterior, *orient(g).interiors)]
+        codes = [[MPath.MOVETO] + [MPath.LINETO] * (len(r) - 2) + [MPath.CLOSEPOLY] for r in rings]
+        path = MPath(np.concatenate(rings), np.concatenate(codes))
+        ax.add_patch(PathPatch(path, color=color, alpha=0.18, lw=0, label=label if i == 0 else None))
 
 
 def predicted_drift(t: np.ndarray, feedback_starts: pd.DataFrame, model: dw.SwitchModel) -> np.ndarray:
