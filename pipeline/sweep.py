@@ -69,6 +69,7 @@ def plot(df: pd.DataFrame, metrics: Sequence[str], x: str | None, path: Path) ->
         if name not in df.columns:
             raise KeyError(f"sweep: no column {name!r} in {SUMMARY} (have: {', '.join(df.columns)})")
     others = [k for k in keys if k != x]
+    df = df.assign(**{x: df[x].map(_axis_value)})
     fig, ax = plotting.figure(size=(6.4, 4.2))
     groups = df.groupby(others, dropna=False) if others else [((), df)]
     styles = ["-", "--", ":", "-."]
@@ -84,6 +85,14 @@ def plot(df: pd.DataFrame, metrics: Sequence[str], x: str | None, path: Path) ->
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     return plotting.save(fig, path)[0]
+
+
+def _axis_value(value):
+    """A swept list of equal numbers (a vector swept along its diagonal, ``[d, d, d]``) plots as
+    that number; any other list as its text."""
+    if isinstance(value, list):
+        return value[0] if value and all(v == value[0] for v in value) else str(value)
+    return value
 
 
 def default_metrics(df: pd.DataFrame) -> list[str]:

@@ -44,6 +44,15 @@ def test_collect_and_plot(tmp_path):
         sweep.plot(df, ["nope"], None, tmp_path / "summary")
 
 
+def test_a_vector_swept_along_its_diagonal_plots_as_a_number(tmp_path):
+    for i, d in enumerate([0.004, 0.008, 0.012]):
+        _job(tmp_path, i, [f"s.dbar=[{d},{d},{d}]"], {"cov": 1 - 10 * d})
+    df = sweep.collect(tmp_path)
+    assert df["s.dbar"].iloc[0] == [0.004, 0.004, 0.004]
+    png = sweep.plot(df, ["s/cov"], "s.dbar", tmp_path / "summary")
+    assert png.is_file() and png.stat().st_size > 1000
+
+
 @pytest.mark.parametrize("launcher", ["local", "submitit_local_cpu"])
 def test_real_sweep_writes_summary_and_a_failed_job_does_not_stop_it(tmp_path, launcher):
     args = [sys.executable, "-m", "pipeline", "-m", f"hydra/launcher={launcher}", "experiment=smoke",
