@@ -59,17 +59,19 @@ appearance:               # per-frame draws, uniform in [low, high] (pipeline/vi
 # Sets: per landmark, `sequences` x `frames` (schema.SetConfig). Splits by sequence and seed;
 # test conditions: iid (held-out sequences of the training families and appearance),
 # held_out_trajectory (families never trained on), held_out_appearance, tour.
+# `free` bearing 40 deg: past the 30 deg half field of view, so the landmark cut by the image
+# border (kept while >= in_view_fraction shows) is in training, as passes and the tour see it.
 sets:
   train_circle: {split: train, family: circle, sequences: 10, frames: 200, distance_m: [0.4, 1.0]}
-  train_free:   {split: train, family: free, sequences: 10, frames: 200, distance_m: [0.35, 0.9], bearing_deg: 25.0}
+  train_free:   {split: train, family: free, sequences: 10, frames: 200, distance_m: [0.35, 0.9], bearing_deg: 40.0}
   val_circle:   {split: val, family: circle, sequences: 1, frames: 200, distance_m: [0.4, 1.0]}
-  val_free:     {split: val, family: free, sequences: 1, frames: 200, distance_m: [0.35, 0.9], bearing_deg: 25.0}
+  val_free:     {split: val, family: free, sequences: 1, frames: 200, distance_m: [0.35, 0.9], bearing_deg: 40.0}
   iid_circle:   {split: test, condition: iid, family: circle, sequences: 2, frames: 200, distance_m: [0.4, 1.0]}
-  iid_free:     {split: test, condition: iid, family: free, sequences: 1, frames: 200, distance_m: [0.35, 0.9], bearing_deg: 25.0}
+  iid_free:     {split: test, condition: iid, family: free, sequences: 1, frames: 200, distance_m: [0.35, 0.9], bearing_deg: 40.0}
   pass:         {split: test, condition: held_out_trajectory, family: pass, sequences: 20, frames: 40, distance_m: [0.35, 0.75], reach_m: 0.9, curvature: [-0.5, 0.5]}
   approach:     {split: test, condition: held_out_trajectory, family: approach, sequences: 20, frames: 30, distance_m: [0.35, 0.75], reach_m: 1.3, curvature: [-0.5, 0.5]}
   appearance_circle: {split: test, condition: held_out_appearance, appearance: held_out, family: circle, sequences: 1, frames: 200, distance_m: [0.4, 1.0]}
-  appearance_free:   {split: test, condition: held_out_appearance, appearance: held_out, family: free, sequences: 1, frames: 200, distance_m: [0.35, 0.9], bearing_deg: 25.0}
+  appearance_free:   {split: test, condition: held_out_appearance, appearance: held_out, family: free, sequences: 1, frames: 200, distance_m: [0.35, 0.9], bearing_deg: 40.0}
   tour:                   # the tour's frames within the feedback regions, jittered by a tracking error
     split: test
     condition: tour
