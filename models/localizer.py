@@ -60,6 +60,7 @@ class LocalizerSpec:
     xy_scale: tuple[float, float] = (1.0, 1.0)
     anchors: tuple[tuple[float, float], ...] = ()   # landmark centres (m): the mixture position head
     offset_scale: float = 1.0                       # m, scale s of the offsets from an anchor
+    input_norm: str = "none"                # "none": x - 0.5; "gain": each channel over its image mean
 
 
 class BasicBlock(nn.Module):
@@ -80,6 +81,20 @@ class BasicBlock(nn.Module):
 
 
 STEMS = ("pool", "stride4")
+INPUT_NORMS = ("none", "gain")
+
+
+def normalise_input(x: Tensor, mode: str) -> Tensor:
+    """The encoder's input from frames (B, 3, H, W) in [0, 1]. ``none``: ``x - 0.5``.
+    ``gain``: each channel divided by twice its image mean, minus 0.5 (grey-world white
+    balance): a per-channel gain, the appearance model's exposure and colour temperature,
+    cancels exactly (up to clipping), so the encoder never sees it; a mid-grey frame gives
+    the same input in both modes."""
+    if mode == "none":
+        return x - 0.5
+    if mode == "gain":
+        return x / (2.0 * x.mean(dim=(2, 3), keepdim=True) + 1e-3) - 0.5
+    raise ValueError(f"unknown input_norm {mode!r} (known: {', '.join(INPUT_NORMS)})")
 
 
 def min_input_size(spec: LocalizerSpec) -> int:
@@ -158,7 +173,7 @@ class Localizer(nn.Module):
         """Raw head outputs (B, P + 2): the position code (direct: standardised x, y;
         anchored: one logit per landmark, then its x, y offsets), then the (cos, sin)
         heading code."""
-        f = self.dropout(self.attention(self.encoder(x - 0.5)))
+        f = self.dropout(self.attention(self.encoder(normalise_input(x, self.spec.input_norm))))
         return torch.cat([self.head_xy(f), self.head_heading(f)], dim=1)
 
     def position(self, code: Tensor) -> Tensor:

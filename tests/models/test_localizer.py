@@ -13,6 +13,7 @@ from models.localizer import (
     LocalizerSpec,
     VectorSelfAttention,
     load_localizer,
+    normalise_input,
     predict_poses,
     saliency,
     save_localizer,
@@ -123,3 +124,20 @@ def test_the_anchored_head_mixes_landmark_centres_plus_offsets(tmp_path, frames:
     loaded = load_localizer(tmp_path / "m")
     assert loaded.spec == model.spec
     np.testing.assert_array_equal(predict_poses(loaded, frames), predict_poses(model, frames))
+
+
+def test_gain_input_norm_cancels_exposure_and_white_balance(frames: np.ndarray) -> None:
+    x = to_input(torch.from_numpy(frames)) * 0.7                      # headroom: no clipping below
+    gains = torch.tensor([1.3, 0.9, 0.6]).view(1, 3, 1, 1)           # warm white balance, dim exposure
+    torch.testing.assert_close(normalise_input(x * gains, "gain"), normalise_input(x, "gain"),
+                               atol=2e-3, rtol=0)                  # up to the 1e-3 in the divisor
+    assert not torch.allclose(normalise_input(x * gains, "none"), normalise_input(x, "none"), atol=1e-2)
+    grey = torch.full((1, 3, 4, 4), 0.5)
+    torch.testing.assert_close(normalise_input(grey, "gain"), normalise_input(grey, "none"),
+                               atol=1e-3, rtol=0)
+    torch.manual_seed(0)
+    model = Localizer(LocalizerSpec(input_norm="gain", **SMALL)).eval()
+    with torch.no_grad():
+        torch.testing.assert_close(model(x * gains), model(x), atol=1e-3, rtol=0)
+    with pytest.raises(ValueError, match="input_norm"):
+        normalise_input(x, "whiten")

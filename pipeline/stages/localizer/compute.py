@@ -131,6 +131,7 @@ def train_job(job: Job, tick=None) -> dict[str, Any]:
                        "offset_scale": float(offsets.std())}
         spec = LocalizerSpec(attention=VARIANTS[job.variant][0], widths=tuple(m.widths), blocks=m.blocks,
                              feat_dim=m.feat_dim, pool_grid=m.pool_grid, dropout=m.dropout, stem=m.stem,
+                             input_norm=m.input_norm,
                              xy_mean=mean, xy_scale=scale, **anchors)
         fit = fit_localizer(spec, data, settings, job.out / "lightning_logs", job.name, tick=tick,
                             tracking=job.tracking, accelerator=job.accelerator,

@@ -10,6 +10,7 @@ from pipeline.config import param
 # variant name -> (uses the attention block, label in Table 3-1)
 VARIANTS = {"atloc": (True, "Dwell AtLoc-style"), "posenet": (False, "Dwell PoseNet-style baseline")}
 STEMS = ("pool", "stride4")   # models.localizer.Encoder
+INPUT_NORMS = ("none", "gain")   # models.localizer.normalise_input
 SCHEDULES = ("constant", "cosine")
 
 
@@ -28,12 +29,15 @@ class ModelConfig:
     dropout: float = param(0.5, ge=0.0, lt=1.0, doc="AtLoc's dropout rate")
     stem: str = "pool"
     anchors: bool = False   # position as a mixture over the landmark centres (models.localizer)
+    input_norm: str = "none"   # none (x - 0.5) or gain (channels over their image means)
 
     def problems(self):
         if len(self.widths) < 2:
             yield "widths", "needs at least two stages"
         if self.stem not in STEMS:
             yield "stem", f"must be one of {', '.join(STEMS)} (got {self.stem!r})"
+        if self.input_norm not in INPUT_NORMS:
+            yield "input_norm", f"must be one of {', '.join(INPUT_NORMS)} (got {self.input_norm!r})"
 
 
 @dataclass
