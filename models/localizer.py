@@ -30,7 +30,8 @@ landmark dataset's resolution (96 x 96 by default):
 ``attention=False`` removes the block and gives the PoseNet-style baseline with the same
 encoder, dropout and heads. :func:`save_localizer` / :func:`load_localizer` store a model as
 ``<name>.npz`` (tensors) + ``<name>.json`` (the spec), no pickles; :func:`predict_poses` maps
-uint8 frames to ``(x, y, theta)``.
+uint8 frames to ``(x, y, theta)``, :func:`predict_with_confidence` adds the
+landmark confidence (the largest mixture weight).
 """
 
 from __future__ import annotations
@@ -185,9 +186,18 @@ class Localizer(nn.Module):
         offsets = self.spec.offset_scale * code[:, n:].reshape(-1, n, 2)
         return (weights * (self.anchor_xy + offsets)).sum(dim=1)
 
+    def confidence(self, code: Tensor) -> Tensor:
+        """Landmark confidence (B,) from the codes (B, P + 2): the largest mixture weight
+        ``max_j p_j`` of the anchored head (1 for the direct head: it weighs no landmarks)."""
+        n = len(self.anchor_xy)
+        return torch.softmax(code[:, :n], dim=1).amax(dim=1) if n else code.new_ones(len(code))
+
+    def decode(self, code: Tensor) -> Tensor:
+        """Poses (B, 3) from the codes (B, P + 2)."""
+        return torch.cat([self.position(code[:, :-2]), torch.atan2(code[:, -1:], code[:, -2:-1])], dim=1)
+
     def forward(self, x: Tensor) -> Tensor:
-        c = self.codes(x)
-        return torch.cat([self.position(c[:, :-2]), torch.atan2(c[:, -1:], c[:, -2:-1])], dim=1)
+        return self.decode(self.codes(x))
 
 
 def to_input(images: Tensor) -> Tensor:
@@ -195,19 +205,28 @@ def to_input(images: Tensor) -> Tensor:
     return images.permute(0, 3, 1, 2).float().div_(255.0)
 
 
-def predict_poses(model: Localizer, images: np.ndarray, batch_size: int = 256) -> np.ndarray:
-    """Poses (N, 3) = x, y (m), heading (rad) for uint8 frames (N, H, W, 3), in eval mode,
-    on the model's device. ``batch_size`` changes speed and memory, not the result."""
+def predict_with_confidence(model: Localizer, images: np.ndarray, batch_size: int = 256
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (N, 3) = x, y (m), heading (rad) for uint8 frames (N, H, W, 3), and each
+    frame's landmark confidence (N,) (:meth:`Localizer.confidence`), in eval mode, on the
+    model's device. ``batch_size`` changes speed and memory, not the result."""
     was_training = model.training
     model.eval()
     device = next(model.parameters()).device
-    out = []
+    poses, conf = [np.zeros((0, 3))], [np.zeros(0)]
     with torch.inference_mode():
         for i in range(0, len(images), batch_size):
             batch = torch.from_numpy(np.ascontiguousarray(images[i:i + batch_size])).to(device)
-            out.append(model(to_input(batch)).cpu())
+            code = model.codes(to_input(batch))
+            poses.append(model.decode(code).cpu().numpy().astype(np.float64))
+            conf.append(model.confidence(code).cpu().numpy().astype(np.float64))
     model.train(was_training)
-    return torch.cat(out).numpy().astype(np.float64) if out else np.zeros((0, 3))
+    return np.concatenate(poses), np.concatenate(conf)
+
+
+def predict_poses(model: Localizer, images: np.ndarray, batch_size: int = 256) -> np.ndarray:
+    """The poses of :func:`predict_with_confidence`."""
+    return predict_with_confidence(model, images, batch_size)[0]
 
 
 def saliency(model: Localizer, images: np.ndarray) -> np.ndarray:

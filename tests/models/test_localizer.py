@@ -15,6 +15,7 @@ from models.localizer import (
     load_localizer,
     normalise_input,
     predict_poses,
+    predict_with_confidence,
     saliency,
     save_localizer,
     to_input,
@@ -120,6 +121,12 @@ def test_the_anchored_head_mixes_landmark_centres_plus_offsets(tmp_path, frames:
     torch.testing.assert_close(xy[0], torch.tensor([0.5, -0.5]), atol=1e-6, rtol=0)
     torch.testing.assert_close(xy[1], torch.tensor([1.5, 2.6 / 3]), atol=1e-6, rtol=0)
     assert model.codes(to_input(torch.from_numpy(frames))).shape == (5, 3 * 3 + 2)
+    torch.testing.assert_close(model.confidence(code), torch.tensor([1.0, 1.0 / 3]), atol=1e-6, rtol=0)
+    poses, confidence = predict_with_confidence(model, frames, batch_size=2)
+    np.testing.assert_array_equal(poses, predict_poses(model, frames))
+    assert confidence.shape == (5,) and np.all((confidence >= 1 / 3) & (confidence <= 1))
+    direct = Localizer(LocalizerSpec(widths=(8, 16), feat_dim=16)).eval()
+    np.testing.assert_array_equal(predict_with_confidence(direct, frames)[1], np.ones(5))
     save_localizer(model, tmp_path / "m")
     loaded = load_localizer(tmp_path / "m")
     assert loaded.spec == model.spec

@@ -41,7 +41,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from models.localizer import LocalizerSpec, predict_poses, saliency, save_localizer
+from models.localizer import LocalizerSpec, predict_with_confidence, saliency, save_localizer
 from pipeline.errors import DataError
 from pipeline.runtime import die_with_parent, torch_device
 from pipeline.stage import StageContext
@@ -139,13 +139,14 @@ def train_job(job: Job, tick=None) -> dict[str, Any]:
         save_localizer(fit.model, job.out / job.name)
         fit.history.to_csv(job.out / f"curves_{job.name}.csv", index=False)
         t0 = time.perf_counter()
-        poses = {s: predict_poses(fit.model, split[s][0], EVAL_BATCH) for s in job.scored}
+        predicted = {s: predict_with_confidence(fit.model, split[s][0], EVAL_BATCH) for s in job.scored}
+        poses, confidence = ({s: p[k] for s, p in predicted.items()} for k in (0, 1))
         infer_s = time.perf_counter() - t0
         frames = np.asarray(job.saliency_frames, int)
         sal = saliency(fit.model, images[frames]) if len(frames) else np.zeros((0, *images.shape[1:3]))
     finally:
         torch.set_num_threads(threads)
-    return {"poses": poses, "saliency": sal,
+    return {"poses": poses, "confidence": confidence, "saliency": sal,
             "timing": {"train_s": fit.train_s, "epochs": len(fit.history), "best_epoch": fit.best_epoch,
                        "train_images_per_s": fit.train_images_per_s,
                        "inference_frames_per_s": sum(map(len, poses.values())) / max(infer_s, 1e-9)}}
@@ -211,14 +212,16 @@ def baselines(cfg: LocalizerConfig, images: np.ndarray, train: pd.DataFrame, tes
 
 
 def score(test: pd.DataFrame, method: str, seed: int | None, pred: np.ndarray, centres: np.ndarray,
-          novelty: np.ndarray) -> pd.DataFrame:
-    """The predictions table's rows of one method (and seed) on the test frames."""
+          novelty: np.ndarray, confidence: np.ndarray | None = None) -> pd.DataFrame:
+    """The predictions table's rows of one method (and seed) on the test frames, with the
+    CNN's landmark confidence (blank for the baselines)."""
     pos, rot = ev.pose_errors(pred, test[POSE].to_numpy())
     out = test[["frame", "condition", "set", "family", "landmark", "sequence", "t", *POSE]]
     out = out.reset_index(drop=True)
     return out.assign(novelty_m=novelty, method=method, seed=pd.array([seed] * len(out), dtype="Int64"),
                       pred_x=pred[:, 0], pred_y=pred[:, 1], pred_theta=pred[:, 2], position_m=pos,
-                      orientation_deg=rot, wrong_landmark=ev.wrong_landmark(pred, test["landmark"], centres))
+                      orientation_deg=rot, wrong_landmark=ev.wrong_landmark(pred, test["landmark"], centres),
+                      confidence=np.full(len(out), np.nan) if confidence is None else confidence)
 
 
 def run(cfg: LocalizerConfig, ctx: StageContext) -> dict[str, float]:
@@ -256,7 +259,8 @@ def run(cfg: LocalizerConfig, ctx: StageContext) -> dict[str, float]:
                                "baselines_s": baseline_s}
     val_true = val[POSE].to_numpy()
     for job, res in zip(jobs, results):
-        parts.append(score(test, job.variant, job.seed, res["poses"]["test"], ds.landmarks, novelty))
+        parts.append(score(test, job.variant, job.seed, res["poses"]["test"], ds.landmarks, novelty,
+                           res["confidence"]["test"]))
         pos, rot = ev.pose_errors(res["poses"]["val"], val_true)
         checkpoints.append({"variant": job.variant, "seed": job.seed, "file": f"{job.name}.npz",
                             "val_median_position_m": float(np.median(pos)),
