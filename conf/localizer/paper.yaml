@@ -34,6 +34,7 @@ augment:                       # in the training loop, per batch (pipeline/visio
 knn: 3                         # pixel-kNN baseline: neighbours
 knn_size: 24                   # ... in 24 x 24 downsampled, per-image normalised pixel space
 saliency_per_landmark: 1       # iid frames per landmark in fig_3_attention
+confidence_quantile: 0.01      # landmark-confidence threshold: 1 % of val frames fall below it
 data:                          # what the models are trained for (checked, from `landmarks`)
   width: ${landmarks.camera.width}
   height: ${landmarks.camera.height}

@@ -13,7 +13,7 @@ import pandas as pd
 import pytest
 from hydra import compose, initialize_config_dir
 
-from models.localizer import load_localizer, predict_poses
+from models.localizer import load_localizer, predict_with_confidence
 from pipeline.config import validate
 from pipeline.errors import ConfigError
 from pipeline.runtime import Runtime
@@ -62,7 +62,8 @@ def make_dataset(root: Path, per_sequence: int = 16) -> None:
 
 
 def config(**over) -> LocalizerConfig:
-    node = {"seeds": [0, 1], "model": {"widths": [8, 16], "feat_dim": 32, "dropout": 0.1, "stem": "stride4"},
+    node = {"seeds": [0, 1], "model": {"widths": [8, 16], "feat_dim": 32, "dropout": 0.1, "stem": "stride4",
+                                         "anchors": True},
             "batch_size": 16, "max_epochs": 3, "patience": 3, "learning_rate": 3e-3, "lr_schedule": "cosine",
             "augment": {"brightness": 0.1, "shift_px": 1, "noise_std": 2.0},
             "data": {"width": 32, "height": 32, "landmarks": LANDMARKS.tolist(),
@@ -111,9 +112,17 @@ def test_saved_models_reproduce_the_predictions_of_in_view_test_frames(artifact:
     images = np.load(artifact.parent / "landmarks" / "images.npy")[cnn["frame"].to_numpy()]
     book = json.loads((artifact / "checkpoints.json").read_text())
     entry = next(e for e in book["checkpoints"] if (e["variant"], e["seed"]) == ("atloc", 1))
-    again = predict_poses(load_localizer(artifact / entry["file"]), images)
+    model = load_localizer(artifact / entry["file"])
+    again, confidence = predict_with_confidence(model, images)
     np.testing.assert_allclose(again, cnn[["pred_x", "pred_y", "pred_theta"]].to_numpy(), atol=1e-6)
+    np.testing.assert_allclose(confidence, cnn["confidence"].to_numpy(), atol=1e-6)
     assert pred.loc[pred["method"] == "pixel_knn", "seed"].isna().all()
+    assert pred.loc[pred["method"] == "pixel_knn", "confidence"].isna().all()
+    idx = pd.read_parquet(artifact.parent / "landmarks" / "index.parquet")
+    val = idx.loc[(idx["split"] == "val") & idx["in_view"], "frame"].to_numpy()
+    val_conf = predict_with_confidence(model, np.load(artifact.parent / "landmarks" / "images.npy")[val])[1]
+    assert entry["confidence_threshold"] == pytest.approx(np.quantile(val_conf, 0.01), abs=1e-6)
+    assert 0.2 <= entry["confidence_threshold"] < 1.0   # five landmarks: weights at least 1/5
 
 
 def test_the_oracle_is_the_nearest_training_pose_and_sets_the_novelty(artifact: Path) -> None:

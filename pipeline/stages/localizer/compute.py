@@ -265,6 +265,8 @@ def run(cfg: LocalizerConfig, ctx: StageContext) -> dict[str, float]:
         checkpoints.append({"variant": job.variant, "seed": job.seed, "file": f"{job.name}.npz",
                             "val_median_position_m": float(np.median(pos)),
                             "val_median_orientation_deg": float(np.median(rot)),
+                            "confidence_threshold": float(np.quantile(res["confidence"]["val"],
+                                                                      cfg.confidence_quantile)),
                             "epochs": res["timing"]["epochs"], "best_epoch": res["timing"]["best_epoch"] + 1})
         timing[job.name] = res["timing"]
     pred = pd.concat(parts, ignore_index=True)

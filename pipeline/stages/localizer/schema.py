@@ -92,6 +92,8 @@ class LocalizerConfig:
     knn: int = param(3, ge=1, le=64, doc="pixel-kNN baseline: neighbours")
     knn_size: int = param(24, ge=2, le=128, doc="pixel-kNN baseline: frames downsampled to this side")
     saliency_per_landmark: int = param(1, ge=1, le=8)
+    confidence_quantile: float = param(0.01, gt=0.0, lt=1.0, doc="landmark-confidence threshold: this "
+                                       "quantile of the val frames' confidences (checkpoints.json)")
     data: DataConfig = field(default_factory=DataConfig)
 
     def runs(self) -> list[tuple[str, int]]:
