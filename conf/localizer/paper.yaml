@@ -14,6 +14,7 @@ model:
   dropout: 0.1                 # AtLoc uses 0.5 on 2048-d features; 0.1 on our 256-d (deviations)
   stem: stride4                # one 5x5 stride-4 convolution (half the CPU time of pool)
   anchors: true                # position as a mixture over the landmark centres; chosen on val (deviations)
+  input_norm: gain             # each channel over its image mean (exposure, white balance); chosen on val
 loss_init:                     # Sec. 3.4: alpha_0 = 0, beta_0 = 0, gamma_0 = -2
   alpha: ${paper.ch3.atloc_loss_init.alpha}
   beta: ${paper.ch3.atloc_loss_init.beta}

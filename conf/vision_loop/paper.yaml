@@ -28,6 +28,8 @@ estimators: [reset, filtered]
 checkpoints: best            # the lowest validation error per variant (or: all seeds)
 noise_variant: atloc         # noisy_truth: the true pose plus atloc's tour-condition errors
 appearance: tour             # frames drawn with the tour condition's appearance model
+confidence_gate: true        # no measurement when the localizer's landmark confidence is below the
+                             # threshold calibrated on val (localizer checkpoints.json; deviations)
 filter:
   gate: 3.0                  # reject a measurement whose innovation exceeds 3 standard deviations
   r_scale: 1.0               # measurement std = the localizer's robust tour error spread

@@ -65,7 +65,8 @@ def fake_localizer(root: Path, landmarks_dir: Path) -> None:
     for k, v in enumerate(("atloc", "posenet")):
         save_localizer(Localizer(LocalizerSpec(attention=v == "atloc", widths=(8, 16), feat_dim=16,
                                                xy_mean=(3.0, 1.0))), root / f"{v}_seed0")
-        entries.append({"variant": v, "seed": 0, "file": f"{v}_seed0.npz", "val_median_position_m": 1.0 + k})
+        entries.append({"variant": v, "seed": 0, "file": f"{v}_seed0.npz", "val_median_position_m": 1.0 + k,
+                        "confidence_threshold": 0.9})   # direct heads: confidence 1, always confident
         seed = pd.array([0] * len(true), dtype="Int64")
         parts.append(true.assign(method=v, seed=seed, pred_x=true["x"] + 0.05, pred_y=true["y"] - 0.02,
                                  pred_theta=true["theta"] + 0.03))
@@ -131,6 +132,30 @@ def test_the_gate_rejects_an_untrained_localizer(smoke):
     table = smoke[3].tables["ch3_vision_loop"].set_index(["variant", "estimator"])
     assert table.loc[("atloc", "filtered"), "measurements_rejected"] > 0
     assert table.loc[("atloc", "reset"), "measurements_rejected"] == 0  # psi uses every measurement
+
+
+def test_the_confidence_gate_drops_unconfident_camera_frames(inputs, tmp_path):
+    book_file = inputs["localizer"] / "checkpoints.json"
+    book = json.loads(book_file.read_text())
+    shutil.copytree(inputs["localizer"], tmp_path / "localizer")
+    cfg, _ = smoke_config("vision_loop.variants=[truth, atloc]", "vision_loop.montecarlo.draws=2")
+    local = {**inputs, "localizer": tmp_path / "localizer"}
+    book["checkpoints"][0]["confidence_threshold"] = 1.01   # atloc: no frame reaches it
+    (local["localizer"] / "checkpoints.json").write_text(json.dumps(book))
+    run_stage(cfg, local, tmp_path / "gated")
+    meas = pd.read_parquet(tmp_path / "gated" / "measurements.parquet")
+    combos = json.loads((tmp_path / "gated" / "combos.json").read_text())
+    atloc = [i for i, c in enumerate(combos) if c["variant"] == "atloc"]
+    camera = (meas["row"] // 2).isin(atloc)
+    assert camera.any() and not meas.loc[camera, "used"].any()        # seen, never used (reset too)
+    assert meas.loc[meas["row"] // 2 == 0, "used"].all()              # truth/reset: every one
+    del book["checkpoints"][0]["confidence_threshold"]
+    (local["localizer"] / "checkpoints.json").write_text(json.dumps(book))
+    with pytest.raises(DataError, match="checkpoint atloc/seed0 has no confidence_threshold"):
+        run_stage(cfg, local, tmp_path / "missing")
+    off, _ = smoke_config("vision_loop.variants=[truth, atloc]", "vision_loop.montecarlo.draws=2",
+                          "vision_loop.confidence_gate=false")
+    run_stage(off, local, tmp_path / "off")   # without the gate no threshold is needed
 
 
 def test_combinations_share_disturbances_and_noise(smoke):

@@ -98,17 +98,31 @@ def combinations(cfg: VisionLoopConfig, ckpts: dict[str, list[dict]]) -> list[Co
 
 
 def _predictor(localizer_dir: Path, ckpts: dict[str, list[dict]], runtime: Runtime | None):
-    """``predict(checkpoint_name, images)`` with every checkpoint loaded once (one forward pass
-    per call, so a pose does not depend on how frames are batched)."""
+    """``predict(checkpoint_name, images) -> (poses, confidences)`` with every checkpoint
+    loaded once (one forward pass per call, so a pose does not depend on how frames are
+    batched)."""
     import torch
 
-    from models.localizer import load_localizer, predict_poses
+    from models.localizer import load_localizer, predict_with_confidence
 
     if runtime is not None:
         torch.set_num_threads(runtime.threads)
     models = {checkpoint_name(e): load_localizer(localizer_dir / e["file"])
               for es in ckpts.values() for e in es}
-    return lambda name, images: predict_poses(models[name], images, max(len(images), 1))
+    return lambda name, images: predict_with_confidence(models[name], images, max(len(images), 1))
+
+
+def confidence_thresholds(cfg: VisionLoopConfig, ckpts: dict[str, list[dict]], source: Path
+                          ) -> dict[str, float]:
+    """Per checkpoint, the landmark confidence a camera measurement needs: the threshold the
+    localizer calibrated on its val frames, or 0 (every measurement) without the gate."""
+    out = {}
+    for e in (e for es in ckpts.values() for e in es):
+        if cfg.confidence_gate and "confidence_threshold" not in e:
+            raise DataError(f"{source}: checkpoint {checkpoint_name(e)} has no confidence_threshold "
+                            "(vision_loop.confidence_gate needs it; rerun with force=[localizer])")
+        out[checkpoint_name(e)] = float(e["confidence_threshold"]) if cfg.confidence_gate else 0.0
+    return out
 
 
 def plant(cfg: VisionLoopConfig, world: World) -> nh.Plant:
@@ -155,11 +169,13 @@ def run(cfg: VisionLoopConfig, ctx: StageContext) -> dict[str, float]:
     ctx.log.info("vision loop: %d combinations x %d draws, %d measurement instants, %d render workers",
                  len(combos), D, instants, workers)
     bar = ctx.progress(total=instants, desc="vision_loop", unit="instant")
+    thresholds = confidence_thresholds(cfg, ckpts, ctx.inputs["localizer"] / CHECKPOINTS)
     with FramePool(world, workers) as pool:  # fork the renderers before torch (or CUDA) starts
         predict = _predictor(ctx.inputs["localizer"], ckpts, ctx.runtime)
         fb = CameraFeedback(every=every, dt=lc.dt, combos=combos, draws=D, world=world, render=pool.render,
-                            predict=predict, appearance=appearance, instants=instants, noise=noise,
-                            filter_params=fp, keep_rows=set(recorded), progress=bar.update)
+                            predict=predict, min_confidence=thresholds, appearance=appearance,
+                            instants=instants, noise=noise, filter_params=fp, keep_rows=set(recorded),
+                            progress=bar.update)
         t0 = time.perf_counter()
         res = nh.simulate(ref, q0, controller_params(lc), bound_params(lc), plant(cfg, world), dist,
                           record=recorded, feedback=fb)

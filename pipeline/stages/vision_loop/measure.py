@@ -103,7 +103,9 @@ def landmark_fraction(q: np.ndarray, centres: np.ndarray, half_width: float, hei
 class CameraFeedback:
     """The :class:`pipeline.sim.nonholonomic.Feedback` of a vision-loop batch.
 
-    ``predict(checkpoint, images)`` maps frames to poses (N, 3); ``render(q, appearance)``
+    ``predict(checkpoint, images)`` maps frames to poses (N, 3) and landmark confidences
+    (N,); a camera frame is a measurement only if its confidence reaches the checkpoint's
+    ``min_confidence`` (rejected ones are logged, not used); ``render(q, appearance)``
     renders poses (N, 3) with per-frame appearance draws and says which frames the
     segmentation mask finds in view (``FramePool.render``); ``appearance`` holds one draw per
     (disturbance draw, instant) (row ``d * instants + m``), ``noise`` (D, instants, 3) the
@@ -114,11 +116,12 @@ class CameraFeedback:
     continuous = False
 
     def __init__(self, *, every: int, dt: float, combos: list[Combo], draws: int, world, render, predict,
-                 appearance: AppearanceDraws, instants: int, noise: np.ndarray,
-                 filter_params: nh.FilterParams,
+                 min_confidence: dict[str, float], appearance: AppearanceDraws, instants: int,
+                 noise: np.ndarray, filter_params: nh.FilterParams,
                  keep_rows: set[int], progress=None):
         self.every, self.elapsed, self.instants = every, every * dt, instants
         self.world, self.render, self.predict = world, render, predict
+        self.min_confidence = min_confidence
         self.appearance, self.noise, self.fp = appearance, noise, filter_params
         self.keep_rows, self.progress = keep_rows, progress
         variant = np.repeat([c.variant for c in combos], draws)
@@ -139,10 +142,12 @@ class CameraFeedback:
                                   w.mount, w.camera)
         return shown >= w.in_view_fraction
 
-    def measure(self, m: int, q: np.ndarray, seen: np.ndarray, region: np.ndarray) -> np.ndarray:
+    def measure(self, m: int, q: np.ndarray, seen: np.ndarray, region: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
         """Measured poses y (3, N): the truth, truth plus drawn noise, or the localizer's output
-        on the rendered frame (rows not ``seen`` keep the true pose; they are not used)."""
-        y = q.copy()
+        on the rendered frame (rows not ``seen`` keep the true pose; they are not used), and
+        whether each row's measurement is confident enough to use (N,)."""
+        y, confident = q.copy(), np.ones(q.shape[1], bool)
         noisy = np.flatnonzero(seen & self.noisy)
         y[:, noisy] += self.noise[self.draw[noisy], m].T
         cam = np.flatnonzero(seen & self.camera)
@@ -153,25 +158,28 @@ class CameraFeedback:
             self.mask_agrees += int(mask.sum())
             for ckpt in np.unique(self.checkpoint[cam]):
                 sel = self.checkpoint[cam] == ckpt
-                y[:, cam[sel]] = self.predict(ckpt, images[sel]).T
+                poses, conf = self.predict(ckpt, images[sel])
+                y[:, cam[sel]] = poses.T
+                confident[cam[sel]] = conf >= self.min_confidence[ckpt]
             for i, n in enumerate(cam):
                 key = (int(n), int(region[n]))
                 if key[0] in self.keep_rows and key not in self.log.frames:
                     self.log.frames[key] = (m, images[i], q[:, n].copy(), y[:, n].copy())
-        return y
+        return y, confident
 
     def __call__(self, m: int, q: np.ndarray, q_hat: np.ndarray, inside: np.ndarray, region: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
         seen = inside.copy()
         seen[inside] = self.in_view(q[:, inside], region[inside])
-        y = self.measure(m, q, seen, region)
-        out = nh.reset_map(q_hat, y, seen & ~self.filtered)
-        used = seen & ~self.filtered
+        y, confident = self.measure(m, q, seen, region)
+        usable = seen & confident
+        out = nh.reset_map(q_hat, y, usable & ~self.filtered)
+        used = usable & ~self.filtered
         f = np.flatnonzero(self.filtered)
         if f.size:
             fp = dataclasses.replace(self.fp, r=self.fp.r[:, f])
             out[:, f], self.var[:, f], used[f] = nh.filter_update(q_hat[:, f], self.var[:, f], y[:, f],
-                                                                  seen[f], self.elapsed, fp)
+                                                                  usable[f], self.elapsed, fp)
         rows = np.flatnonzero(seen)
         d = y[:, rows] - q[:, rows]
         self.log.add(row=rows, instant=np.full(rows.size, m), region=region[rows],

@@ -44,6 +44,7 @@ class VisionLoopConfig:
     checkpoints: str = param("best", doc="best: the lowest validation error per variant; all: every seed")
     noise_variant: str = param("atloc", doc="whose tour-condition errors noisy_truth draws (and R) from")
     appearance: str = param("tour", doc="the dataset condition whose appearance model renders the frames")
+    confidence_gate: bool = True   # drop camera measurements below the checkpoint's val-calibrated confidence
     filter: FilterConfig = field(default_factory=FilterConfig)
     montecarlo: VisionMonteCarloConfig = field(default_factory=VisionMonteCarloConfig)
 
