@@ -3,9 +3,9 @@ with the same dwell constraints, and a lawnmower sweep that ignores them.
 
 A dwell-aware tour alternates *visits* and *excursions*. A visit runs inside the feedback
 region shrunk by the tracking margin (so the vehicle, within that margin of the reference,
-has feedback): from its entry pose on the shrunk boundary it joins a loiter circle, turns
-on it for as long as the (3-78) minimum for the predicted arrival error requires, and
-leaves through an exit pose on the shrunk boundary. An excursion is a Dubins path exit ->
+has feedback): from its entry pose on the shrunk boundary to an exit pose on it, by the
+shortest inside path that lasts the (3-78) minimum for the predicted arrival error: straight
+through, through an interior pose, or around a loiter circle. An excursion is a Dubins path exit ->
 viewpoint -> entry of the same or another region, outside every shrunk region (and clear
 of every other region's band), shorter than the (3-72) maximum for its predicted departure
 error (:mod:`pipeline.planning.dwell`). Both conditions keep ``margin_s`` of slack.
