@@ -170,6 +170,16 @@ def test_report_rows_verdicts_and_figures(artifact: Path) -> None:
                                 "fig_3_error_vs_novelty"}
     assert sec.paper_vs_ours["paper"].tolist() == [0.15, 10.41]
     assert (sec.paper_vs_ours["kind"] == "measured").all()
+    confident = sec.tables["localizer_confident"].set_index(["condition", "method"])
+    assert set(confident.index) == {(c, m) for c in ("iid", "tour") for m in ("atloc", "posenet")}
+    pred = pd.read_parquet(artifact / "predictions.parquet")
+    book = json.loads((artifact / "checkpoints.json").read_text())
+    kept = []
+    for e in (e for e in book["checkpoints"] if e["variant"] == "atloc"):
+        mine = pred[(pred["condition"] == "tour") & (pred["method"] == "atloc") & (pred["seed"] == e["seed"])]
+        kept.append((mine["confidence"] >= e["confidence_threshold"]).mean())
+    assert confident.loc[("tour", "atloc"), "kept_fraction"] == pytest.approx(np.mean(kept))
+    assert confident.loc[("tour", "atloc"), "kept_fraction_sd"] == pytest.approx(np.std(kept, ddof=1))
 
 
 def test_spawned_workers_give_identical_bytes_and_log_into_the_stages_mlflow_run(

@@ -9,18 +9,24 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from matplotlib.ticker import MaxNLocator
 
-from pipeline import plotting
 from pipeline.artifacts import load_npz, read_csv, read_json, read_parquet
 from pipeline.stage import Section
+from pipeline.stages.localizer.figures import (
+    CONDITION_ORDER,
+    METHOD_ORDER,
+    generalisation_figure,
+    landmark_figure,
+    method_label,
+    novelty_figure,
+    saliency_figure,
+    train_figure,
+    xy_figure,
+)
 from pipeline.stages.localizer.schema import VARIANTS, LocalizerConfig
+from pipeline.vision import evaluation as ev
 
 FIGURES = ("fig_3_2b", "fig_3_3a", "fig_3_3b", "fig_3_4a", "fig_3_4b")   # landmarks 1..5
-CONDITION_ORDER = ("iid", "held_out_trajectory", "held_out_appearance", "tour")
-METHOD_ORDER = ("atloc", "posenet", "pixel_knn", "mean_pose", "pose_oracle")
-STYLE = {"atloc": "tab:red", "posenet": "tab:blue", "pixel_knn": "tab:gray", "mean_pose": "tab:olive",
-         "pose_oracle": "k"}
 KNN_FACTOR = 2.0   # issue 10: a CNN should beat the pixel lookup by this factor off iid
 T31 = ("method", "source", "median_position_m", "median_orientation_deg", "mean_position_m",
        "mean_orientation_deg", "condition", "seeds", "median_position_m_sd", "median_orientation_deg_sd",
@@ -32,18 +38,33 @@ GOALS = tuple((c, stat, bound) for c in ("held_out_trajectory", "tour")   # issu
     ("held_out_appearance", "median_orientation_deg", 4.0))
 
 
-def _label(method: str, cfg: LocalizerConfig) -> str:
-    return VARIANTS[method][1] if method in VARIANTS else {
-        "pixel_knn": f"pixel {cfg.knn}-NN lookup (no training)",
-        "mean_pose": "mean training pose (ignores the image)",
-        "pose_oracle": "pose oracle (nearest training pose)"}[method]
-
-
 def _ordered(table: pd.DataFrame) -> pd.DataFrame:
     rank = {c: i for i, c in enumerate(CONDITION_ORDER)}
     mrank = {m: i for i, m in enumerate(METHOD_ORDER)}
     key = table["condition"].map(lambda c: rank.get(c, len(rank))) * 10 + table["method"].map(mrank)
     return table.assign(_k=key).sort_values("_k", kind="stable").drop(columns="_k").reset_index(drop=True)
+
+
+def confident_table(pred: pd.DataFrame, checkpoints: list[dict]) -> pd.DataFrame:
+    """Per condition and CNN variant, the frames whose landmark confidence reaches their
+    checkpoint's val-calibrated threshold (what the vision loop's confidence gate keeps):
+    the fraction kept and their error statistics, mean and sd over seeds."""
+    need = {(e["variant"], e["seed"]): e["confidence_threshold"] for e in checkpoints
+            if "confidence_threshold" in e}
+    if "confidence" not in pred or not need:
+        return pd.DataFrame()
+    cnn = pred[pred["confidence"].notna()]
+    by = ["condition", "method", "seed"]
+    kept = cnn["confidence"].to_numpy() >= np.array([need.get((m, s), np.inf)
+                                                     for m, s in zip(cnn["method"], cnn["seed"])])
+    per_seed = cnn.assign(kept_fraction=kept).groupby(by, sort=False)["kept_fraction"].mean().reset_index()
+    per_seed = per_seed.merge(ev.error_statistics(cnn[kept], by), on=by, how="left")
+    g = per_seed.groupby(["condition", "method"], sort=False)
+    cols = ["kept_fraction", "median_position_m", "p90_position_m", "median_orientation_deg",
+            "wrong_landmark_rate"]
+    out = pd.concat([g[cols].mean(), g[cols].std(ddof=1).add_suffix("_sd")], axis=1)
+    out["seeds"] = g.size()
+    return _ordered(out.reset_index())
 
 
 def table_3_1(gen: pd.DataFrame, paper: dict[str, Any], cfg: LocalizerConfig) -> pd.DataFrame:
@@ -55,7 +76,7 @@ def table_3_1(gen: pd.DataFrame, paper: dict[str, Any], cfg: LocalizerConfig) ->
             {"method": "Dissertation (tested AtLoc model)", "source": "paper", "kind": "input",
              **cited["dissertation"]}]
     for r in _ordered(gen[gen["condition"] == "iid"]).itertuples():
-        rows.append({"method": _label(r.method, cfg), "source": "ours", "kind": "measured",
+        rows.append({"method": method_label(r.method, cfg), "source": "ours", "kind": "measured",
                      **{c: getattr(r, c) for c in T31[2:-1]}})
     return pd.DataFrame(rows).reindex(columns=list(T31))
 
@@ -110,166 +131,6 @@ def goals(gen: pd.DataFrame, ver: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-# ----------------------------------------------------------------------------------- figures
-def _broken(values: np.ndarray, breaks: np.ndarray) -> np.ndarray:
-    """``values`` with NaN where ``breaks`` is true (so a plotted line is not drawn there)."""
-    return np.where(breaks, np.nan, values)
-
-
-def _landmark_figure(pred: pd.DataFrame, landmark: int, variants: list[str]):
-    """x, y (m) and heading (deg, wrapped) vs time over the iid circle sequences of one
-    landmark, true and estimated (first seed of each variant)."""
-    rows = pred[pred["landmark"] == landmark].sort_values(["sequence", "t"])
-    truth = rows[rows["method"] == variants[0]]
-    fig, axes = plotting.figure(3, 1, size=(6.4, 6.4), sharex=True)
-    offset, starts, time_axis = 0.0, [], np.zeros(len(truth))
-    seq = truth["sequence"].to_numpy()
-    for k in np.unique(seq):
-        m = seq == k
-        ts = truth["t"].to_numpy()[m]
-        time_axis[m] = ts - ts[0] + offset
-        starts.append(offset)
-        offset = time_axis[m][-1] + (ts[1] - ts[0] if len(ts) > 1 else 1.0)
-    new_seq = np.r_[False, seq[1:] != seq[:-1]]
-    styles = {"atloc": dict(color="tab:red", ls="", marker=".", ms=3),
-              "posenet": dict(color="tab:blue", ls="", marker="x", ms=3)}
-    for ax, q in zip(axes, ("x", "y", "theta")):
-        true = truth[q].to_numpy()
-        ests = {v: rows.loc[rows["method"] == v, f"pred_{q}"].to_numpy() for v in variants}
-        breaks = new_seq
-        if q == "theta":   # wrapped heading in degrees; the true line breaks at the +-180 cut
-            true, ests = np.degrees(true), {v: np.degrees(e) for v, e in ests.items()}
-            breaks = new_seq | (np.abs(np.r_[0.0, np.diff(true)]) > 180.0)
-        ax.plot(time_axis, _broken(true, breaks), "k-", lw=1.2, label="true (ground truth)")
-        for v in variants:
-            ax.plot(time_axis, ests[v], label=VARIANTS[v][1], **styles[v])
-        plotting.event_lines(ax, starts[1:], label="new test sequence" if len(starts) > 1 else None)
-        ax.set_ylabel({"x": "x [m]", "y": "y [m]", "theta": "heading θ [deg]"}[q])
-    axes[2].set_ylim(-185, 185)
-    axes[2].set_yticks([-180, -90, 0, 90, 180])
-    axes[0].legend(fontsize=7, loc="best")
-    axes[-1].set_xlabel("time along the landmark's iid test circles [s]")
-    axes[0].set_title(f"Landmark {landmark + 1}: estimated vs true pose (iid circles)")
-    return fig
-
-
-def _xy_figure(pred: pd.DataFrame, variant: str, landmarks: np.ndarray):
-    fig, ax = plotting.figure(size=(7.0, 4.6))
-    rows = pred[pred["method"] == variant]
-    for j in sorted(rows["landmark"].unique()):
-        part = rows[rows["landmark"] == j].sort_values(["sequence", "t"])
-        for k, (_, seq) in enumerate(part.groupby("sequence", sort=True)):
-            ax.plot(seq["x"], seq["y"], "k-", lw=0.8, label="true" if j == 0 and k == 0 else None)
-        ax.plot(part["pred_x"], part["pred_y"], ".", ms=2.5, color=f"C{j}",
-                label=f"estimate, landmark {j + 1}")
-    ax.plot(landmarks[:, 0], landmarks[:, 1], "k*", ms=9, label="landmarks")
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_title(f"{VARIANTS[variant][1]}: estimated vs true position (iid circles)")
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    return fig
-
-
-def _train_figure(curves: dict[str, pd.DataFrame]):
-    fig, (ax_l, ax_w) = plotting.figure(1, 2, size=(9.0, 3.6))
-    for name, c in curves.items():
-        variant = name.split("_seed")[0]
-        color = STYLE[variant]
-        first = name.endswith(f"seed{min(int(n.split('_seed')[1]) for n in curves if n.startswith(variant))}")
-        ax_l.plot(c["epoch"] + 1, c["train_loss"], "-", color=color, lw=0.9,
-                  label=f"{VARIANTS[variant][1]}: train" if first else None)
-        ax_l.plot(c["epoch"] + 1, c["val_loss"], "--", color=color, lw=0.9,
-                  label=f"{VARIANTS[variant][1]}: val" if first else None)
-        for w, sym, ls in (("alpha", "α", "-"), ("beta", "β", "--"), ("gamma", "γ", ":")):
-            ax_w.plot(c["epoch"] + 1, c[w], ls, color=color, lw=0.9,
-                      label=f"{sym} ({variant})" if first else None)
-    ax_l.set_xlabel("epoch")
-    ax_l.set_ylabel("loss L (Sec. 3.4) [-]")
-    ax_l.legend(fontsize=7)
-    ax_w.set_xlabel("epoch")
-    ax_w.set_ylabel("learned loss weight [-]")
-    for ax in (ax_l, ax_w):
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax_w.legend(fontsize=7, ncol=2)
-    return fig
-
-
-def _saliency_figure(sal: dict[str, np.ndarray], variants: list[str], frames_landmark: list[int]):
-    """Each test frame, then each variant's gradient saliency (Gaussian-smoothed) over it."""
-    from scipy.ndimage import gaussian_filter
-
-    n, cols = len(sal["frames"]), 1 + len(variants)
-    fig, axes = plotting.figure(n, cols, size=(2.0 * cols, 2.0 * n), squeeze=False)
-    for i in range(n):
-        image = sal["images"][i]
-        axes[i, 0].imshow(image)
-        axes[i, 0].set_ylabel(f"landmark {frames_landmark[i] + 1}\nframe {int(sal['frames'][i])}", fontsize=7)
-        grey = image.mean(axis=2) / 255.0
-        for k, v in enumerate(variants):
-            m = gaussian_filter(sal[v][i].astype(float), sigma=2.0)
-            axes[i, k + 1].imshow(grey, cmap="gray", vmin=0, vmax=1)
-            axes[i, k + 1].imshow(m / max(float(np.percentile(m, 99.5)), 1e-12), cmap="inferno", vmin=0,
-                                  vmax=1, alpha=0.7)
-            if i == 0:
-                axes[i, k + 1].set_title(f"{VARIANTS[v][1]}\ngradient saliency", fontsize=7)
-        if i == 0:
-            axes[i, 0].set_title("test frame", fontsize=7)
-    for ax in axes.flat:
-        ax.set_xticks([])
-        ax.set_yticks([])
-    return fig
-
-
-def _generalisation_figure(gen: pd.DataFrame, cfg: LocalizerConfig):
-    """Median position and heading errors per condition and method; bars: mean over
-    seeds, whiskers: one standard deviation over seeds (CNNs)."""
-    conds = [c for c in CONDITION_ORDER if c in set(gen["condition"])]
-    methods = [m for m in METHOD_ORDER if m in set(gen["method"])]
-    g = gen.set_index(["condition", "method"])
-    fig, axes = plotting.figure(1, 2, size=(10.0, 3.8))
-    width = 0.8 / len(methods)
-    for ax, stat, unit in ((axes[0], "median_position_m", "m"), (axes[1], "median_orientation_deg", "deg")):
-        for k, m in enumerate(methods):
-            x = np.arange(len(conds)) + (k - (len(methods) - 1) / 2) * width
-            vals = [g.loc[(c, m), stat] if (c, m) in g.index else np.nan for c in conds]
-            sds = [g.loc[(c, m), f"{stat}_sd"] if (c, m) in g.index else np.nan for c in conds]
-            ax.bar(x, vals, width, color=STYLE[m], label=_label(m, cfg), alpha=0.85,
-                   yerr=np.nan_to_num(sds), capsize=2, error_kw={"lw": 0.8})
-        ax.set_xticks(np.arange(len(conds)), [c.replace("_", "\n") for c in conds], fontsize=8)
-        ax.set_yscale("log")
-        ax.set_ylabel(f"median error [{unit}] (log)")
-        ax.set_xlabel("test condition")
-    axes[0].set_title("position")
-    axes[1].set_title("heading")
-    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    return fig
-
-
-def _novelty_figure(pred: pd.DataFrame, cfg: LocalizerConfig, bins: int = 8):
-    """Median position error against novelty (distance to the nearest training pose),
-    binned by novelty quantiles over all test frames, one line per method (CNNs: all
-    seeds pooled)."""
-    fig, ax = plotting.figure(size=(7.0, 4.0))
-    edges = np.unique(np.quantile(pred["novelty_m"], np.linspace(0, 1, bins + 1)))
-    centre = None
-    for m in [m for m in METHOD_ORDER if m in set(pred["method"]) and m not in ("pose_oracle", "mean_pose")]:
-        part = pred[pred["method"] == m]
-        idx = np.clip(np.searchsorted(edges, part["novelty_m"], side="right") - 1, 0, len(edges) - 2)
-        med = part.groupby(idx)["position_m"].median()
-        centre = part.groupby(idx)["novelty_m"].median()
-        ax.plot(centre.to_numpy(), med.to_numpy(), "o-", color=STYLE[m], label=_label(m, cfg), ms=4)
-    if centre is not None:
-        lim = [0, float(pred["novelty_m"].quantile(0.99))]
-        ax.plot(lim, lim, ":", color="k", lw=0.8, label="error = novelty")
-    ax.set_xlabel("novelty: distance to the nearest training pose [m] (+0.8 m per rad of heading)")
-    ax.set_ylabel("median position error [m]")
-    ax.set_yscale("log")
-    ax.set_title("Error against distance to the training set (all test conditions)")
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    return fig
-
-
 # ----------------------------------------------------------------------------------- section
 def _prose(cfg: LocalizerConfig, timing: dict, gen: pd.DataFrame, ver: pd.DataFrame) -> str:
     schedule = ", cosine decay" if cfg.lr_schedule == "cosine" else ""
@@ -309,7 +170,9 @@ def report(cfg: LocalizerConfig, artifact: Path, paper: dict[str, Any]) -> Secti
     sal = load_npz(artifact / "saliency.npz")
     per_landmark = read_csv(artifact / "per_landmark.csv")
     curves = {f"{v}_seed{s}": read_csv(artifact / f"curves_{v}_seed{s}.csv") for v, s in cfg.runs()}
-    landmarks = np.asarray(read_json(artifact / "checkpoints.json")["landmarks"], float)
+    book = read_json(artifact / "checkpoints.json")
+    confident = confident_table(pred, book["checkpoints"])
+    landmarks = np.asarray(book["landmarks"], float)
     t31 = table_3_1(gen, paper, cfg)
     ver = verdicts(gen, variants)
     goal = goals(gen, ver)
@@ -326,16 +189,16 @@ def report(cfg: LocalizerConfig, artifact: Path, paper: dict[str, Any]) -> Secti
     first = {v: min(cfg.seeds) for v in variants}
     shown = pred[(pred["condition"] == "iid") & (pred["family"] == "circle")
                  & pred["method"].isin(variants) & (pred["seed"] == pred["method"].map(first))]
-    figures = {"fig_3_2a": _xy_figure(shown, variants[0], landmarks)}
+    figures = {"fig_3_2a": xy_figure(shown, variants[0], landmarks)}
     lm_ids = sorted(int(j) for j in shown["landmark"].unique())
     for name, j in zip(FIGURES, lm_ids):
-        figures[name] = _landmark_figure(shown, j, variants)
-    figures["fig_3_train"] = _train_figure(curves)
+        figures[name] = landmark_figure(shown, j, variants)
+    figures["fig_3_train"] = train_figure(curves)
     by_frame = pred.drop_duplicates("frame").set_index("frame")
     frame_lm = by_frame.loc[sal["frames"], "landmark"].astype(int).tolist()
-    figures["fig_3_attention"] = _saliency_figure(sal, variants, frame_lm)
-    figures["fig_3_generalisation"] = _generalisation_figure(gen, cfg)
-    figures["fig_3_error_vs_novelty"] = _novelty_figure(pred, cfg)
+    figures["fig_3_attention"] = saliency_figure(sal, variants, frame_lm)
+    figures["fig_3_generalisation"] = generalisation_figure(gen, cfg)
+    figures["fig_3_error_vs_novelty"] = novelty_figure(pred, cfg)
     summary: dict[str, Any] = {f"{r.condition}_{r.method}_{q}": float(getattr(r, q)) for r in gen.itertuples()
                                for q in ("median_position_m", "median_orientation_deg")}
     summary["goals_met"] = int(goal["met"].sum())
@@ -350,6 +213,10 @@ def report(cfg: LocalizerConfig, artifact: Path, paper: dict[str, Any]) -> Secti
                               "help beyond the seed spread (difference in standard errors over seeds)?",
         "localizer_goals": "The issue-10 goals of the AtLoc-style model, measured.",
         "localizer_per_landmark": "iid errors per landmark (0-based) and method, mean over seeds.",
+        "localizer_confident": "Frames whose landmark confidence (the largest mixture weight) reaches the "
+                               "threshold calibrated on val (1 % of val frames below it): the fraction "
+                               "kept and their errors, mean over seeds; the measurements the vision loop's "
+                               "confidence gate keeps.",
         "fig_3_2a": f"{VARIANTS[variants[0]][1]} position estimates vs ground truth, iid circles "
                     "(cf. Fig. 3-2a).",
         "fig_3_train": "Training: the Sec. 3.4 loss (train and validation) and the learned alpha, beta, "
@@ -368,7 +235,8 @@ def report(cfg: LocalizerConfig, artifact: Path, paper: dict[str, Any]) -> Secti
                    markdown=_prose(cfg, timing, gen, ver),
                    tables={"table_3_1": t31, "localizer_generalisation": generalisation_table(gen),
                            "localizer_verdicts": ver, "localizer_goals": goal,
-                           "localizer_per_landmark": per_landmark},
+                           "localizer_per_landmark": per_landmark,
+                           **({"localizer_confident": confident} if len(confident) else {})},
                    figures=figures, captions=captions,
                    paper_vs_ours=pd.DataFrame(pvo, columns=["quantity", "paper", "ours", "kind"]),
                    summary=summary, deviations=("ch3_localizer.md",))

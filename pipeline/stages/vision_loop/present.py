@@ -254,7 +254,10 @@ def report(cfg: VisionLoopConfig, artifact_dir: Path, paper: dict) -> Section:
         "wherever it is in a feedback region with the landmark in view, the onboard camera frame is rendered "
         "at the true pose and the measured pose resets (psi) or corrects (gated filter) the predictor "
         "(3-11). "
-        "The chapter's bounds assume an exact reset; here they start from the measured post-reset error, "
+        + ("A camera frame whose landmark confidence is below the threshold the localizer calibrated on its "
+           "val frames gives no measurement (confidence gate; counted as rejected). " if cfg.confidence_gate
+           else "Every camera frame in view is a measurement (no confidence gate). ")
+        + "The chapter's bounds assume an exact reset; here they start from the measured post-reset error, "
         "and the error budget eps* says how large that error may be for the dwell-time conditions to stay "
         "certifiable on this tour. " + verdict(table))
     return sec
