@@ -207,6 +207,14 @@ class Log:
         return row0 + np.flatnonzero(keep)
 
 
+class LoopDiverged(ArithmeticError):
+    """The state of runs ``runs`` (batch indices) stopped being finite by time ``t`` (s)."""
+
+    def __init__(self, t: float, runs: tuple[int, ...]):
+        super().__init__(f"the closed loop diverged by t = {t:g} s (runs {list(runs)})")
+        self.t, self.runs = t, runs
+
+
 def run_segment(
     state: LoopState,
     nets: StackedNets,
@@ -234,7 +242,9 @@ def run_segment(
     ``e(t+dt) = e + dt phi(a dt) e'``, ``phi(z) = (1 - exp(-z))/z``, exact for the decay
     of the initial error at any step (``phi`` is refreshed once per sample row:
     ``theta_hat`` moves slowly). Every array is preallocated: the step is a fixed
-    sequence of in-place numpy calls.
+    sequence of in-place numpy calls. At the end of each sample row the state is checked:
+    where ``x`` or ``theta_hat`` is no longer finite, :class:`LoopDiverged` is raised (the
+    caller silences numpy's overflow warnings, :func:`closed_loop`).
     """
     x, w_hat, th = state.x, state.w_hat, state.theta_hat
     k, k_s, th_min = gains.k, gains.k_s, gains.theta_min
@@ -292,6 +302,9 @@ def run_segment(
             np.maximum(th, th_min, out=th)
         if first == sps - 1:
             log.e2_mean[row] = (acc_e2 + 0.5 * e * e) / sps
+            if not (np.isfinite(x).all() and np.isfinite(th).all()):
+                bad = ~(np.isfinite(x).all(axis=1) & np.isfinite(th).all(axis=1))
+                raise LoopDiverged((i + 1) * dt, tuple(int(r) for r in np.flatnonzero(bad)))
 
 
 @dataclass(frozen=True)
@@ -447,7 +460,8 @@ def closed_loop(
     gate, with targets formed with the ``theta_hat`` of the start row
     (:meth:`Log.measured_drift`). Until its deploy row the old network keeps running.
     Deployments at a row happen before starts at that row. Returns the log, the
-    retrainings and the network each run ends with (the last interval's).
+    retrainings and the network each run ends with (the last interval's); raises
+    :class:`LoopDiverged` at the first sample row whose state is not finite.
     """
     batch, n = state.x.shape
     rows = xd.shape[0] // steps_per_sample
@@ -464,7 +478,8 @@ def closed_loop(
     gate = (policy.max_error, policy.max_error_rate)
     while row < rows:
         nxt = min([rows, *[s for s in next_start if s > row], *[p[0] for p in pending.values()]])
-        run_segment(state, stacked, drift, theta, gains, xd, xd_dot, dt, steps_per_sample, row, nxt, log)
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # LoopDiverged says it
+            run_segment(state, stacked, drift, theta, gains, xd, xd_dot, dt, steps_per_sample, row, nxt, log)
         for _ in range(nxt - row):
             next(bar, None)
         row = nxt

@@ -5,6 +5,7 @@ trainings of chapter 4 through their stages' own ``run`` (the localizer's is in
 from __future__ import annotations
 
 import logging
+import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -41,18 +42,18 @@ def test_a_nan_in_the_drift_data_is_a_data_error_naming_the_file_and_stage(h, tm
         drift_pretrain.run(_pretrain_cfg(h), _ctx(tmp_path / "pre", drift_data=tmp_path / "data"))
 
 
-@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the blow-up overflows
-def test_a_diverging_closed_loop_stops_the_retraining_naming_the_adaptation_gain(h, tmp_path):
-    """Gamma_W = 1e12 (finite, so valid): the loop blows up before the first retraining,
-    which would get no finite sample."""
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # the loop stops before numpy warns
+def test_a_diverging_closed_loop_stops_at_once_naming_the_runs_and_the_adaptation_gain(h, tmp_path):
+    """Gamma_W = 1e12 (finite, so valid): the loop blows up within the first second; it stops
+    at the first sample row whose state is not finite, without overflow warnings."""
     pre = _pretrain_cfg(h, trained=[], random=["A", "B", "C"])  # DNN1 untrained: no data needed
     drift_pretrain.run(pre, _ctx(tmp_path / "pre"))
     cfg = validate(AdaptiveConfig, h.smoke_config().adaptive, "adaptive")
-    cfg = replace(cfg, seeds=[0], reported_seeds=[0], tuning_seeds=[], cases=["A"],
+    cfg = replace(cfg, seeds=[0], reported_seeds=[0], tuning_seeds=[], cases=["A", "B"],
                   gains=replace(cfg.gains, Gamma_W=1e12))
     with pytest.raises(TrainingDiverged) as err:
         compute.run(cfg, _ctx(tmp_path / "ad", drift_pretrain=tmp_path / "pre"))
     line = str(err.value)
-    assert line.startswith(
-        "adaptive: the closed loop diverged before LM retraining (case A seed 0 retraining 1")
-    assert "adaptive.gains.Gamma_W (now 1e+12)" in line and "\n" not in line
+    assert re.fullmatch(
+        r"adaptive: the closed loop diverged by t = 0\.\d+ s \(case A seed 0, case B seed 0: the state is "
+        r"not finite\); lower adaptive\.gains\.Gamma_W \(now 1e\+12\) or adaptive\.dt \(now 0\.005\)", line)

@@ -17,7 +17,7 @@ from omegaconf import OmegaConf
 from tqdm import tqdm
 
 from pipeline.config import validate
-from pipeline.errors import ConfigError, DataError
+from pipeline.errors import ConfigError, DataError, DwellError
 from pipeline.sim.vdp import drift
 from pipeline.stage import StageContext
 from pipeline.stages import drift_data, drift_pretrain
@@ -246,6 +246,17 @@ def test_a_seed_or_case_alone_gives_the_same_numbers(smoke, tmp_path):
     assert alone == batch
 
 
+def test_a_data_gate_that_leaves_no_sample_is_one_line_naming_its_keys(smoke, tmp_path):
+    root, cfg, _, _, _, _ = smoke
+    rt = replace(cfg.retraining, max_error=1e-9)
+    with pytest.raises(DwellError) as err:
+        compute.run(replace(cfg, seeds=[0], cases=["A"], retraining=rt),
+                    ctx(tmp_path / "ad", drift_pretrain=root / "pre"))
+    assert str(err.value) == (
+        "adaptive: case A seed 0 retraining 1: 0 sample(s) pass the data gate, LM needs 2 or more; "
+        "raise adaptive.retraining.max_error (now 1e-09) or max_error_rate (now None), or set them to null")
+
+
 INF, NAN = float("inf"), float("nan")
 
 
@@ -279,6 +290,7 @@ def paper_cfg():
         ("adaptive.retraining.deployment.guard", "sometimes", None),
         ("adaptive.retraining.count", 1000, None),
         ("adaptive.retraining.max_error", -1, None),
+        ("adaptive.retraining.period_s", 0.001, None),
         ("adaptive.sample_dt", 0.003, None),
         ("adaptive.seeds", [-1], None),
         ("adaptive.seeds", [0, 100], None),

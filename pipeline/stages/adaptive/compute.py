@@ -16,6 +16,7 @@ loop goes on (their results are needed only at the deploy row). Writes
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from pathlib import Path
@@ -25,7 +26,7 @@ import numpy as np
 from models.drift import DriftNet, net_from_arrays, output_weights
 from models.lm import TrainJob, job_pool, run_job
 from pipeline.artifacts import load_npz
-from pipeline.errors import DataError, TrainingDiverged
+from pipeline.errors import DataError, DwellError, TrainingDiverged
 from pipeline.runtime import die_with_parent
 from pipeline.sim import adaptive as sim
 from pipeline.sim.vdp import drift
@@ -82,11 +83,11 @@ def _retrainer(cfg: AdaptiveConfig, runs: list[tuple[int, str]], pool, tracking)
         for req in requests:
             seed, case = runs[req.run]
             label = f"case {case} seed {seed} retraining {req.iteration}"
-            if len(req.x) < 2 or not (np.isfinite(req.x).all() and np.isfinite(req.f).all()):
-                raise TrainingDiverged(
-                    f"adaptive: the closed loop diverged before LM retraining ({label}: "
-                    f"{len(req.x)} steady samples, not all finite); lower adaptive.gains.Gamma_W "
-                    f"(now {cfg.gains.Gamma_W:g}) or adaptive.dt (now {cfg.dt:g})")
+            if len(req.x) < 2:  # the schema asks for 2 rows per period: the data gate dropped them
+                raise DwellError(
+                    f"adaptive: {label}: {len(req.x)} sample(s) pass the data gate, LM needs 2 or more; "
+                    f"raise adaptive.retraining.max_error (now {cfg.retraining.max_error}) or "
+                    f"max_error_rate (now {cfg.retraining.max_error_rate}), or set them to null")
             rng = np.random.default_rng([seed, CASES.index(case), req.iteration])
             job = TrainJob(req.net, req.x, req.f, rng, options, split, label)
             get = pool.submit(run_job, job).result if pool is not None else (lambda job=job: run_job(job))
@@ -120,6 +121,19 @@ def _retrainer(cfg: AdaptiveConfig, runs: list[tuple[int, str]], pool, tracking)
     return retrain
 
 
+@contextlib.contextmanager
+def _diverged_names(cfg: AdaptiveConfig, runs: list[tuple[int, str]]):
+    """:class:`sim.LoopDiverged` as a one-line :class:`TrainingDiverged` naming the runs and the keys."""
+    try:
+        yield
+    except sim.LoopDiverged as err:
+        names = ", ".join(f"case {runs[r][1]} seed {runs[r][0]}" for r in err.runs)
+        raise TrainingDiverged(
+            f"adaptive: the closed loop diverged by t = {err.t:g} s ({names}: the state is not finite); "
+            f"lower adaptive.gains.Gamma_W (now {cfg.gains.Gamma_W:g}) or adaptive.dt (now {cfg.dt:g})"
+        ) from None
+
+
 def simulate(cfg: AdaptiveConfig, nets: list[DriftNet], ctx: StageContext, workers: int = 1):
     """The batched loop of ``cfg`` from DNN1 ``nets`` (one per run): the log, the retrainings,
     the network each run ends with, and ``x_d`` on the sample rows. Trainings run in
@@ -148,7 +162,7 @@ def simulate(cfg: AdaptiveConfig, nets: list[DriftNet], ctx: StageContext, worke
         len(cfg.cases),
         workers,
     )
-    with job_pool(workers, die_with_parent) as pool:
+    with job_pool(workers, die_with_parent) as pool, _diverged_names(cfg, runs):
         log, done, final = sim.closed_loop(
             nets,
             state,
