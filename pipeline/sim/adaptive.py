@@ -322,7 +322,10 @@ class Policy:
     retraining started, data it never saw (:func:`guard_accepts`): ``none`` deploys it
     always, ``error`` only if the model it deploys explains the measured rates there
     better than the running one, ``slope`` only if it changes the error system's state
-    Jacobian there by less than the feedback gain k.
+    Jacobian there by less than the feedback gain k. ``data`` (the rows a retraining uses):
+    ``all`` every row measured so far, ``collection`` only the rows of the collection periods,
+    i.e. without those measured while an earlier retraining of the run was in progress (the
+    paper's second retraining: "the first 25 seconds and the second 25 seconds").
     """
 
     period_rows: int
@@ -332,6 +335,23 @@ class Policy:
     max_error_rate: float = np.inf
     w_hat: str = "reset"
     guard: str = "none"
+    data: str = "all"
+
+
+def training_rows(
+    mode: str, rows: np.ndarray, earlier: Sequence[tuple[int, int]]
+) -> np.ndarray:
+    """The retraining rows among ``rows`` (sample-row indices) for :class:`Policy` ``data``:
+    ``all`` keeps them, ``collection`` drops those inside an earlier retraining's
+    ``[start, decision)`` row interval of ``earlier``."""
+    if mode == "all":
+        return rows
+    if mode == "collection":
+        busy = np.zeros(rows.shape, dtype=bool)
+        for start, stop in earlier:
+            busy |= (rows >= start) & (rows < stop)
+        return rows[~busy]
+    raise ValueError(f"unknown retraining data mode {mode!r} (all | collection)")
 
 
 def deployed_estimates(
@@ -456,8 +476,8 @@ def closed_loop(
     """Run the batched loop over the whole step grid of ``xd`` with the retraining schedule.
 
     Retraining ``j`` of a run starts ``period_rows`` sample rows after its previous
-    deployment (or after t = 0) and trains on every row measured so far that passes the
-    gate, with targets formed with the ``theta_hat`` of the start row
+    deployment (or after t = 0) and trains on the rows measured so far that pass the
+    gate (:func:`training_rows` of ``policy.data``), with targets formed with the ``theta_hat`` of the start row
     (:meth:`Log.measured_drift`). Until its deploy row the old network keeps running.
     Deployments at a row happen before starts at that row. Returns the log, the
     retrainings and the network each run ends with (the last interval's); raises
@@ -507,7 +527,8 @@ def closed_loop(
         requests = []
         for run in starting:
             iteration = sum(r.run == run for r in done) + 1
-            use = log.steady(0, row, run, *gate)
+            earlier = [(r.start_row, r.deploy_row) for r in done if r.run == run]
+            use = training_rows(policy.data, log.steady(0, row, run, *gate), earlier)
             th = state.theta_hat[run].copy()
             target = log.measured_drift(use, run, th)
             requests.append(Request(run, iteration, current[run], log.x[use, run], target, th))

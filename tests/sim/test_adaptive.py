@@ -169,6 +169,19 @@ def test_latency_paper_swaps_at_paper_times(mode):
     assert (th_step < 1e-3 * moved) == (mode == "model")
 
 
+def test_collection_data_leave_out_the_rows_measured_during_an_earlier_retraining():
+    """The paper's second retraining uses "the first 25 seconds and the second 25 seconds":
+    at a tenth of the scale, rows 0-249 and 374-622 (the last row has no rate yet)."""
+    retrain, calls = fixed(make_net(7))
+    policy = sim.Policy(period_rows=250, count=2, lag_rows=(124, 59), data="collection")
+    run([make_net(0)], np.array([6.0, 6.0]), horizon=7.0, dt=0.005, sps=2, policy=policy, retrain=retrain)
+    assert [c.x.shape[0] for c in calls] == [249, 250 + 249]
+    rows = np.arange(20)
+    assert np.array_equal(sim.training_rows("collection", rows, [(3, 5), (9, 10)]),
+                          [0, 1, 2, 5, 6, 7, 8, *range(10, 20)])
+    assert sim.training_rows("all", rows, [(3, 5)]) is rows
+
+
 def test_latency_measured_rounds_wall_time_up_to_the_sample_grid():
     net = make_net(0)
     retrain, _ = fixed(net, {"wall_s": 0.123})

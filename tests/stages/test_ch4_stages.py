@@ -337,7 +337,7 @@ def test_missing_network_or_seed_is_a_data_error(smoke, tmp_path):
 
 def test_tuning_prefers_the_paper_unless_a_design_misses_fewer_goals():
     designs = {d.name: d for d in tune.grid()}
-    assert len(designs) == 36 and designs["paper"].departures == 0
+    assert len(designs) == 72 and designs["paper"].departures == 0 and designs["paper"].data == "collection"
     paper, other = designs["paper"], tune.grid()[-1]
     ok = {"missed": 1, "failed": 1, "mean_DNN3": 0.02}
     better_rmse = {"missed": 1, "failed": 1, "mean_DNN3": 0.001}
@@ -345,7 +345,7 @@ def test_tuning_prefers_the_paper_unless_a_design_misses_fewer_goals():
     assert tune.choose([(other, better_rmse), (paper, {**ok, "missed": 2})]) == other
     # among designs missing as many goals, fewer failures (destabilised runs) come first
     assert tune.choose([(other, {**better_rmse, "failed": 0}), (paper, ok)]) == other
-    assert "drift_pretrain.lm.goal=0.001" in paper.overrides()
+    assert {"drift_pretrain.lm.goal=0.001", "adaptive.retraining.data=collection"} <= set(paper.overrides())
 
 
 def test_heavy_libraries_stay_out_of_registration():

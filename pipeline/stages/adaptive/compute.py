@@ -71,6 +71,7 @@ def policy_of(cfg: AdaptiveConfig) -> sim.Policy:
         max_error_rate=np.inf if rt.max_error_rate is None else rt.max_error_rate,
         w_hat=rt.deployment.w_hat,
         guard=rt.deployment.guard,
+        data=rt.data,
     )
 
 

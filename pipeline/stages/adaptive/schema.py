@@ -26,6 +26,9 @@ W_HAT_MODES = ("keep", "reset", "model")
 # trained on): none | error (its estimate must beat the running one there) | slope (it must
 # change the error system's state Jacobian there by less than the gain k)
 GUARDS = ("none", "error", "slope")
+# the rows a retraining trains on: all (every row so far) | collection (the paper: only the
+# collection periods, not the rows measured while an earlier retraining was in progress)
+DATA_MODES = ("all", "collection")
 STATES = 2  # n of (4-18)
 FEATURES = 9  # L of Figure 4-2 (last hidden layer + bias): used for size estimates only
 MAX_SEEDS = 1000
@@ -79,6 +82,7 @@ class RetrainingConfig:
     # max_error_rate (1/s); null: no gate on that quantity (the paper has none)
     max_error: float | None = param(None, gt=0, doc="ours: ||e|| gate on retraining rows; null: none")
     max_error_rate: float | None = param(None, gt=0, doc="ours: ||e'|| gate (1/s); null: none")
+    data: str = "all"  # one of DATA_MODES
     count: int = param(2, ge=0, le=50, doc="section 4.5: two retrainings (DNN2, DNN3)")
     latency: str = "paper"  # paper: the paper's training durations; measured: our wall time
     reference: list[RetrainTime] = field(
@@ -90,6 +94,8 @@ class RetrainingConfig:
     def problems(self):
         for name in ("period_s", "max_error", "max_error_rate"):
             yield from nonfinite(name, getattr(self, name))
+        if self.data not in DATA_MODES:
+            yield "data", f"must be one of {DATA_MODES} (got {self.data!r})"
         if self.latency not in LATENCIES:
             yield "latency", f"must be one of {LATENCIES} (got {self.latency!r})"
         if self.latency == "paper" and len(self.reference) < self.count:

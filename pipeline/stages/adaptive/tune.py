@@ -4,18 +4,20 @@ Runs stage ``adaptive`` (and its inputs, through the stage store) on the TUNING 
 (``adaptive.tuning_seeds``, disjoint from the reported ones) for every design of the
 grid: data gate (none | ||e|| <= 0.2 and ||de/dt|| <= 5), LM goal (1e-3, the paper's |
 1e-4), the estimates at deployment (keep, the paper's | reset | model, see
-``pipeline.sim.adaptive.deployed_estimates``) and the deployment guard (none, as
-the paper | error | slope, see ``pipeline.sim.adaptive.Policy``). Prints one markdown row
-per design and the chosen one:
+``pipeline.sim.adaptive.deployed_estimates``), the deployment guard (none, as
+the paper | error | slope, see ``pipeline.sim.adaptive.Policy``) and the retraining data
+(collection, the paper's | all). Prints one markdown row per design and the chosen one:
 
     .venv/bin/python -m pipeline.stages.adaptive.tune --reported --write docs/deviations/ch4.md
     .venv/bin/python -m pipeline.stages.adaptive.tune experiment=smoke --only paper
+    .venv/bin/python -m pipeline.stages.adaptive.tune --only paper "gate none, ..." --write F --tag T
 
 The choice (:func:`choose`): fewest runs (seed x case) that miss a goal of the issue,
 i.e. that fail (max ||e|| after the settle time above the threshold) or where the
 ordering DNN1 > DNN2 > DNN3 does not hold; then fewest failed runs; then fewest
 departures from the paper's settings; then the lowest mean RMSE e of DNN3. Extra arguments are Hydra overrides
-applied to every design.
+applied to every design (give them before ``--only``, whose names take every argument
+after it).
 """
 
 from __future__ import annotations
@@ -34,7 +36,9 @@ GATES = {"none": (None, None), "0.2/5": (0.2, 5.0)}  # max ||e||, max ||de/dt|| 
 GOALS = (1e-3, 1e-4)
 W_HAT = ("keep", "reset", "model")
 GUARD = ("none", "error", "slope")
-PAPER = ("none", 1e-3, "keep", "none")  # section 4.5: no gate, goal 1e-3, W_hat continuous, no guard
+DATA = ("collection", "all")
+# section 4.5: no gate, goal 1e-3, W_hat continuous, no guard, the collection periods' data
+PAPER = ("none", 1e-3, "keep", "none", "collection")
 
 
 @dataclass(frozen=True)
@@ -43,19 +47,20 @@ class Design:
     goal: float
     w_hat: str
     guard: str
+    data: str
 
     @property
     def name(self) -> str:
         return (
             "paper"
             if self.departures == 0
-            else (f"gate {self.gate}, goal {self.goal:g}, {self.w_hat}, guard {self.guard}")
+            else (f"gate {self.gate}, goal {self.goal:g}, {self.w_hat}, guard {self.guard}, data {self.data}")
         )
 
     @property
     def departures(self) -> int:
-        """How many of the four settings differ from the paper's."""
-        return sum(a != b for a, b in zip((self.gate, self.goal, self.w_hat, self.guard), PAPER))
+        """How many of the five settings differ from the paper's."""
+        return sum(a != b for a, b in zip((self.gate, self.goal, self.w_hat, self.guard, self.data), PAPER))
 
     def overrides(self) -> list[str]:
         err, rate = GATES[self.gate]
@@ -66,11 +71,12 @@ class Design:
             f"drift_pretrain.lm.goal={self.goal!r}",
             f"adaptive.retraining.deployment.w_hat={self.w_hat}",
             f"adaptive.retraining.deployment.guard={self.guard}",
+            f"adaptive.retraining.data={self.data}",
         ]
 
 
 def grid() -> list[Design]:
-    return [Design(*d) for d in itertools.product(GATES, GOALS, W_HAT, GUARD)]
+    return [Design(*d) for d in itertools.product(GATES, GOALS, W_HAT, GUARD, DATA)]
 
 
 def score(
@@ -200,6 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--write", type=Path, default=None, help="put the tables between the markers of this file"
     )
+    ap.add_argument("--tag", default="tune", help="the markers' name: <!-- TAG: begin --> ... end")
     ap.add_argument("overrides", nargs="*", help="Hydra overrides applied to every design")
     args = ap.parse_args(argv)
 
@@ -225,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     text = "\n".join(out)
     print(text)
     if args.write:
-        write_between(args.write, text)
+        write_between(args.write, text, args.tag)
     return 0
 
 
