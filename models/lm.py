@@ -97,11 +97,13 @@ def levenberg_marquardt(
             stop = "goal"
             break
         jac = jacobian(p)
-        if not np.isfinite(jac).all():
+        jj, je = gram(jac), jac.T @ r
+        # a non-finite entry of J makes its column's sum of squares, a diagonal entry of
+        # J^T J, non-finite (no cancellation among squares): 151 checks instead of J's 10^6
+        if not np.isfinite(np.diagonal(jj)).all():
             raise _diverged(options, label, epoch, "the Jacobian is not finite",
                             f"raise {options.key}.mu (now {options.mu:g}) or {options.key}.mu_dec "
                             f"(now {options.mu_dec:g})")
-        jj, je = gram(jac), jac.T @ r
         while mu <= options.mu_max:
             trial = p - np.linalg.solve(jj + mu * eye, je)
             r_new = residuals(trial)

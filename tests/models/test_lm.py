@@ -133,11 +133,15 @@ def test_non_finite_data_is_one_line_naming_the_stage_and_the_training():
     assert "data are not finite" in str(err.value) and "\n" not in str(err.value)
 
 
-def test_a_non_finite_jacobian_is_one_line_naming_the_damping():
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_a_non_finite_jacobian_is_one_line_naming_the_damping(bad):
+    """One bad entry is enough (the check reads J^T J's diagonal, not J)."""
     resid, jac = _curve_problem()
 
     def nan_jac(p):
-        return jac(p) * np.nan
+        j = jac(p).copy()
+        j[3, 1] = bad
+        return j
 
     options = LMOptions(key="adaptive.retraining.lm")
     with pytest.raises(TrainingDiverged, match=r"^adaptive: LM .*retraining\.lm\.mu \(now 0\.001\)"):
