@@ -24,7 +24,8 @@ retraining:
   # (docs/deviations/ch4.md, "Retraining design"); the paper's settings are in brackets
   max_error: null                       # [none] the data gate: drop rows with ||e|| above this
   max_error_rate: null                  #   or ||de/dt|| above this (1/s); null: no gate (chosen)
-  data: all                             # ours [collection: the collection periods only]: every row so far
+  data: collection                      # [collection]: the rows of the collection periods only (chosen);
+                                        #   all (ours): also those measured while a retraining ran
   count: 2                              # section 4.5: DNN2 and DNN3
   latency: paper                        # paper: its durations (12.4 s, 5.9 s); measured: our LM wall time
   reference: ${paper.ch4.retraining}    # section 4.5: 25 -> 37.4 s and 62.4 -> 68.3 s

@@ -448,7 +448,8 @@ def _narrative(cfg: AdaptiveConfig, seeds, table, retrain, fails, order, kept, b
         f"diag{tuple(g.Gamma_theta)}), {cfg.horizon_s:g} s, step {cfg.dt:g} s, retraining",
         f"latency `{rt.latency}`. Retraining design, chosen on the tuning seeds ({tuning}),",
         f"never on these (docs/deviations/ch4.md): LM goal {rt.lm.goal:g}, data gate {gate},",
-        f"W_hat at deployment `{rt.deployment.w_hat}`, guard {guard}. Retraining targets are",
+        f"W_hat at deployment `{rt.deployment.w_hat}`, guard {guard}, retraining data `{rt.data}`.",
+        "Retraining targets are",
         "measured (finite-difference state rate minus Y(x,u) theta_hat), never the true f.\n\n"
         f"Failed seeds (max ||e|| after {cfg.evaluation.settle_s:g} s above",
         f"{cfg.evaluation.fail_error:g}): " + ", ".join(f"{c} {v} of {n}" for c, v in fails.items()) + ".",

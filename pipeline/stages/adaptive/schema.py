@@ -82,7 +82,7 @@ class RetrainingConfig:
     # max_error_rate (1/s); null: no gate on that quantity (the paper has none)
     max_error: float | None = param(None, gt=0, doc="ours: ||e|| gate on retraining rows; null: none")
     max_error_rate: float | None = param(None, gt=0, doc="ours: ||e'|| gate (1/s); null: none")
-    data: str = "all"  # one of DATA_MODES
+    data: str = "collection"  # one of DATA_MODES
     count: int = param(2, ge=0, le=50, doc="section 4.5: two retrainings (DNN2, DNN3)")
     latency: str = "paper"  # paper: the paper's training durations; measured: our wall time
     reference: list[RetrainTime] = field(
