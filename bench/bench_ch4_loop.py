@@ -1,22 +1,28 @@
-"""Speed of chapter 4: the batched closed loop and the whole ``adaptive`` stage.
+"""Speed of chapter 4: the batched closed loop and the ``adaptive`` stage's computation.
 
 1. Fast timescale only (``pipeline.sim.adaptive``, no retraining, one core): CPU
    microseconds per step and the real-time factor for the three cases of one seed
    (batch 3) and for cases x 10 seeds (batch 30), side by side.
-2. The ``adaptive`` stage of the paper preset (10 seeds x 3 cases, the default design,
-   retraining included), recomputed (``force``) with ``runtime.workers`` = 2 and 1,
-   upstream stages from the store (computed first if absent). Goal: <= 60 s wall on the
-   2-core machine. The machine is shared: the load average is printed beside every
-   number, and only ratios measured in one run are comparable.
+2. The stage's computation (``compute.simulate``: the batched loop with its 60 LM
+   retrainings, 10 seeds x 3 cases, the default design of the paper preset) from the same
+   DNN1 networks (a ``drift_pretrain`` artifact folder, computed through the store if not
+   given), ``runtime.workers`` = 2, each run in a fresh process; with ``--against DIR`` the
+   same computation by another checkout's code, interleaved round by round. Prints wall
+   and CPU seconds and a digest of Table 4-1's per-seed rows (equal digests: identical
+   results). Goal: the stage <= 60 s wall on the 2-core machine. The machine is shared: the
+   load average is printed beside every number; compare only numbers of one run.
 
-    .venv/bin/python bench/bench_ch4_loop.py [--loop-only] [--data DIR]
+    .venv/bin/python bench/bench_ch4_loop.py [--loop-only] [--rounds N] [--against DIR] [--pretrain DIR]
+        [--set KEY=VALUE ...]   # also this checkout with these overrides, in the same rounds
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -29,7 +35,8 @@ from pipeline.sim import adaptive as sim
 from pipeline.sim.vdp import THETA, drift
 
 ACTS = ["tansig", "logsig", "tansig", "linear"]
-CONF = Path(__file__).resolve().parents[1] / "conf"
+ROOT = Path(__file__).resolve().parents[1]
+CONF = ROOT / "conf"
 
 
 def loop_cpu(batch: int, dt: float = 0.002, horizon: float = 20.0, sample_dt: float = 0.01) -> float:
@@ -71,30 +78,63 @@ def loop_cpu(batch: int, dt: float = 0.002, horizon: float = 20.0, sample_dt: fl
     return (time.process_time() - cpu) / steps
 
 
-def stage_wall(workers: int, data: str) -> tuple[float, dict]:
-    """Wall seconds of the paper preset's ``adaptive`` stage (forced), and its metrics."""
+# one computation of the stage in a fresh process (cwd: the checkout whose code runs)
+STAGE = """
+import hashlib, json, logging, sys, time
+from pathlib import Path
+from hydra import compose, initialize_config_dir
+from pipeline.config import validate
+from pipeline.stage import StageContext
+from pipeline.stages.adaptive import compute
+from pipeline.stages.adaptive.evaluate import dnn_rows
+from pipeline.stages.adaptive.schema import AdaptiveConfig
+with initialize_config_dir(config_dir=str(Path('conf').resolve()), version_base=None):
+    cfg = validate(AdaptiveConfig, compose('config', overrides=sys.argv[3:]).adaptive, 'adaptive')
+runs = compute.runs_of(cfg)
+nets = compute.load_nets(Path(sys.argv[1]), runs)
+ctx = StageContext(out=Path('.'), inputs={}, log=logging.getLogger('bench'),
+                   progress=lambda it=None, **kw: it)
+t0, c0 = time.perf_counter(), time.process_time()
+log, done, final, xd = compute.simulate(cfg, nets, ctx, int(sys.argv[2]))
+wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+rows = json.dumps(dnn_rows(log, done, runs, cfg.evaluation.settle_s), sort_keys=True)
+lm = sum(r.info['cpu_s'] for r in done)
+digest = hashlib.sha256(rows.encode()).hexdigest()[:12]
+print(json.dumps({'wall': wall, 'main_cpu': cpu, 'lm_cpu': lm, 'digest': digest}))
+"""
+
+
+def pretrain_dir(data: str) -> Path:
+    """The paper preset's ``drift_pretrain`` artifacts (from the store, computed if absent)."""
     from hydra import compose, initialize_config_dir
 
     from pipeline.runner import run
 
-    overrides = [
-        "target=adaptive",
-        "tracking=none",
-        "force=[adaptive]",
-        f"runtime.workers={workers}",
-        f"paths.data={data}",
-    ]
     with initialize_config_dir(config_dir=str(CONF), version_base=None):
-        cfg = compose("config", overrides=overrides)
+        cfg = compose("config", overrides=["target=drift_pretrain", "tracking=none", f"paths.data={data}"])
     with contextlib.redirect_stdout(sys.stderr):
-        res = run(cfg, "paper")["adaptive"]
-    return res.wall_s, dict(res.manifest["metrics"])
+        return run(cfg, "paper")["drift_pretrain"].path
+
+
+def stage_once(checkout: Path, pretrain: Path, workers: int, overrides: list[str]) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(checkout)}
+    res = subprocess.run([sys.executable, "-c", STAGE, str(pretrain), str(workers), *overrides], cwd=checkout,
+                         env=env, capture_output=True, text=True)
+    if res.returncode:
+        raise SystemExit(f"{checkout}: exit {res.returncode}\n{res.stderr[-2000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--loop-only", action="store_true")
-    ap.add_argument("--data", default="data", help="the stage store (upstream stages are reused)")
+    ap.add_argument("--data", default="data", help="the stage store (drift_pretrain is reused)")
+    ap.add_argument("--pretrain", type=Path, default=None, help="a drift_pretrain artifact folder")
+    ap.add_argument("--against", type=Path, default=None, help="another checkout, timed in the same rounds")
+    ap.add_argument("--rounds", type=int, default=1)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="Hydra overrides for this checkout only (e.g. its other designs)")
     args = ap.parse_args()
     print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     print("fast timescale, (4-8)-(4-10), dt = 2 ms, one core (CPU time)")
@@ -108,14 +148,18 @@ def main() -> None:
     print(f"  batch 30 vs 10 x batch 3: {10 * per_step[3] / per_step[30]:.1f}x less CPU per run")
     if args.loop_only:
         return
-    print("stage adaptive, paper preset (10 seeds x 3 cases, 100 s, 60 retrainings), goal <= 60 s wall")
-    for workers in (2, 1):
-        load = os.getloadavg()[0]
-        wall, m = stage_wall(workers, args.data)
-        print(
-            f"  runtime.workers={workers}: wall {wall:6.1f} s (load {load:.1f}); retraining "
-            f"{m['retrain_wall_sum_s']:.1f} s of single-core LM in total"
-        )
+    pretrain = (args.pretrain or pretrain_dir(args.data)).resolve()
+    checkouts = {"this checkout": (ROOT, []), **({f"this checkout {' '.join(args.set)}": (ROOT, args.set)}
+                                                  if args.set else {}),
+                 **({f"against {args.against}": (args.against, [])} if args.against else {})}
+    print(f"stage adaptive's computation, paper preset (10 seeds x 3 cases, 100 s, 60 retrainings), "
+          f"runtime.workers={args.workers}, goal <= 60 s wall; DNN1 from {pretrain}")
+    for i in range(args.rounds):
+        for name, (checkout, overrides) in checkouts.items():
+            load = os.getloadavg()[0]
+            r = stage_once(checkout, pretrain, args.workers, overrides)
+            print(f"  round {i + 1} {name}: wall {r['wall']:6.1f} s (load {load:.1f}), main-process CPU "
+                  f"{r['main_cpu']:5.1f} s, LM CPU {r['lm_cpu']:5.1f} s, results {r['digest']}", flush=True)
 
 
 if __name__ == "__main__":
