@@ -478,8 +478,8 @@ def closed_loop(
     Retraining ``j`` of a run starts ``period_rows`` sample rows after its previous
     deployment (or after t = 0) and trains on the rows measured so far that pass the
     gate (:func:`training_rows` of ``policy.data``), with targets formed with the
-    ``theta_hat`` of the start row (:meth:`Log.measured_drift`). Until its deploy row the old network keeps running.
-    Deployments at a row happen before starts at that row. Returns the log, the
+    ``theta_hat`` of the start row (:meth:`Log.measured_drift`). Until its deploy row the
+    old network keeps running. Deployments at a row happen before starts at that row. Returns the log, the
     retrainings and the network each run ends with (the last interval's); raises
     :class:`LoopDiverged` at the first sample row whose state is not finite.
     """
