@@ -213,12 +213,13 @@ class AdaptiveConfig:
         steps = self.sample_dt / self.dt
         if abs(steps - round(steps)) > 1e-9 or round(steps) < 2:
             yield "sample_dt", f"must be an integer multiple >= 2 of dt = {self.dt} (got {self.sample_dt})"
-        if round(self.retraining.period_s / self.sample_dt) < 3:  # the last row has no rate yet
-            yield (
-                "retraining.period_s",
-                f"must give LM 2 or more samples: 3 or more sample_dt (got {self.retraining.period_s})",
-            )
         if self.sample_dt >= self.horizon_s:
             yield "sample_dt", f"must be < horizon_s (got {self.sample_dt})"
         if self.horizon_s / self.dt > MAX_STEPS:
             yield "dt", f"horizon_s / dt = {self.horizon_s / self.dt:.3g} steps exceeds {MAX_STEPS:.0e}"
+        rows = self.retraining.period_s / self.sample_dt
+        if math.isfinite(rows) and round(rows) < 3:  # the last row of a period has no rate yet
+            yield (
+                "retraining.period_s",
+                f"must give LM 2 or more samples: 3 or more sample_dt (got {self.retraining.period_s})",
+            )
