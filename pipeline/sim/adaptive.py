@@ -207,6 +207,14 @@ class Log:
         return row0 + np.flatnonzero(keep)
 
 
+class LoopDiverged(ArithmeticError):
+    """The state of runs ``runs`` (batch indices) stopped being finite by time ``t`` (s)."""
+
+    def __init__(self, t: float, runs: tuple[int, ...]):
+        super().__init__(f"the closed loop diverged by t = {t:g} s (runs {list(runs)})")
+        self.t, self.runs = t, runs
+
+
 def run_segment(
     state: LoopState,
     nets: StackedNets,
@@ -234,7 +242,9 @@ def run_segment(
     ``e(t+dt) = e + dt phi(a dt) e'``, ``phi(z) = (1 - exp(-z))/z``, exact for the decay
     of the initial error at any step (``phi`` is refreshed once per sample row:
     ``theta_hat`` moves slowly). Every array is preallocated: the step is a fixed
-    sequence of in-place numpy calls.
+    sequence of in-place numpy calls. At the end of each sample row the state is checked:
+    where ``x`` or ``theta_hat`` is no longer finite, :class:`LoopDiverged` is raised (the
+    caller silences numpy's overflow warnings, :func:`closed_loop`).
     """
     x, w_hat, th = state.x, state.w_hat, state.theta_hat
     k, k_s, th_min = gains.k, gains.k_s, gains.theta_min
@@ -292,6 +302,9 @@ def run_segment(
             np.maximum(th, th_min, out=th)
         if first == sps - 1:
             log.e2_mean[row] = (acc_e2 + 0.5 * e * e) / sps
+            if not (np.isfinite(x).all() and np.isfinite(th).all()):
+                bad = ~(np.isfinite(x).all(axis=1) & np.isfinite(th).all(axis=1))
+                raise LoopDiverged((i + 1) * dt, tuple(int(r) for r in np.flatnonzero(bad)))
 
 
 @dataclass(frozen=True)
@@ -309,7 +322,10 @@ class Policy:
     retraining started, data it never saw (:func:`guard_accepts`): ``none`` deploys it
     always, ``error`` only if the model it deploys explains the measured rates there
     better than the running one, ``slope`` only if it changes the error system's state
-    Jacobian there by less than the feedback gain k.
+    Jacobian there by less than the feedback gain k. ``data`` (the rows a retraining uses):
+    ``all`` every row measured so far, ``collection`` only the rows of the collection periods,
+    i.e. without those measured while an earlier retraining of the run was in progress (the
+    paper's second retraining: "the first 25 seconds and the second 25 seconds").
     """
 
     period_rows: int
@@ -319,6 +335,23 @@ class Policy:
     max_error_rate: float = np.inf
     w_hat: str = "reset"
     guard: str = "none"
+    data: str = "all"
+
+
+def training_rows(
+    mode: str, rows: np.ndarray, earlier: Sequence[tuple[int, int]]
+) -> np.ndarray:
+    """The retraining rows among ``rows`` (sample-row indices) for :class:`Policy` ``data``:
+    ``all`` keeps them, ``collection`` drops those inside an earlier retraining's
+    ``[start, decision)`` row interval of ``earlier``."""
+    if mode == "all":
+        return rows
+    if mode == "collection":
+        busy = np.zeros(rows.shape, dtype=bool)
+        for start, stop in earlier:
+            busy |= (rows >= start) & (rows < stop)
+        return rows[~busy]
+    raise ValueError(f"unknown retraining data mode {mode!r} (all | collection)")
 
 
 def deployed_estimates(
@@ -443,11 +476,12 @@ def closed_loop(
     """Run the batched loop over the whole step grid of ``xd`` with the retraining schedule.
 
     Retraining ``j`` of a run starts ``period_rows`` sample rows after its previous
-    deployment (or after t = 0) and trains on every row measured so far that passes the
-    gate, with targets formed with the ``theta_hat`` of the start row
-    (:meth:`Log.measured_drift`). Until its deploy row the old network keeps running.
-    Deployments at a row happen before starts at that row. Returns the log, the
-    retrainings and the network each run ends with (the last interval's).
+    deployment (or after t = 0) and trains on the rows measured so far that pass the
+    gate (:func:`training_rows` of ``policy.data``), with targets formed with the
+    ``theta_hat`` of the start row (:meth:`Log.measured_drift`). Until its deploy row the
+    old network keeps running. Deployments at a row happen before starts at that row. Returns the log, the
+    retrainings and the network each run ends with (the last interval's); raises
+    :class:`LoopDiverged` at the first sample row whose state is not finite.
     """
     batch, n = state.x.shape
     rows = xd.shape[0] // steps_per_sample
@@ -464,7 +498,8 @@ def closed_loop(
     gate = (policy.max_error, policy.max_error_rate)
     while row < rows:
         nxt = min([rows, *[s for s in next_start if s > row], *[p[0] for p in pending.values()]])
-        run_segment(state, stacked, drift, theta, gains, xd, xd_dot, dt, steps_per_sample, row, nxt, log)
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # LoopDiverged says it
+            run_segment(state, stacked, drift, theta, gains, xd, xd_dot, dt, steps_per_sample, row, nxt, log)
         for _ in range(nxt - row):
             next(bar, None)
         row = nxt
@@ -492,7 +527,8 @@ def closed_loop(
         requests = []
         for run in starting:
             iteration = sum(r.run == run for r in done) + 1
-            use = log.steady(0, row, run, *gate)
+            earlier = [(r.start_row, r.deploy_row) for r in done if r.run == run]
+            use = training_rows(policy.data, log.steady(0, row, run, *gate), earlier)
             th = state.theta_hat[run].copy()
             target = log.measured_drift(use, run, th)
             requests.append(Request(run, iteration, current[run], log.x[use, run], target, th))

@@ -17,7 +17,7 @@ from omegaconf import OmegaConf
 from tqdm import tqdm
 
 from pipeline.config import validate
-from pipeline.errors import ConfigError, DataError
+from pipeline.errors import ConfigError, DataError, DwellError
 from pipeline.sim.vdp import drift
 from pipeline.stage import StageContext
 from pipeline.stages import drift_data, drift_pretrain
@@ -246,6 +246,17 @@ def test_a_seed_or_case_alone_gives_the_same_numbers(smoke, tmp_path):
     assert alone == batch
 
 
+def test_a_data_gate_that_leaves_no_sample_is_one_line_naming_its_keys(smoke, tmp_path):
+    root, cfg, _, _, _, _ = smoke
+    rt = replace(cfg.retraining, max_error=1e-9)
+    with pytest.raises(DwellError) as err:
+        compute.run(replace(cfg, seeds=[0], cases=["A"], retraining=rt),
+                    ctx(tmp_path / "ad", drift_pretrain=root / "pre"))
+    assert str(err.value) == (
+        "adaptive: case A seed 0 retraining 1: 0 sample(s) pass the data gate, LM needs 2 or more; "
+        "raise adaptive.retraining.max_error (now 1e-09) or max_error_rate (now None), or set them to null")
+
+
 INF, NAN = float("inf"), float("nan")
 
 
@@ -279,6 +290,8 @@ def paper_cfg():
         ("adaptive.retraining.deployment.guard", "sometimes", None),
         ("adaptive.retraining.count", 1000, None),
         ("adaptive.retraining.max_error", -1, None),
+        ("adaptive.retraining.period_s", 0.04, None),
+        ("adaptive.retraining.data", "recent", None),
         ("adaptive.sample_dt", 0.003, None),
         ("adaptive.seeds", [-1], None),
         ("adaptive.seeds", [0, 100], None),
@@ -325,7 +338,7 @@ def test_missing_network_or_seed_is_a_data_error(smoke, tmp_path):
 
 def test_tuning_prefers_the_paper_unless_a_design_misses_fewer_goals():
     designs = {d.name: d for d in tune.grid()}
-    assert len(designs) == 36 and designs["paper"].departures == 0
+    assert len(designs) == 72 and designs["paper"].departures == 0 and designs["paper"].data == "collection"
     paper, other = designs["paper"], tune.grid()[-1]
     ok = {"missed": 1, "failed": 1, "mean_DNN3": 0.02}
     better_rmse = {"missed": 1, "failed": 1, "mean_DNN3": 0.001}
@@ -333,7 +346,7 @@ def test_tuning_prefers_the_paper_unless_a_design_misses_fewer_goals():
     assert tune.choose([(other, better_rmse), (paper, {**ok, "missed": 2})]) == other
     # among designs missing as many goals, fewer failures (destabilised runs) come first
     assert tune.choose([(other, {**better_rmse, "failed": 0}), (paper, ok)]) == other
-    assert "drift_pretrain.lm.goal=0.001" in paper.overrides()
+    assert {"drift_pretrain.lm.goal=0.001", "adaptive.retraining.data=collection"} <= set(paper.overrides())
 
 
 def test_heavy_libraries_stay_out_of_registration():
