@@ -19,8 +19,8 @@ $(STAMP): pyproject.toml
 reproduce: $(STAMP)   ## the full paper reproduction (experiment=paper, target=report)
 	$(PY) -m pipeline $(ARGS)
 
-test: $(STAMP)        ## unit + integration tests (smoke preset, temp dirs)
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+test: $(STAMP)        ## unit + integration tests (smoke preset, temp dirs), one process per CPU
+	$(PY) -m pytest -q -n auto --dist loadgroup --durations=25 $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check pipeline models tests bench
