@@ -18,7 +18,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.errors import HydraException, MissingConfigException
 from omegaconf import DictConfig
 
-from pipeline import composecache, console
+from pipeline import composecache, console, hydrafast
 from pipeline.codehash import ROOT
 from pipeline.suggest import did_you_mean, unknown_key_hint
 
@@ -111,13 +111,15 @@ def cli() -> None:
     """The ``dwell`` console script: :func:`main`, with paths anchored at the checkout
     (``DWELL_ROOT``), Hydra's multi-line composition errors as one line (unless
     HYDRA_FULL_ERROR=1 asks for full traces), compositions kept across runs
-    (:mod:`pipeline.composecache`), the stages after ``--help``, a hint after an
+    (:mod:`pipeline.composecache`), Hydra's YAML and config copies made cheap
+    (:mod:`pipeline.hydrafast`), the stages after ``--help``, a hint after an
     unresolved ``--cfg`` print, and a sweep's exit status from its jobs."""
     traces = os.environ.get("HYDRA_FULL_ERROR") == "1"
     os.environ["HYDRA_FULL_ERROR"] = "1"  # let composition errors reach us, unformatted
     os.environ.setdefault(ROOT_ENV, str(ROOT))  # anchor paths at the checkout, not the cwd
     args = sys.argv[1:]
     composecache.install()
+    hydrafast.install()
     try:
         main()
     except HydraException as err:
