@@ -505,29 +505,39 @@ class MonteCarloConfig:
 
 def check_run_config() -> Any:
     """The Hydra callback (``hydra.callbacks`` in ``conf/config.yaml``, listed first) that
-    checks the top-level keys (:func:`validate_run`) before Hydra creates its run or sweep
-    directory under ``paths.outputs``: a bad path is then one line and exit 2, as
-    ``pipeline.__main__`` reports a :class:`ConfigError`, not a traceback from ``mkdir``,
-    and nothing is left behind. Hydra turns an exception raised in a callback into a
-    warning, so the check exits itself. (A factory, so that importing this module, which
-    every stage schema does, does not import Hydra.)"""
+    validates a run before Hydra creates its run or sweep directory under
+    ``paths.outputs``: a bad value is then one line and exit 2, as ``pipeline.__main__``
+    reports a :class:`ConfigError`, not a traceback from ``mkdir``, and nothing is left
+    behind. A single run is planned whole here (``runner.plan``: every stage config), so
+    that a config error exits before Hydra's job machinery (copies of the config, YAML
+    files, logging); its job takes that plan (``runner.PLANNED``) instead of validating
+    again. A sweep's top-level keys are checked here and each job plans itself. Hydra
+    turns an exception raised in a callback into a warning, so the check exits itself
+    (any other error is raised again by the job). (A factory, so that importing this
+    module, which every stage schema does, does not import Hydra.)"""
     from hydra.experimental.callback import Callback
 
     class CheckRunConfig(Callback):
         def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
-            _check_composed(config)
+            _check_composed(config, whole_run=True)
 
         def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
-            _check_composed(config)
+            _check_composed(config, whole_run=False)
 
     return CheckRunConfig()
 
 
-def _check_composed(config: DictConfig) -> None:
+def _check_composed(config: DictConfig, whole_run: bool) -> None:
     from pipeline.stage import registry
 
     try:
-        validate_run(config, registry(), ignore=("hydra",))
+        if whole_run:
+            from pipeline import runner
+
+            run_dir = os.path.abspath(str(config.hydra.run.dir))  # as Hydra's run_job makes it
+            runner.PLANNED[run_dir] = runner.plan(config, registry())
+        else:
+            validate_run(config, registry(), ignore=("hydra",))
     except ConfigError as err:
         print(f"config error: {err}", file=sys.stderr)
         sys.exit(2)

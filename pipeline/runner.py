@@ -48,6 +48,11 @@ class Plan:
     forced: frozenset[str]
 
 
+# plans that the run-start check (pipeline.config.check_run_config) made before Hydra's job
+# machinery, by the run dir they are for: that run's job uses its plan
+PLANNED: dict[str, Plan] = {}
+
+
 def stage_inputs(stage: Stage, cfg: Any) -> tuple[str, ...]:
     """A stage's inputs; a callable ``inputs`` is evaluated on its validated config."""
     return tuple(stage.inputs(cfg)) if callable(stage.inputs) else tuple(stage.inputs)
@@ -61,8 +66,8 @@ def _as_list(value: Any) -> list[str]:
 
 def plan(cfg: DictConfig, stages: Mapping[str, Stage]) -> Plan:
     """Validate ``target``, every needed stage config, ``force``, ``runtime`` and
-    ``tracking``; no side effects."""
-    validate_run(cfg, stages)
+    ``tracking``; no side effects. ``cfg`` may hold Hydra's node (a run's start)."""
+    validate_run(cfg, stages, ignore=("hydra",))
     order: list[str] = []
     configs: dict[str, Any] = {}
     inputs: dict[str, tuple[str, ...]] = {}
@@ -184,7 +189,8 @@ def run(cfg: DictConfig, experiment: str, invocation: Invocation | None = None) 
     timing table and where the report is."""
     inv = invocation or Invocation(experiment)
     stages = registry()
-    p = plan(cfg, stages)
+    p = PLANNED.pop(str(inv.run_dir), None) if inv.run_dir else None
+    p = p or plan(cfg, stages)
     store = Store(cfg.paths.data, verify=cfg.get("verify", "quick"))
     tracker = Tracker(p.tracking, cfg.paths.outputs, cfg.paths.data, inv)
     results: dict[str, Result] = {}

@@ -9,8 +9,8 @@ from dataclasses import dataclass
 import pytest
 from omegaconf import OmegaConf
 
-from pipeline import runner
-from pipeline.config import param
+from pipeline import runner, stage
+from pipeline.config import check_run_config, param
 from pipeline.errors import ConfigError
 from pipeline.provenance import Invocation, overrides_hash
 from pipeline.stage import Stage
@@ -96,6 +96,24 @@ def test_bad_config_fails_before_any_work(fake, over, message):
     with pytest.raises(ConfigError, match=message):
         runner.run(cfg(**over), "exp")
     assert not (tmp / "data").exists() and not (tmp / "out").exists()
+
+
+def test_the_run_start_check_plans_a_run_before_hydra_makes_its_dir_and_the_job_uses_that_plan(
+        fake, monkeypatch, capsys):
+    cfg, tmp = fake
+    monkeypatch.setattr(stage, "registry", lambda: STAGES)
+    run_dir = tmp / "out" / "runs" / "r1"
+    hydra = {"hydra": {"run": {"dir": str(run_dir)}}}
+    with pytest.raises(SystemExit) as exited:
+        check_run_config().on_run_start(config=cfg(c={"value": -1.0}, **hydra))
+    assert exited.value.code == 2
+    assert capsys.readouterr().err.startswith("config error: c.value: must be >= 0")
+    assert not (tmp / "out").exists() and str(run_dir) not in runner.PLANNED
+    check_run_config().on_run_start(config=cfg(**hydra))
+    assert runner.PLANNED[str(run_dir)].order == ["a", "b", "c", "d"]
+    monkeypatch.setattr(runner, "plan", lambda *a: pytest.fail("the job planned the run again"))
+    assert computed(runner.run(cfg(), "exp", Invocation("exp", run_dir=run_dir))) == ["a", "b", "c", "d"]
+    assert str(run_dir) not in runner.PLANNED
 
 
 def test_timing_table_and_report_path_are_printed(fake, capsys):
