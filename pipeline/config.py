@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import Container, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from pipeline.codehash import code_hash, module_file
@@ -206,6 +206,66 @@ def _source(raw: Any, key: str) -> str:
     return f" (set by {found.group(1)})" if found else ""
 
 
+# an interpolation that is one reference: ${a.b.c}, or relative: ${.b}, ${..a.b}
+_REFERENCE = re.compile(r"\$\{(\.*)([A-Za-z_][\w-]*(?:\.[A-Za-z_][\w-]*)*)\}")
+_MAX_DEPTH = 16  # references through references
+
+
+class _Grammar(Exception):
+    """An interpolation only OmegaConf's grammar may resolve."""
+
+
+def _raw_at(root: Container, path: tuple[str, ...]) -> Any:
+    """The unresolved value at ``path`` of ``root`` (a container as a plain tree)."""
+    node: Any = root
+    for part in path:
+        if not isinstance(node, DictConfig) or (node := node._get_node(part)) is None:
+            raise _Grammar
+    if OmegaConf.is_config(node) and not node._is_interpolation():
+        return OmegaConf.to_container(node, resolve=False)
+    value = node._value()
+    if value == "???":  # missing: OmegaConf's error
+        raise _Grammar
+    return value
+
+
+def _substitute(value: Any, path: tuple[Any, ...], root: Container, depth: int = 0) -> Any:
+    """``value`` (the unresolved tree at ``path`` of ``root``) with its references resolved."""
+    if isinstance(value, dict):
+        return {k: _substitute(v, (*path, k), root, depth) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_substitute(v, (*path, i), root, depth) for i, v in enumerate(value)]
+    if isinstance(value, str) and "${" in value:
+        found = _REFERENCE.fullmatch(value)
+        ups = len(found.group(1)) - 1 if found else 0  # ${.b}: the container of the value
+        if found is None or depth >= _MAX_DEPTH or ups >= len(path):
+            raise _Grammar
+        base = path[:len(path) - 1 - ups] if found.group(1) else ()
+        target = (*base, *found.group(2).split("."))
+        return _substitute(_raw_at(root, target), target, root, depth + 1)
+    return value
+
+
+def _resolved(node: Container) -> Any:
+    """``OmegaConf.to_container(node, resolve=True)``. Where every interpolation in an
+    untyped ``node`` is a reference (``${a.b}``, ``${.b}``: every stage config's case),
+    each is looked up in the unresolved tree instead, without OmegaConf's interpolation
+    grammar (an ANTLR parse per interpolation: most of a cached run's validation).
+    Anything else (a resolver such as ``${oc.env:...}``, text around a reference, a
+    missing target, a typed node) goes through OmegaConf."""
+    if node._metadata.object_type in (None, dict, list):
+        path: list[Any] = []
+        at: Any = node
+        while (parent := at._get_parent()) is not None:
+            path.insert(0, at._key())
+            at = parent
+        try:
+            return _substitute(OmegaConf.to_container(node, resolve=False), tuple(path), at)
+        except _Grammar:
+            pass
+    return OmegaConf.to_container(node, resolve=True)
+
+
 class _Unsure(Exception):
     """A value the direct conversion cannot vouch for: OmegaConf's structured merge decides."""
 
@@ -364,7 +424,7 @@ def validate(schema: type[T], node: DictConfig | Mapping[str, Any] | None, key: 
 
     try:
         # resolve against the full tree before detaching
-        plain = OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else node
+        plain = _resolved(node) if OmegaConf.is_config(node) else node
         try:
             obj = _convert(schema, plain, objects=True)
         except _Unsure:
