@@ -9,7 +9,8 @@ cached <= 1.0 s, config error and --cfg job <= 0.6 s median wall on the 2-core m
 The store is filled once (untimed) if it is not yet complete; every timed run must then
 find all stages cached. Commands run interleaved, round by round, so that a change in the
 machine's load hits all of them alike. ``--against`` times the same commands of another
-checkout (with its own ``.venv`` and its own temporary store) in the same rounds.
+checkout (with its own ``.venv`` and outputs) in the same rounds, on the same store: keys
+follow the code, so the two checkouts' entries live side by side in it.
 """
 
 from __future__ import annotations
@@ -73,7 +74,7 @@ def main() -> None:
     if args.against:
         other = args.against.resolve()
         checkouts[f" [{other.name}]"] = _commands(other, str(other / ".venv" / "bin" / "python"),
-                                                  args.experiment, tmp / "other-data", tmp / "other-outputs")
+                                                  args.experiment, data, tmp / "other-outputs")
     commands = {name + label: spec for label, specs in checkouts.items() for name, spec in specs.items()}
     walls: dict[str, list[float]] = {name: [] for name in commands}
     for _ in range(args.rounds):
