@@ -54,8 +54,8 @@ hydra:
   job:
     name: dwell
   callbacks:
-    check_run_config:   # paths and top-level keys, before Hydra creates its run dir
-      _target_: pipeline.config.check_run_config
+    check_run:          # the whole run (a sweep: its top-level keys), before Hydra creates its run dir
+      _target_: pipeline.callbacks.RunCheck
     run_dir:
       _target_: pipeline.callbacks.RunDirGuard
     tracking:

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -10,6 +14,45 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
 log = logging.getLogger("dwell.sweep")
+
+
+class RunCheck(Callback):
+    """Validate a run before Hydra creates its run or sweep directory under
+    ``paths.outputs`` (listed first in ``hydra.callbacks``): a bad value is then one line
+    and exit 2, as ``pipeline.__main__`` reports a config error, not a traceback from
+    ``mkdir``, and nothing is left behind. A single run is planned whole here
+    (``runner.plan``: every stage config), so that a config error exits before Hydra's job
+    machinery (copies of the config, YAML files, logging); its job takes that plan
+    (``runner.PLANNED``, by run dir) instead of validating again. A sweep's top-level keys
+    are checked here and each job plans itself. Hydra turns an exception raised in a
+    callback into a warning, so the check exits itself (any other error is raised again
+    by the job)."""
+
+    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+        from pipeline import runner
+        from pipeline.stage import registry
+
+        run_dir = os.path.abspath(str(config.hydra.run.dir))  # as Hydra's run_job makes it
+        with _exit_on_config_error():
+            runner.PLANNED[run_dir] = runner.plan(config, registry())
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        from pipeline.config import validate_run
+        from pipeline.stage import registry
+
+        with _exit_on_config_error():
+            validate_run(config, registry(), ignore=("hydra",))
+
+
+@contextlib.contextmanager
+def _exit_on_config_error() -> Iterator[None]:
+    from pipeline.errors import ConfigError
+
+    try:
+        yield
+    except ConfigError as err:
+        print(f"config error: {err}", file=sys.stderr)
+        sys.exit(2)
 
 
 class RunDirGuard(Callback):

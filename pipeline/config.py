@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-from omegaconf import Container, DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from pipeline.codehash import code_hash, module_file
@@ -206,66 +206,6 @@ def _source(raw: Any, key: str) -> str:
     return f" (set by {found.group(1)})" if found else ""
 
 
-# an interpolation that is one reference: ${a.b.c}, or relative: ${.b}, ${..a.b}
-_REFERENCE = re.compile(r"\$\{(\.*)([A-Za-z_][\w-]*(?:\.[A-Za-z_][\w-]*)*)\}")
-_MAX_DEPTH = 16  # references through references
-
-
-class _Grammar(Exception):
-    """An interpolation only OmegaConf's grammar may resolve."""
-
-
-def _raw_at(root: Container, path: tuple[str, ...]) -> Any:
-    """The unresolved value at ``path`` of ``root`` (a container as a plain tree)."""
-    node: Any = root
-    for part in path:
-        if not isinstance(node, DictConfig) or (node := node._get_node(part)) is None:
-            raise _Grammar
-    if OmegaConf.is_config(node) and not node._is_interpolation():
-        return OmegaConf.to_container(node, resolve=False)
-    value = node._value()
-    if value == "???":  # missing: OmegaConf's error
-        raise _Grammar
-    return value
-
-
-def _substitute(value: Any, path: tuple[Any, ...], root: Container, depth: int = 0) -> Any:
-    """``value`` (the unresolved tree at ``path`` of ``root``) with its references resolved."""
-    if isinstance(value, dict):
-        return {k: _substitute(v, (*path, k), root, depth) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_substitute(v, (*path, i), root, depth) for i, v in enumerate(value)]
-    if isinstance(value, str) and "${" in value:
-        found = _REFERENCE.fullmatch(value)
-        ups = len(found.group(1)) - 1 if found else 0  # ${.b}: the container of the value
-        if found is None or depth >= _MAX_DEPTH or ups >= len(path):
-            raise _Grammar
-        base = path[:len(path) - 1 - ups] if found.group(1) else ()
-        target = (*base, *found.group(2).split("."))
-        return _substitute(_raw_at(root, target), target, root, depth + 1)
-    return value
-
-
-def _resolved(node: Container) -> Any:
-    """``OmegaConf.to_container(node, resolve=True)``. Where every interpolation in an
-    untyped ``node`` is a reference (``${a.b}``, ``${.b}``: every stage config's case),
-    each is looked up in the unresolved tree instead, without OmegaConf's interpolation
-    grammar (an ANTLR parse per interpolation: most of a cached run's validation).
-    Anything else (a resolver such as ``${oc.env:...}``, text around a reference, a
-    missing target, a typed node) goes through OmegaConf."""
-    if node._metadata.object_type in (None, dict, list):
-        path: list[Any] = []
-        at: Any = node
-        while (parent := at._get_parent()) is not None:
-            path.insert(0, at._key())
-            at = parent
-        try:
-            return _substitute(OmegaConf.to_container(node, resolve=False), tuple(path), at)
-        except _Grammar:
-            pass
-    return OmegaConf.to_container(node, resolve=True)
-
-
 class _Unsure(Exception):
     """A value the direct conversion cannot vouch for: OmegaConf's structured merge decides."""
 
@@ -424,7 +364,7 @@ def validate(schema: type[T], node: DictConfig | Mapping[str, Any] | None, key: 
 
     try:
         # resolve against the full tree before detaching
-        plain = _resolved(node) if OmegaConf.is_config(node) else node
+        plain = OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else node
         try:
             obj = _convert(schema, plain, objects=True)
         except _Unsure:
@@ -565,39 +505,29 @@ class MonteCarloConfig:
 
 def check_run_config() -> Any:
     """The Hydra callback (``hydra.callbacks`` in ``conf/config.yaml``, listed first) that
-    validates a run before Hydra creates its run or sweep directory under
-    ``paths.outputs``: a bad value is then one line and exit 2, as ``pipeline.__main__``
-    reports a :class:`ConfigError`, not a traceback from ``mkdir``, and nothing is left
-    behind. A single run is planned whole here (``runner.plan``: every stage config), so
-    that a config error exits before Hydra's job machinery (copies of the config, YAML
-    files, logging); its job takes that plan (``runner.PLANNED``) instead of validating
-    again. A sweep's top-level keys are checked here and each job plans itself. Hydra
-    turns an exception raised in a callback into a warning, so the check exits itself
-    (any other error is raised again by the job). (A factory, so that importing this
-    module, which every stage schema does, does not import Hydra.)"""
+    checks the top-level keys (:func:`validate_run`) before Hydra creates its run or sweep
+    directory under ``paths.outputs``: a bad path is then one line and exit 2, as
+    ``pipeline.__main__`` reports a :class:`ConfigError`, not a traceback from ``mkdir``,
+    and nothing is left behind. Hydra turns an exception raised in a callback into a
+    warning, so the check exits itself. (A factory, so that importing this module, which
+    every stage schema does, does not import Hydra.)"""
     from hydra.experimental.callback import Callback
 
     class CheckRunConfig(Callback):
         def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
-            _check_composed(config, whole_run=True)
+            _check_composed(config)
 
         def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
-            _check_composed(config, whole_run=False)
+            _check_composed(config)
 
     return CheckRunConfig()
 
 
-def _check_composed(config: DictConfig, whole_run: bool) -> None:
+def _check_composed(config: DictConfig) -> None:
     from pipeline.stage import registry
 
     try:
-        if whole_run:
-            from pipeline import runner
-
-            run_dir = os.path.abspath(str(config.hydra.run.dir))  # as Hydra's run_job makes it
-            runner.PLANNED[run_dir] = runner.plan(config, registry())
-        else:
-            validate_run(config, registry(), ignore=("hydra",))
+        validate_run(config, registry(), ignore=("hydra",))
     except ConfigError as err:
         print(f"config error: {err}", file=sys.stderr)
         sys.exit(2)

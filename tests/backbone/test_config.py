@@ -275,31 +275,3 @@ def test_stage_rules_that_held_are_not_checked_again_for_the_same_config_and_cod
     monkeypatch.setattr(config, "available_memory", lambda: 1.0)  # the memory check always runs
     with pytest.raises(ConfigError, match="of memory, more than the 1 B available"):
         validate(schema, node, "relay_explorer", memo=True)
-
-
-PRESETS = sorted(p.stem for p in (PROJECT_ROOT / "conf" / "experiment").glob("*.yaml"))
-
-
-@pytest.mark.parametrize("experiment", PRESETS)
-def test_references_resolve_as_omegaconf_resolves_them_without_its_grammar(experiment, monkeypatch):
-    """validate() resolves a node whose interpolations are all references (``${a.b}``,
-    ``${.b}``) itself (_resolved): for every node of every preset it gives what
-    OmegaConf's resolution gives, and for every stage node it never parses an
-    interpolation with OmegaConf's grammar."""
-    import omegaconf.base
-
-    with initialize_config_dir(str(PROJECT_ROOT / "conf"), version_base="1.3"):
-        cfg = compose("config", overrides=[f"experiment={experiment}"])
-    nodes = [k for k in cfg if OmegaConf.is_config(cfg._get_node(k))]
-    expected = {k: OmegaConf.to_container(cfg[k], resolve=True) for k in nodes}
-    assert {k: config._resolved(cfg[k]) for k in nodes} == expected
-    monkeypatch.setattr(omegaconf.base, "parse", lambda *a, **k: pytest.fail("parsed an interpolation"))
-    assert {n: config._resolved(cfg[n]) for n in registry()} == {n: expected[n] for n in registry()}
-
-
-def test_an_interpolation_only_omegaconf_resolves_goes_through_omegaconf():
-    cfg = OmegaConf.create({"a": {"x": 1, "up": "${..b}", "env": "${oc.env:DWELL_TEST_UNSET,7}",
-                                  "text": "n=${a.x}", "rel": "${.x}"}, "b": [1, "${a.x}"]})
-    assert config._resolved(cfg.a) == {"x": 1, "up": [1, 1], "env": "7", "text": "n=1", "rel": 1}
-    with pytest.raises(Exception, match="nope"):
-        config._resolved(OmegaConf.create({"a": {"bad": "${nope.x}"}}).a)

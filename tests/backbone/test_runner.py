@@ -10,7 +10,8 @@ import pytest
 from omegaconf import OmegaConf
 
 from pipeline import runner, stage
-from pipeline.config import check_run_config, param
+from pipeline.callbacks import RunCheck
+from pipeline.config import param
 from pipeline.errors import ConfigError
 from pipeline.provenance import Invocation, overrides_hash
 from pipeline.stage import Stage
@@ -105,11 +106,11 @@ def test_the_run_start_check_plans_a_run_before_hydra_makes_its_dir_and_the_job_
     run_dir = tmp / "out" / "runs" / "r1"
     hydra = {"hydra": {"run": {"dir": str(run_dir)}}}
     with pytest.raises(SystemExit) as exited:
-        check_run_config().on_run_start(config=cfg(c={"value": -1.0}, **hydra))
+        RunCheck().on_run_start(config=cfg(c={"value": -1.0}, **hydra))
     assert exited.value.code == 2
     assert capsys.readouterr().err.startswith("config error: c.value: must be >= 0")
     assert not (tmp / "out").exists() and str(run_dir) not in runner.PLANNED
-    check_run_config().on_run_start(config=cfg(**hydra))
+    RunCheck().on_run_start(config=cfg(**hydra))
     assert runner.PLANNED[str(run_dir)].order == ["a", "b", "c", "d"]
     monkeypatch.setattr(runner, "plan", lambda *a: pytest.fail("the job planned the run again"))
     assert computed(runner.run(cfg(), "exp", Invocation("exp", run_dir=run_dir))) == ["a", "b", "c", "d"]
