@@ -19,9 +19,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from omegaconf import DictConfig, ListConfig
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from pipeline import console, provenance
+from pipeline import console, provenance, references
 from pipeline import runtime as rt
 from pipeline.config import to_plain, validate, validate_run
 from pipeline.errors import ConfigError
@@ -48,7 +48,7 @@ class Plan:
     forced: frozenset[str]
 
 
-# plans that the run-start check (pipeline.config.check_run_config) made before Hydra's job
+# plans that the run-start check (pipeline.callbacks.RunCheck) made before Hydra's job
 # machinery, by the run dir they are for: that run's job uses its plan
 PLANNED: dict[str, Plan] = {}
 
@@ -62,6 +62,20 @@ def _as_list(value: Any) -> list[str]:
     if isinstance(value, (list, tuple, ListConfig)):
         return [str(v) for v in value]
     return [str(value)]
+
+
+def _validate_stage(schema: type, node: Any, key: str) -> Any:
+    """``validate(..., memo=True)`` of a stage config, on the node resolved without
+    OmegaConf's grammar where it is all references (:mod:`pipeline.references`). A
+    rejected value is validated again on the node itself, whose message names the source
+    key of an interpolated value."""
+    plain = references.resolved(node) if OmegaConf.is_config(node) else None
+    if plain is None:
+        return validate(schema, node, key, memo=True)
+    try:
+        return validate(schema, plain, key, memo=True)
+    except ConfigError:
+        return validate(schema, node, key, memo=True)
 
 
 def plan(cfg: DictConfig, stages: Mapping[str, Stage]) -> Plan:
@@ -81,7 +95,7 @@ def plan(cfg: DictConfig, stages: Mapping[str, Stage]) -> Plan:
         if name in visiting:
             raise ConfigError(f"{via}: stage graph has a cycle through {name!r}")
         visiting.add(name)
-        configs[name] = validate(stages[name].schema, cfg.get(name), name, memo=True)
+        configs[name] = _validate_stage(stages[name].schema, cfg.get(name), name)
         inputs[name] = stage_inputs(stages[name], configs[name])
         for dep in inputs[name]:
             visit(dep, f"{name}.inputs")
