@@ -8,9 +8,10 @@ cached <= 1.0 s, config error and --cfg job <= 0.6 s median wall on the 2-core m
 
 The store is filled once (untimed) if it is not yet complete; every timed run must then
 find all stages cached. Commands run interleaved, round by round, so that a change in the
-machine's load hits all of them alike. ``--against`` times the same commands of another
-checkout (with its own ``.venv`` and outputs) in the same rounds, on the same store: keys
-follow the code, so the two checkouts' entries live side by side in it.
+machine's load hits all of them alike; the median CPU seconds (user + system) printed
+beside each wall median are much less sensitive to the load. ``--against`` times the same
+commands of another checkout (with its own ``.venv`` and outputs) in the same rounds, on
+the same store: keys follow the code, so the two checkouts' entries live side by side.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -29,13 +31,20 @@ ROOT = Path(__file__).resolve().parents[1]
 GOALS = {"cached run": 1.0, "config error": 0.6, "--cfg job": 0.6}
 
 
-def _wall(cmd: list[str], expect: int, cwd: Path = ROOT) -> float:
-    t0 = time.perf_counter()
+def _cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _wall(cmd: list[str], expect: int, cwd: Path = ROOT) -> tuple[float, float]:
+    """(wall, CPU) seconds of one run of ``cmd`` (CPU: user + system of the process and its
+    children, which a loaded machine inflates far less than the wall time)."""
+    t0, c0 = time.perf_counter(), _cpu()
     res = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, _cpu() - c0
     if res.returncode != expect:
         raise SystemExit(f"{' '.join(cmd)}: exit {res.returncode} (expected {expect})\n{res.stderr[-2000:]}")
-    return wall
+    return wall, cpu
 
 
 def _all_cached(outputs: Path) -> bool:
@@ -77,12 +86,15 @@ def main() -> None:
                                                   args.experiment, data, tmp / "other-outputs")
     commands = {name + label: spec for label, specs in checkouts.items() for name, spec in specs.items()}
     walls: dict[str, list[float]] = {name: [] for name in commands}
+    cpus: dict[str, list[float]] = {name: [] for name in commands}
     for _ in range(args.rounds):
         for name, (cmd, expect, cwd) in commands.items():
-            walls[name].append(_wall(cmd, expect, cwd))
+            wall, cpu = _wall(cmd, expect, cwd)
+            walls[name].append(wall)
+            cpus[name].append(cpu)
     load = " ".join(f"{x:.1f}" for x in os.getloadavg())
     print(f"{args.experiment} preset, {args.rounds} rounds, {os.cpu_count()} CPUs, load average {load}")
-    print(f"{'command':36s} {'median_s':>9s} {'min_s':>7s} {'max_s':>7s} {'x hydra':>8s}  goal")
+    print(f"{'command':36s} {'median_s':>9s} {'min_s':>7s} {'max_s':>7s} {'x hydra':>8s} {'cpu_s':>6s}  goal")
     for label in checkouts:
         hydra = statistics.median(walls['python -c "import hydra"' + label])
         for name in checkouts[label]:
@@ -90,7 +102,8 @@ def main() -> None:
             goal, median = GOALS.get(name) if not label else None, statistics.median(values)
             verdict = "" if goal is None else f"<= {goal:.1f} s: {'met' if median <= goal else 'NOT met'}"
             spread = f"{min(values):7.3f} {max(values):7.3f}"
-            print(f"{name + label:36s} {median:9.3f} {spread} {median / hydra:8.2f}  {verdict}")
+            cpu = statistics.median(cpus[name + label])
+            print(f"{name + label:36s} {median:9.3f} {spread} {median / hydra:8.2f} {cpu:6.2f}  {verdict}")
 
 
 if __name__ == "__main__":
