@@ -19,9 +19,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from omegaconf import DictConfig, ListConfig
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from pipeline import console, provenance
+from pipeline import console, provenance, references
 from pipeline import runtime as rt
 from pipeline.config import to_plain, validate, validate_run
 from pipeline.errors import ConfigError
@@ -48,6 +48,11 @@ class Plan:
     forced: frozenset[str]
 
 
+# plans that the run-start check (pipeline.callbacks.RunCheck) made before Hydra's job
+# machinery, by the run dir they are for: that run's job uses its plan
+PLANNED: dict[str, Plan] = {}
+
+
 def stage_inputs(stage: Stage, cfg: Any) -> tuple[str, ...]:
     """A stage's inputs; a callable ``inputs`` is evaluated on its validated config."""
     return tuple(stage.inputs(cfg)) if callable(stage.inputs) else tuple(stage.inputs)
@@ -59,10 +64,24 @@ def _as_list(value: Any) -> list[str]:
     return [str(value)]
 
 
+def _validate_stage(schema: type, node: Any, key: str) -> Any:
+    """``validate(..., memo=True)`` of a stage config, on the node resolved without
+    OmegaConf's grammar where it is all references (:mod:`pipeline.references`). A
+    rejected value is validated again on the node itself, whose message names the source
+    key of an interpolated value."""
+    plain = references.resolved(node) if OmegaConf.is_config(node) else None
+    if plain is None:
+        return validate(schema, node, key, memo=True)
+    try:
+        return validate(schema, plain, key, memo=True)
+    except ConfigError:
+        return validate(schema, node, key, memo=True)
+
+
 def plan(cfg: DictConfig, stages: Mapping[str, Stage]) -> Plan:
     """Validate ``target``, every needed stage config, ``force``, ``runtime`` and
-    ``tracking``; no side effects."""
-    validate_run(cfg, stages)
+    ``tracking``; no side effects. ``cfg`` may hold Hydra's node (a run's start)."""
+    validate_run(cfg, stages, ignore=("hydra",))
     order: list[str] = []
     configs: dict[str, Any] = {}
     inputs: dict[str, tuple[str, ...]] = {}
@@ -76,7 +95,7 @@ def plan(cfg: DictConfig, stages: Mapping[str, Stage]) -> Plan:
         if name in visiting:
             raise ConfigError(f"{via}: stage graph has a cycle through {name!r}")
         visiting.add(name)
-        configs[name] = validate(stages[name].schema, cfg.get(name), name, memo=True)
+        configs[name] = _validate_stage(stages[name].schema, cfg.get(name), name)
         inputs[name] = stage_inputs(stages[name], configs[name])
         for dep in inputs[name]:
             visit(dep, f"{name}.inputs")
@@ -184,7 +203,8 @@ def run(cfg: DictConfig, experiment: str, invocation: Invocation | None = None) 
     timing table and where the report is."""
     inv = invocation or Invocation(experiment)
     stages = registry()
-    p = plan(cfg, stages)
+    p = PLANNED.pop(str(inv.run_dir), None) if inv.run_dir else None
+    p = p or plan(cfg, stages)
     store = Store(cfg.paths.data, verify=cfg.get("verify", "quick"))
     tracker = Tracker(p.tracking, cfg.paths.outputs, cfg.paths.data, inv)
     results: dict[str, Result] = {}
