@@ -18,7 +18,7 @@ Any failure becomes one :class:`ConfigError` whose message is a single line nami
 the full dotted key (and, for a value interpolated from elsewhere, its source key).
 The top-level keys (seed, target, ``paths.*``: writable or creatable directories, not
 the project root) are checked by ``runner.plan`` and, before Hydra creates its run
-directory, by the :func:`check_run_config` callback.
+directory, by the ``pipeline.callbacks.RunCheck`` callback.
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ import json
 import math
 import os
 import re
-import sys
 import types
 import typing
 from collections.abc import Iterable, Iterator, Mapping
@@ -501,33 +500,3 @@ class MonteCarloConfig:
 
     draws: int = param(1000, ge=1, le=100_000, doc="number of draws; draw 0 is the recorded run "
                        "(time and memory grow linearly: the paper preset uses 1000)")
-
-
-def check_run_config() -> Any:
-    """The Hydra callback (``hydra.callbacks`` in ``conf/config.yaml``, listed first) that
-    checks the top-level keys (:func:`validate_run`) before Hydra creates its run or sweep
-    directory under ``paths.outputs``: a bad path is then one line and exit 2, as
-    ``pipeline.__main__`` reports a :class:`ConfigError`, not a traceback from ``mkdir``,
-    and nothing is left behind. Hydra turns an exception raised in a callback into a
-    warning, so the check exits itself. (A factory, so that importing this module, which
-    every stage schema does, does not import Hydra.)"""
-    from hydra.experimental.callback import Callback
-
-    class CheckRunConfig(Callback):
-        def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
-            _check_composed(config)
-
-        def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
-            _check_composed(config)
-
-    return CheckRunConfig()
-
-
-def _check_composed(config: DictConfig) -> None:
-    from pipeline.stage import registry
-
-    try:
-        validate_run(config, registry(), ignore=("hydra",))
-    except ConfigError as err:
-        print(f"config error: {err}", file=sys.stderr)
-        sys.exit(2)
