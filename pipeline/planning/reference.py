@@ -8,7 +8,7 @@ raised-cosine (Hann) kernel of width ``smoothing_s``: the result is continuous w
 |v_d2'| <= (largest jump) * (kernel peak) = 2 omega_max * 2 / smoothing_s, so the reference
 satisfies Assumption 3.5. The heading equals the planned one outside the kernel windows
 (a symmetric kernel keeps linear functions), and q_d is integrated from it by (3-6) with
-Simpson's rule, exactly as :func:`pipeline.sim.nonholonomic.exploration_reference` does for
+Simpson's rule, exactly as :func:`pipeline.sim.tour.exploration_reference` does for
 the hand-built tour.
 """
 
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.sim.nonholonomic import Reference
+from pipeline.sim.tour import Reference
 
 
 def hann(width: float, step: float) -> np.ndarray:

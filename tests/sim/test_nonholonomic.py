@@ -8,6 +8,13 @@ import pytest
 from pipeline.sim import nonholonomic as nh
 from pipeline.sim.bounds_ch3 import BoundParams, max_dwell
 from pipeline.sim.disturbance import sinusoid_disturbance
+from pipeline.sim.tour import (
+    exploration_reference,
+    region_membership,
+    tour_reference,
+    tour_schedule,
+    tour_waypoints,
+)
 from pipeline.sim.unicycle import unicycle_rhs
 
 WP = np.array([[0.0, 0.0], [3.0, 0.0], [6.0, 0.0], [4.5, 2.6], [1.5, 2.6]])
@@ -21,7 +28,7 @@ BOX = nh.ProjectionBox(lo=np.array([-2.0, -2.0, -2 * np.pi]), hi=np.array([8.0, 
 
 @pytest.fixture(scope="module")
 def ref():
-    return nh.exploration_reference(WP, speed=0.5, omega_peak=1.5, laps=1.0, h=0.01)
+    return exploration_reference(WP, speed=0.5, omega_peak=1.5, laps=1.0, h=0.01)
 
 
 def run(ref, radius=0.8, fill=1.0, draws=1, seed=0, offset=(0.05, -0.05, 0.05)):
@@ -106,7 +113,7 @@ def test_reference_solves_3_6_and_visits_every_region(ref):
     vmid = (ref.v_d[1:] + ref.v_d[:-1]) / 2
     np.testing.assert_allclose(dq, unicycle_rhs(mid, vmid), atol=2e-3)
     np.testing.assert_allclose(ref.q_d[-1, :2], ref.q_d[0, :2], atol=2e-3)  # a closed tour
-    inside, j = nh.region_membership(ref.q_d[:, 0], ref.q_d[:, 1], WP, 0.8)
+    inside, j = region_membership(ref.q_d[:, 0], ref.q_d[:, 1], WP, 0.8)
     assert inside[0] and set(j[inside]) == set(range(5))
     arrivals = np.count_nonzero(np.diff(inside.astype(int)) == 1)
     assert arrivals == 5
@@ -169,7 +176,7 @@ def test_projection_keeps_the_estimate_in_the_known_set(ref):
 
 def test_a_u_turn_in_the_tour_is_rejected():
     with pytest.raises(ValueError, match="U-turn"):
-        nh.tour_schedule(np.array([[0.0, 0.0], [3.0, 0.0], [6.0, 0.0]])[[0, 1, 2, 1]], 0.5, 1.5)
+        tour_schedule(np.array([[0.0, 0.0], [3.0, 0.0], [6.0, 0.0]])[[0, 1, 2, 1]], 0.5, 1.5)
 
 
 @pytest.mark.parametrize("landmarks, order", [
@@ -177,8 +184,8 @@ def test_a_u_turn_in_the_tour_is_rejected():
     (np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [2.0, 1.5], [0.0, 4.0]]), [0, 1, 2, 3, 4]),  # a right turn
 ])
 def test_the_tour_passes_each_landmark_at_the_offset_on_its_left(landmarks, order):
-    ref = nh.tour_reference(landmarks, order=order, pass_offset_m=0.5, speed=0.6, omega_peak=1.5,
-                            alpha_peak=4.0, laps=1.0, h=0.005)
+    ref = tour_reference(landmarks, order=order, pass_offset_m=0.5, speed=0.6, omega_peak=1.5,
+                         alpha_peak=4.0, laps=1.0, h=0.005)
     xy, heading = ref.q_d[:, :2], ref.q_d[:, 2]
     # Assumption 3.5 with the stated peaks, also across the slight bend at the paper's landmark 2
     assert np.abs(ref.v_d[:, 1]).max() <= 1.5 + 1e-12 and np.abs(ref.dv_d[:, 1]).max() <= 4.0 + 1e-9
@@ -191,7 +198,7 @@ def test_the_tour_passes_each_landmark_at_the_offset_on_its_left(landmarks, orde
 
 
 def test_a_zero_pass_offset_keeps_the_landmarks_as_corners():
-    np.testing.assert_array_equal(nh.tour_waypoints(WP, [0, 2, 3], 0.0, 0.5, 1.5), WP[[0, 2, 3]])
+    np.testing.assert_array_equal(tour_waypoints(WP, [0, 2, 3], 0.0, 0.5, 1.5), WP[[0, 2, 3]])
 
 
 @dataclasses.dataclass

@@ -18,6 +18,7 @@ from pipeline.planning.world import Raster, World, covered, problems, sweep_ceil
 from pipeline.sim import nonholonomic as nh
 from pipeline.sim.bounds_ch3 import BoundParams
 from pipeline.sim.disturbance import sinusoid_disturbance
+from pipeline.sim.tour import Reference, exploration_reference
 
 WP = np.array([[0.0, 0.0], [3.0, 0.0], [6.0, 0.0], [4.5, 2.6], [1.5, 2.6]])
 DBAR = np.array([0.01, 0.01, 0.01])
@@ -55,14 +56,14 @@ ERROR0 = np.array([0.05, -0.05, 0.05])
 AREA = [[-1.5, -1.5], [7.5, -1.5], [7.5, 4.1], [-1.5, 4.1]]
 
 
-def loop(ref: nh.Reference, draws: int) -> nh.LoopResult:
+def loop(ref: Reference, draws: int) -> nh.LoopResult:
     dist = sinusoid_disturbance(np.random.default_rng(4), draws, 3, DBAR)
     return nh.simulate(ref, np.tile(ref.q_d[0] + ERROR0, (draws, 1)), CP, BP, nh.Plant(WP, 0.8, BOX), dist)
 
 
 @pytest.fixture(scope="module")
 def tour_run():
-    ref = nh.exploration_reference(WP, speed=0.5, omega_peak=1.5, laps=1.0, h=0.01)
+    ref = exploration_reference(WP, speed=0.5, omega_peak=1.5, laps=1.0, h=0.01)
     return ref, loop(ref, 8)
 
 

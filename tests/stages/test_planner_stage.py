@@ -18,7 +18,7 @@ from omegaconf import OmegaConf
 from pipeline.artifacts import load_npz
 from pipeline.config import validate
 from pipeline.errors import ConfigError
-from pipeline.sim import nonholonomic as nh
+from pipeline.sim.tour import region_membership
 from pipeline.stage import AUDIT_COLUMNS, StageContext
 from pipeline.stages.nonholonomic import compute as loop_compute
 from pipeline.stages.planner import build, compute, present
@@ -101,7 +101,7 @@ def test_plan_artifact_is_a_reference_the_loop_can_follow(smoke):
         [np.cos(ref.q_d[:, 2]) * ref.v_d[:, 0], np.sin(ref.q_d[:, 2]) * ref.v_d[:, 0], ref.v_d[:, 1]]
     )
     np.testing.assert_allclose(dq[2:-2], s_v[2:-2], atol=2e-3)  # (3-6)
-    inside, _ = nh.region_membership(
+    inside, _ = region_membership(
         ref.q_d[[0, -1], 0],
         ref.q_d[[0, -1], 1],
         np.asarray(cfg.loop.landmarks, float),

@@ -239,7 +239,7 @@ def test_several_seeds_get_a_mean_row_with_their_spread():
 
 def test_the_landmark_fraction_is_what_the_segmentation_mask_counts():
     """Along the tour's region passes, within one pixel column of the rendered mask."""
-    from pipeline.sim import nonholonomic as nh
+    from pipeline.sim.tour import region_membership
     from pipeline.vision import render as r
     from pipeline.vision import world as lw
 
@@ -248,7 +248,7 @@ def test_the_landmark_fraction_is_what_the_segmentation_mask_counts():
     spec, mount = lw.WorldSpec(landmarks=tuple(map(tuple, lm))), lw.Mount()
     cam = r.Camera(48, 48, 60.0, 0.05, 15.0)
     ref = compute.loop.desired_reference(cfg.loop, dt=0.2)
-    inside, region = nh.region_membership(ref.q_d[:, 0], ref.q_d[:, 1], lm, cfg.loop.region_radius)
+    inside, region = region_membership(ref.q_d[:, 0], ref.q_d[:, 1], lm, cfg.loop.region_radius)
     q, region = ref.q_d[inside][::3], region[inside][::3]
     shown = measure.landmark_fraction(q, lm[region], spec.pillar_half_width, spec.pillar_height, mount, cam)
     world = lw.Renderer(spec, cam, mount)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.sim import nonholonomic as nh
+from pipeline.sim import tour as exploration
 from pipeline.stages.landmarks.schema import LandmarksConfig, SetConfig
 from pipeline.vision import render as r
 from pipeline.vision import trajectories as tr
@@ -64,9 +64,9 @@ def tour_reference(cfg: LandmarksConfig) -> tuple[np.ndarray, np.ndarray]:
     """One lap of the exploration tour (3-6)-(3-9), as stage ``nonholonomic`` drives it, at
     the frame rate: times (M,) and poses (M, 3)."""
     t = cfg.tour
-    ref = nh.tour_reference(np.asarray(cfg.landmarks, float), order=t.order, pass_offset_m=t.pass_offset_m,
-                            speed=t.speed, omega_peak=t.omega_peak, alpha_peak=t.alpha_peak, laps=1.0,
-                            h=1.0 / cfg.frame_rate_hz)
+    ref = exploration.tour_reference(np.asarray(cfg.landmarks, float), order=t.order,
+                                     pass_offset_m=t.pass_offset_m, speed=t.speed, omega_peak=t.omega_peak,
+                                     alpha_peak=t.alpha_peak, laps=1.0, h=1.0 / cfg.frame_rate_hz)
     return ref.t[:-1], ref.q_d[:-1]  # the last sample closes the lap (the first again)
 
 

@@ -25,6 +25,7 @@ from pipeline.errors import DataError
 from pipeline.sim import bounds_ch3 as bnd
 from pipeline.sim import nonholonomic as nh
 from pipeline.sim.disturbance import SinusoidDisturbance, spawned_disturbance
+from pipeline.sim.tour import Reference, region_membership, tour_reference
 from pipeline.sim.unicycle import circle_reference, simulate_circle_tracking
 from pipeline.stage import StageContext
 from pipeline.stages.nonholonomic.params import bound_params, controller_params, plant
@@ -32,12 +33,12 @@ from pipeline.stages.nonholonomic.schema import NonholonomicConfig, SwitchedLoop
 
 NOT_CERTIFIABLE = "not certifiable"
 HOLD_TOL = 1e-4  # observed/bound may exceed 1 by this much (RK4 error where a bound is an equality)
-PLAN = "plan.npz"  # the planner stage's reference (PLANNER_CONTRACT: the fields of nh.Reference)
+PLAN = "plan.npz"  # the planner stage's reference (PLANNER_CONTRACT: the fields of Reference)
 
 
 # ----------------------------------------------------------------------------- build
 def desired_reference(cfg: SwitchedLoopConfig, dt: float | None = None, plan: Path | None = None
-                      ) -> nh.Reference:
+                      ) -> Reference:
     """The desired trajectory (3-6) on the loop's RK4 half-step grid: the landmark tour of
     ``cfg.reference``, or (``source: planned``) the planner's ``plan`` file."""
     h = (dt or cfg.dt) / 2
@@ -46,12 +47,12 @@ def desired_reference(cfg: SwitchedLoopConfig, dt: float | None = None, plan: Pa
             raise ValueError("reference.source = planned needs the planner's plan.npz")
         return planned_reference(plan, h, cfg)
     r = cfg.reference
-    return nh.tour_reference(np.asarray(cfg.landmarks, float), order=r.order, pass_offset_m=r.pass_offset_m,
-                             speed=r.speed, omega_peak=r.omega_peak, alpha_peak=r.alpha_peak, laps=r.laps,
-                             h=h)
+    return tour_reference(np.asarray(cfg.landmarks, float), order=r.order, pass_offset_m=r.pass_offset_m,
+                          speed=r.speed, omega_peak=r.omega_peak, alpha_peak=r.alpha_peak, laps=r.laps,
+                          h=h)
 
 
-def planned_reference(path: Path, h: float, cfg: SwitchedLoopConfig) -> nh.Reference:
+def planned_reference(path: Path, h: float, cfg: SwitchedLoopConfig) -> Reference:
     """The planner's Reference (``t, q_d, v_d, dv_d, h``); its step must be the loop's half step
     and its path must start in a feedback region (Assumption 3.3) and visit another."""
     z = load_npz(path)
@@ -61,9 +62,9 @@ def planned_reference(path: Path, h: float, cfg: SwitchedLoopConfig) -> nh.Refer
     if not np.isclose(float(z["h"]), h, rtol=1e-9, atol=0.0):
         raise DataError(f"{path}: step h = {float(z['h']):g} s, but the loop needs dt / 2 = {h:g} s "
                         "(interpolate nonholonomic.dt into the planner)")
-    ref = nh.Reference(t=z["t"], q_d=z["q_d"], v_d=z["v_d"], dv_d=z["dv_d"], h=float(z["h"]))
-    inside, _ = nh.region_membership(ref.q_d[:, 0], ref.q_d[:, 1], np.asarray(cfg.landmarks, float),
-                                     cfg.region_radius)
+    ref = Reference(t=z["t"], q_d=z["q_d"], v_d=z["v_d"], dv_d=z["dv_d"], h=float(z["h"]))
+    inside, _ = region_membership(ref.q_d[:, 0], ref.q_d[:, 1], np.asarray(cfg.landmarks, float),
+                                  cfg.region_radius)
     if not inside[0] or np.count_nonzero(np.diff(inside.astype(np.int8)) == 1) == 0:
         raise DataError(f"{path}: the planned path must start in a feedback region and enter another")
     return ref
@@ -82,8 +83,8 @@ def simulate(
     dt: float | None = None,
     record: int | None = 0,
     progress=lambda it: it,
-    reference: nh.Reference | None = None,
-) -> tuple[nh.Reference, nh.LoopResult, SinusoidDisturbance]:
+    reference: Reference | None = None,
+) -> tuple[Reference, nh.LoopResult, SinusoidDisturbance]:
     """The switched loop for ``draws`` disturbance draws (all starting from the same q(t_0)).
 
     ``reference`` replaces the config's tour (the planner certifies its plans this way); it

@@ -11,7 +11,7 @@ import pandas as pd
 from pipeline import plotting
 from pipeline.artifacts import load_npz, read_json, read_parquet
 from pipeline.sim import bounds_ch3 as bnd
-from pipeline.sim import nonholonomic as nh
+from pipeline.sim.tour import region_membership
 from pipeline.sim.unicycle import circle_errors
 from pipeline.stage import Section
 from pipeline.stages.nonholonomic.compute import (
@@ -99,7 +99,7 @@ def audit_rows(
     gaps = np.linalg.norm(centers[:, None] - centers[None], axis=-1)[np.triu_indices(len(centers), 1)]
     min_gap = float(gaps.min()) if gaps.size else float("inf")
     q0 = trace["q"][0]
-    start_in, _ = nh.region_membership(q0[0], q0[1], centers, cfg.region_radius)
+    start_in, _ = region_membership(q0[0], q0[1], centers, cfg.region_radius)
     broken = dwell[dwell["status"] == "violated"]
     uncert = dwell[dwell["status"] == NOT_CERTIFIABLE]
     loss_bad = broken[broken["equation"].str.startswith("(3-72)")]

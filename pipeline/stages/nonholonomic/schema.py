@@ -149,11 +149,11 @@ class SwitchedLoopConfig:
             yield "reference.pass_offset_m", (f"must be < region_radius = {self.region_radius:g}: the tour "
                                               "would never enter a feedback region")
             return
-        from pipeline.sim import nonholonomic as nh  # numpy only
+        from pipeline.sim.tour import tour_intervals  # numpy only
 
         try:
-            segments = nh.tour_intervals(self.landmarks, r.order, r.pass_offset_m, r.speed, r.omega_peak,
-                                         r.alpha_peak, r.laps, self.region_radius)
+            segments = tour_intervals(self.landmarks, r.order, r.pass_offset_m, r.speed, r.omega_peak,
+                                      r.alpha_peak, r.laps, self.region_radius)
         except ValueError as err:
             yield "reference.order", f"{err} (landmarks {self.landmarks})"
             return

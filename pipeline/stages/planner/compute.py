@@ -1,7 +1,7 @@
 """Stage ``planner``, compute: plan the tours, smooth them into references, certify each one
 with the nonholonomic stage's Monte Carlo, and measure their coverage.
 
-Artifacts: ``plan.npz`` (the planned tour as a :class:`~pipeline.sim.nonholonomic.Reference`,
+Artifacts: ``plan.npz`` (the planned tour as a :class:`~pipeline.sim.tour.Reference`,
 the contract with ``nonholonomic.reference.source = planned``), ``plan.json`` (its visits,
 excursions and predicted dwell bounds), ``references.npz`` (every planner's q_d),
 ``planners.parquet`` (one row of metrics per planner), ``intervals.parquet`` (every dwell
@@ -27,6 +27,7 @@ from pipeline.planning.dubins import DubinsPlanner
 from pipeline.planning.reference import timeline, to_reference
 from pipeline.planning.world import Raster, World, coverage_curve, covered, sweep_ceiling
 from pipeline.sim import nonholonomic as nh
+from pipeline.sim.tour import Reference
 from pipeline.stage import StageContext
 from pipeline.stages.nonholonomic import compute as loop_stage
 from pipeline.stages.nonholonomic.schema import NonholonomicConfig
@@ -48,7 +49,7 @@ def save_npz(path: Path, **arrays: np.ndarray) -> None:
             zf.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), buf.getvalue())
 
 
-def calibrate(cfg: PlannerConfig, tour: nh.Reference, model: dw.SwitchModel) -> dw.SwitchModel:
+def calibrate(cfg: PlannerConfig, tour: Reference, model: dw.SwitchModel) -> dw.SwitchModel:
     """The switch model with factors fitted on tuning draws of the hand-built tour
     (``calibration.seed``, disjoint from the reported ``loop.seed``); unchanged for 0 draws."""
     c = cfg.calibration
@@ -66,7 +67,7 @@ def calibrate(cfg: PlannerConfig, tour: nh.Reference, model: dw.SwitchModel) -> 
     return dataclasses.replace(model, scale_departure=dep, scale_arrival=arr)
 
 
-def plan_all(cfg: PlannerConfig, tour: nh.Reference, log=None) -> tuple[dict, dict, dict, dw.SwitchModel]:
+def plan_all(cfg: PlannerConfig, tour: Reference, log=None) -> tuple[dict, dict, dict, dw.SwitchModel]:
     """Plan every tour but the hand-built one over its time budget: plans, references, planning
     wall times (calibration included) and the calibrated switch model. OMPL is seeded once,
     and the planners run in :data:`PLANNERS` order."""
@@ -101,7 +102,7 @@ def plan_all(cfg: PlannerConfig, tour: nh.Reference, log=None) -> tuple[dict, di
 
 def plan_smoothed(
     cfg: PlannerConfig, stations: tours.Stations, model: dw.SwitchModel, policy: str, h: float
-) -> tuple[tours.Plan, nh.Reference]:
+) -> tuple[tours.Plan, Reference]:
     """A dwell-aware plan and its smoothed reference. Smoothing cuts corners, which moves the
     region crossings a little; where that ate more than the time margin, plan again with the
     margin raised by the deficit (at most ``MARGIN_ROUNDS`` plans; the one with the most
@@ -127,13 +128,13 @@ def plan_smoothed(
     return best[0], best[1]
 
 
-def hand_built_tour(loop: NonholonomicConfig) -> nh.Reference:
+def hand_built_tour(loop: NonholonomicConfig) -> Reference:
     """Today's tour of the nonholonomic stage (whatever its ``reference.source``)."""
     tour = dataclasses.replace(loop, reference=dataclasses.replace(loop.reference, source="tour"))
     return loop_stage.desired_reference(tour)
 
 
-def certify(loop: NonholonomicConfig, draws: int, ref: nh.Reference, progress=lambda it: it) -> nh.LoopResult:
+def certify(loop: NonholonomicConfig, draws: int, ref: Reference, progress=lambda it: it) -> nh.LoopResult:
     """The nonholonomic stage's Monte Carlo (its draws, its start error) on ``ref``."""
     return loop_stage.simulate(loop, draws, progress=progress, reference=ref)[1]
 
@@ -147,7 +148,7 @@ def interval_table(events: pd.DataFrame, t_end: float) -> pd.DataFrame:
     return out
 
 
-def predicted_intervals(ref: nh.Reference, cfg: PlannerConfig, model: dw.SwitchModel) -> pd.DataFrame:
+def predicted_intervals(ref: Reference, cfg: PlannerConfig, model: dw.SwitchModel) -> pd.DataFrame:
     """The planned reference's intervals inside / outside the shrunk regions with the
     predicted (3-78) / (3-72) bounds chained from the start error."""
     r_in = cfg.loop.region_radius - cfg.margins.tracking_m
@@ -171,7 +172,7 @@ def predicted_intervals(ref: nh.Reference, cfg: PlannerConfig, model: dw.SwitchM
     )
 
 
-def smoothing_deviation(plan: tours.Plan, ref: nh.Reference) -> float:
+def smoothing_deviation(plan: tours.Plan, ref: Reference) -> float:
     """Largest distance between the smoothed reference and the planned path at equal arc length."""
     s = ref.v_d[:, 0] * ref.t
     x, y = np.interp(s, plan.s, plan.poses[:, 0]), np.interp(s, plan.s, plan.poses[:, 1])
@@ -179,7 +180,7 @@ def smoothing_deviation(plan: tours.Plan, ref: nh.Reference) -> float:
 
 
 def summarise(
-    name: str, cfg: PlannerConfig, ref: nh.Reference, res: nh.LoopResult, world: World, wall: float
+    name: str, cfg: PlannerConfig, ref: Reference, res: nh.LoopResult, world: World, wall: float
 ) -> tuple[dict, pd.DataFrame, pd.DataFrame]:
     """One planner's row of ch3_planner.csv, its events and its intervals."""
     events = pd.DataFrame({f: res.events[f] for f in nh.EVENT_FIELDS}).astype(

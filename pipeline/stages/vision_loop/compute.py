@@ -29,6 +29,7 @@ from pipeline.artifacts import read_json, read_parquet
 from pipeline.errors import DataError
 from pipeline.runtime import Runtime
 from pipeline.sim import nonholonomic as nh
+from pipeline.sim.tour import Reference
 from pipeline.sim.unicycle import wrap_angle
 from pipeline.stage import StageContext
 from pipeline.stages.nonholonomic import compute as loop
@@ -185,7 +186,7 @@ def run(cfg: VisionLoopConfig, ctx: StageContext) -> dict[str, float]:
     return write(cfg, ctx.out, combos, ref, res, fb, timing)
 
 
-def write(cfg: VisionLoopConfig, out: Path, combos: list[Combo], ref: nh.Reference, res: nh.LoopResult,
+def write(cfg: VisionLoopConfig, out: Path, combos: list[Combo], ref: Reference, res: nh.LoopResult,
           fb: CameraFeedback, timing: dict[str, float]) -> dict[str, float]:
     """The artifacts and metrics of a finished batch."""
     D, lc, log, every = cfg.montecarlo.draws, cfg.loop, fb.log, fb.every
