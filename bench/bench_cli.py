@@ -7,7 +7,13 @@ cached <= 1.0 s, config error and --cfg job <= 0.6 s median wall on the 2-core m
     .venv/bin/python bench/bench_cli.py --against /work/main  # this checkout beside another
 
 The store is filled once (untimed) if it is not yet complete; every timed run must then
-find all stages cached. Commands run interleaved, round by round, so that a change in the
+find all stages cached. The project's modules are byte-compiled once first (untimed, as
+``pip install`` does for an installed package, and as Python itself does on the first
+run unless ``PYTHONDONTWRITEBYTECODE`` is set): a rerun loads cached bytecode.
+``--bytecode as-is`` times the checkout and environment as they are instead; with
+``PYTHONDONTWRITEBYTECODE=1`` and no ``__pycache__``, every run compiles every project
+module it imports, about 0.2 s of CPU on the cached path. The first output line says
+which. Commands run interleaved, round by round, so that a change in the
 machine's load hits all of them alike; the median CPU seconds (user + system) printed
 beside each wall median are much less sensitive to the load. ``--against`` times the same
 commands of another checkout (with its own ``.venv`` and outputs) in the same rounds, on
@@ -47,6 +53,30 @@ def _wall(cmd: list[str], expect: int, cwd: Path = ROOT) -> tuple[float, float]:
     return wall, cpu
 
 
+PACKAGES = ("pipeline", "models")  # the project's packages (pyproject.toml)
+# run by the checkout's python: "<modules whose .pyc matches the source>/<modules>"
+CURRENT_BYTECODE = """
+import importlib.util as u, pathlib, sys
+src = [p for d in sys.argv[1:] for p in pathlib.Path(d).rglob("*.py")]
+def current(p):
+    pyc = pathlib.Path(u.cache_from_source(str(p)))
+    head, st = pyc.read_bytes()[:16] if pyc.is_file() else b"", p.stat()
+    return head == u.MAGIC_NUMBER + bytes(4) + (int(st.st_mtime) & 0xFFFFFFFF).to_bytes(4, "little") \
+        + (st.st_size & 0xFFFFFFFF).to_bytes(4, "little")
+print(f"{sum(map(current, src))}/{len(src)}")
+"""
+
+
+def _bytecode(checkout: Path, py: str, compile_: bool) -> str:
+    """Byte-compile the project's packages of ``checkout`` if ``compile_``; say how many of
+    their modules have current bytecode."""
+    if compile_:
+        _wall([py, "-m", "compileall", "-q", *PACKAGES], 0, checkout)
+    res = subprocess.run([py, "-c", CURRENT_BYTECODE, *PACKAGES], cwd=checkout, capture_output=True,
+                         text=True, check=True)
+    return res.stdout.strip()
+
+
 def _all_cached(outputs: Path) -> bool:
     records = sorted(outputs.glob("runs/*/*/stages.json"), key=lambda p: p.stat().st_mtime)
     return bool(records) and not any(not r["cached"] for r in json.loads(records[-1].read_text()).values())
@@ -76,6 +106,8 @@ def main() -> None:
     ap.add_argument("--outputs", type=Path, help="paths.outputs (default: a temporary dir)")
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--against", type=Path, help="another checkout (with a .venv) to time beside this one")
+    ap.add_argument("--bytecode", choices=("compiled", "as-is"), default="compiled",
+                    help="compiled: byte-compile the project first (a rerun's state); as-is: as found")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-cli-"))
     data, outputs = (args.store or tmp / "data").resolve(), (args.outputs or tmp / "outputs").resolve()
@@ -84,6 +116,8 @@ def main() -> None:
         other = args.against.resolve()
         checkouts[f" [{other.name}]"] = _commands(other, str(other / ".venv" / "bin" / "python"),
                                                   args.experiment, data, tmp / "other-outputs")
+    compiled = {label: _bytecode(cmds["cached run"][2], cmds["cached run"][0][0], args.bytecode == "compiled")
+                for label, cmds in checkouts.items()}
     commands = {name + label: spec for label, specs in checkouts.items() for name, spec in specs.items()}
     walls: dict[str, list[float]] = {name: [] for name in commands}
     cpus: dict[str, list[float]] = {name: [] for name in commands}
@@ -94,6 +128,9 @@ def main() -> None:
             cpus[name].append(cpu)
     load = " ".join(f"{x:.1f}" for x in os.getloadavg())
     print(f"{args.experiment} preset, {args.rounds} rounds, {os.cpu_count()} CPUs, load average {load}")
+    bytecode = ", ".join(f"{n}{label}" for label, n in compiled.items())
+    print(f"bytecode ({args.bytecode}): project modules with current bytecode {bytecode}; "
+          f"PYTHONDONTWRITEBYTECODE={os.environ.get('PYTHONDONTWRITEBYTECODE', '(unset)')}")
     print(f"{'command':36s} {'median_s':>9s} {'min_s':>7s} {'max_s':>7s} {'x hydra':>8s} {'cpu_s':>6s}  goal")
     for label in checkouts:
         hydra = statistics.median(walls['python -c "import hydra"' + label])
