@@ -22,6 +22,8 @@ def test_every_stage_config_resolves_as_omegaconf_resolves_it_without_its_gramma
     expected = {k: OmegaConf.to_container(cfg[k], resolve=True) for k in nodes}
     ours = {k: v for k in nodes if (v := references.resolved(cfg[k])) is not None}
     assert ours == {k: expected[k] for k in ours}
+    tree = references.Unresolved(cfg)  # one tree for every node, as a plan shares it
+    assert {k: v for k in nodes if (v := references.resolved(cfg[k], tree)) is not None} == ours
     monkeypatch.setattr(omegaconf.base, "parse", lambda *a, **k: pytest.fail("parsed an interpolation"))
     assert {n: references.resolved(cfg[n]) for n in registry()} == {n: expected[n] for n in registry()}
 
