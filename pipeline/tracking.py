@@ -27,6 +27,7 @@ that computes nothing and finds every stage recorded never imports it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -132,15 +133,16 @@ def prepare_sqlite(path: Path) -> None:
             os.replace(path, aside)
 
 
-def _sqlite_run_status(path: Path, run_id: str) -> str | None:
-    """Status of ``run_id`` read straight from a sqlite tracking DB (no mlflow import);
-    None when absent or unreadable."""
+def _sqlite_finished(path: Path, run_ids: list[str]) -> set[str]:
+    """Those of ``run_ids`` that a sqlite tracking DB holds as FINISHED, read straight from
+    it in one query (no mlflow import); none when it is absent or unreadable."""
     try:
-        with sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=5) as db:
-            row = db.execute("select status from runs where run_uuid = ?", (run_id,)).fetchone()
+        with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=5)) as db:
+            rows = db.execute(f"select run_uuid from runs where status = 'FINISHED' and run_uuid in "
+                              f"({', '.join('?' * len(run_ids))})", run_ids).fetchall()
     except sqlite3.Error:
-        return None
-    return row[0] if row else None
+        return set()
+    return {row[0] for row in rows}
 
 
 _CLIENTS: dict[str, Any] = {}
@@ -361,16 +363,16 @@ class Tracker:
             self.hits.append(_Hit(stage, key, manifest, record_path(self.store_root, stage, key),
                                   description, time.time()))
 
-    def _recorded(self, hit: _Hit) -> str | None:
-        """The id of the finished run that computed ``hit``, if its record says so (for a
-        sqlite store, checked in the DB itself)."""
-        entry = read_record(hit.record).get(self.uri, {})
-        if entry.get("state") != "finished":
-            return None
+    def _recorded(self, hits: list[_Hit]) -> list[str | None]:
+        """For each hit, the id of the finished run that computed it, if its record says
+        so (for a sqlite store, checked in the DB itself)."""
+        entries = [read_record(h.record).get(self.uri, {}) for h in hits]
+        ids = [e.get("run_id") if e.get("state") == "finished" else None for e in entries]
         path = sqlite_path(self.uri)
-        if path is not None and _sqlite_run_status(path, entry["run_id"]) != "FINISHED":
-            return None
-        return entry["run_id"]
+        if path is not None and any(ids):
+            finished = _sqlite_finished(path, [i for i in ids if i])
+            ids = [i if i in finished else None for i in ids]
+        return ids
 
     def _recover(self, hit: _Hit) -> str:
         """Log the computation behind ``hit`` from its manifest (true start and end times);
@@ -399,8 +401,8 @@ class Tracker:
         except Exception:  # noqa: BLE001 - absent from this store
             return None
 
-    def _log_hit(self, hit: _Hit) -> None:
-        origin = self._recorded(hit) or self._recover(hit)
+    def _log_hit(self, hit: _Hit, origin: str | None) -> None:
+        origin = origin or self._recover(hit)
         tags = self._stage_tags(hit.stage, hit.key, "cached", "")
         link = f"#/experiments/{self._experiment_id()}/runs/{origin}"
         tags.update({"dwell.cached": "true", "dwell.computed_run": origin,
@@ -413,12 +415,15 @@ class Tracker:
     def finish(self, failed: bool = False, report: Path | None = None) -> None:
         """Log the hits, the report's artifacts and close the invocation run. When nothing
         was computed and every hit is recorded, nothing is logged (no mlflow import)."""
-        if not self.on or (self.parent is None and all(self._recorded(h) for h in self.hits)):
+        if not self.on:
+            return
+        recorded = self._recorded(self.hits)
+        if self.parent is None and all(recorded):
             return
 
         def finish() -> None:
-            for hit in self.hits:
-                self._log_hit(hit)
+            for hit, origin in zip(self.hits, recorded):
+                self._log_hit(hit, origin)
             if report is not None and report.is_dir():
                 self._client.log_artifacts(self._parent_id(), str(report), artifact_path="report")
             self._client.set_terminated(self._parent_id(), "FAILED" if failed else "FINISHED")

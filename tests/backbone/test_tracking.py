@@ -95,7 +95,7 @@ def test_a_failing_stage_is_a_failed_run(fake):
     assert [r.info.status for r in runs if r.data.tags.get("dwell.kind") == "invocation"] == ["FAILED"]
 
 
-def test_a_cached_stage_links_to_the_run_that_computed_it(fake):
+def test_a_cached_stage_links_to_the_run_that_computed_it(fake, monkeypatch):
     run, tmp = fake
     run()
     run(b={"value": 3.0})  # a is a hit, b computes
@@ -104,7 +104,10 @@ def test_a_cached_stage_links_to_the_run_that_computed_it(fake):
     cached = _by_stage(runs, "cached")
     assert set(cached) == {"a"} and cached["a"].data.tags["dwell.computed_run"] == computing.info.run_id
     before = len(_runs(tmp))
+    connect, opened = tracking.sqlite3.connect, []
+    monkeypatch.setattr(tracking.sqlite3, "connect", lambda *a, **k: opened.append(a) or connect(*a, **k))
     run(b={"value": 3.0})  # nothing computed, everything recorded: nothing logged
+    assert len(opened) == 1  # both hits checked in one query of the DB
     assert len(_runs(tmp)) == before
 
 
