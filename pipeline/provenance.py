@@ -2,7 +2,7 @@
 
 Read by the report's provenance block, by the tracking tags and by the rule that names
 the report directory (:func:`report_name`). Cheap: no third-party import, one ``git``
-call per process.
+call per process, package metadata read only when asked for.
 """
 
 from __future__ import annotations
@@ -16,11 +16,13 @@ import subprocess
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pipeline.codehash import ROOT
+
+if TYPE_CHECKING:
+    from importlib import metadata
 
 # top-level config keys that change how or where a run works, never what it computes:
 # overriding them does not make a new report directory
@@ -66,16 +68,22 @@ def _git(*args: str, root: Path) -> str | None:
 @functools.cache
 def git_state(root: Path = ROOT) -> dict[str, Any]:
     """``{"commit": sha or None, "dirty": bool or None}`` of the checkout at ``root``
-    (dirty: tracked files differ from the commit; untracked files do not count)."""
-    commit = _git("rev-parse", "HEAD", root=root)
-    status = _git("status", "--porcelain", "--untracked-files=no", root=root) if commit else None
-    return {"commit": commit, "dirty": None if status is None else bool(status)}
+    (dirty: tracked files differ from the commit; untracked files do not count). One
+    ``git status``: its header names the commit, its entries the changed files."""
+    status = _git("status", "--porcelain=v2", "--branch", "--untracked-files=no", root=root)
+    lines = (status or "").splitlines()
+    commit = next((line.split()[2] for line in lines if line.startswith("# branch.oid ")), None)
+    if commit is None or commit == "(initial)":  # not a checkout, or no commit yet
+        return {"commit": None, "dirty": None}
+    return {"commit": commit, "dirty": any(not line.startswith("#") for line in lines)}
 
 
 @functools.cache
 def versions() -> dict[str, str]:
     """Python and the installed version of each of :data:`DISTRIBUTIONS` (read from the
     package metadata, nothing imported; once per process)."""
+    from importlib import metadata
+
     found = {"python": platform.python_version()}
     for dist in DISTRIBUTIONS:
         try:

@@ -25,6 +25,25 @@ def test_git_state_versions_and_machine(tmp_path):
     assert pv.machine()["cpus"] >= 1
 
 
+def test_dirty_means_a_tracked_file_differs_from_the_commit(tmp_path):
+    import subprocess
+
+    def git(*args):
+        subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *args], cwd=tmp_path, check=True,
+                       capture_output=True)
+
+    git("init", "-q")
+    assert pv.git_state(tmp_path) == {"commit": None, "dirty": None}  # no commit yet
+    (tmp_path / "a.txt").write_text("1")
+    git("add", "a.txt")
+    git("commit", "-q", "-m", "a")
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=tmp_path, capture_output=True, text=True).stdout
+    (tmp_path / "new.txt").write_text("untracked")
+    assert pv.git_state.__wrapped__(tmp_path) == {"commit": head.strip(), "dirty": False}
+    (tmp_path / "a.txt").write_text("2")
+    assert pv.git_state.__wrapped__(tmp_path) == {"commit": head.strip(), "dirty": True}
+
+
 def test_versions_from_the_metadata_header_are_the_distributions_own():
     from importlib import metadata
 
