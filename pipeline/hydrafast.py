@@ -11,9 +11,12 @@ issue 13). :func:`install` patches them in the ``dwell`` process only.
 - **Copies.** ``run_job`` copies the composed config four times (the job's config, Hydra's
   node twice in ``HydraConfig.set_config``, Hydra's config); ``copy.deepcopy`` walks the
   tree node by node. A container is copied by a pickle round trip of the tree below it
-  instead, about 3x faster, keeping OmegaConf's rule that the copy of a node has the
-  original's parent: the same tree, in the representation the compose cache already
-  stores Hydra's config in. Anything pickle cannot take falls back to the deep copy.
+  instead, about 3x faster, keeping OmegaConf's rules: the copy of a node has the
+  original's parent, and every node below it has its copied container as parent, also
+  one whose original parent lies elsewhere (``HydraConfig`` hangs Hydra's node, under a
+  masked copy, from the whole config: pickle would drag a copy of the whole config
+  along). The same tree, in the representation the compose cache already stores Hydra's
+  config in. Anything pickle cannot take falls back to the deep copy.
 """
 
 from __future__ import annotations
@@ -37,19 +40,58 @@ def yaml_dumper() -> type | None:
     return OmegaConfCDumper
 
 
+def _strays(node: Any) -> list[tuple[tuple[Any, ...], Any]]:
+    """(path below ``node``, child) of every node under ``node`` whose parent is not the
+    container holding it."""
+    found = []
+    todo: list[tuple[Any, Any]] = [(None, node)]  # (where: (key, where of its container) or None, container)
+    while todo:
+        where, container = todo.pop()
+        content = container.__dict__["_content"]
+        if isinstance(content, dict):
+            items: Any = content.items()
+        elif isinstance(content, list):
+            items = enumerate(content)
+        else:  # None, missing or an interpolation
+            continue
+        for key, child in items:
+            attrs = child.__dict__
+            if attrs["_parent"] is not container:
+                found.append(((key, where), child))
+            if "_content" in attrs:
+                todo.append(((key, where), child))
+    return [(_path(where), child) for where, child in found]
+
+
+def _path(where: Any) -> tuple[Any, ...]:
+    keys = []
+    while where is not None:
+        key, where = where
+        keys.append(key)
+    return tuple(reversed(keys))
+
+
 def _pickle_copier(deepcopy: Any) -> Any:
     def copy(self: Any, memo: dict[int, Any] | None = None) -> Any:
         if not memo:  # a copy of this node, not a part of a larger copy
-            parent = self.__dict__["_parent"]
-            self.__dict__["_parent"] = None  # the tree below this node only
+            cut = [((), self), *_strays(self)]
+            parents = [node.__dict__["_parent"] for _, node in cut]
+            for _, node in cut:  # the tree below this node only
+                node.__dict__["_parent"] = None
             try:
                 clone = pickle.loads(pickle.dumps(self, protocol=pickle.HIGHEST_PROTOCOL))
             except Exception:  # noqa: BLE001 - e.g. a structured config of a local class
                 clone = None
             finally:
-                self.__dict__["_parent"] = parent
+                for (_, node), parent in zip(cut, parents):
+                    node.__dict__["_parent"] = parent
             if clone is not None:
-                clone.__dict__["_parent"] = parent  # as OmegaConf's copy: the same parent
+                clone.__dict__["_parent"] = parents[0]  # as OmegaConf's copy: the same parent
+                for path, _ in cut[1:]:  # and below it, the copied container
+                    container = clone
+                    for key in path[:-1]:
+                        container = container.__dict__["_content"][key]
+                    container.__dict__["_content"][path[-1]].__dict__["_parent"] = container
                 return clone
         return deepcopy(self, {} if memo is None else memo)
 

@@ -54,3 +54,16 @@ def test_a_copy_is_an_equal_independent_tree_and_a_node_copy_keeps_its_parent(co
     assert composed.relay_explorer._get_parent() is composed
     assert OmegaConf.to_container(node, resolve=True) == OmegaConf.to_container(composed.relay_explorer,
                                                                                 resolve=True)
+
+
+def test_a_copy_of_hydras_masked_node_is_the_masked_tree_alone_as_omegaconf_copies_it(composed, monkeypatch):
+    for cls in (DictConfig, ListConfig):
+        monkeypatch.setattr(cls, "__deepcopy__", cls.__deepcopy__)
+    hydrafast.install()
+    masked = OmegaConf.masked_copy(composed, "hydra")  # what HydraConfig.set_config keeps
+    masked.hydra._set_parent(composed)  # its node hangs from the whole config
+    clone = copy.deepcopy(masked)
+    assert OmegaConf.to_container(clone) == OmegaConf.to_container(masked)
+    assert clone.hydra._get_parent() is clone  # OmegaConf's rule: not a copy of the whole config
+    assert masked.hydra._get_parent() is composed  # the original is left as it was
+    assert clone._get_parent() is None and clone.hydra.job.name == composed.hydra.job.name
