@@ -23,7 +23,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from pipeline import console, provenance, references
 from pipeline import runtime as rt
-from pipeline.config import to_plain, validate, validate_run
+from pipeline.config import RunConfig, to_plain, validate, validate_run
 from pipeline.errors import ConfigError
 from pipeline.provenance import Invocation
 from pipeline.stage import NoTracking, Stage, StageContext, registry, resolve
@@ -38,8 +38,10 @@ JOB_ERROR = "error.json"  # in the job dir of a multirun job that failed: exit_c
 
 @dataclass(frozen=True)
 class Plan:
-    """A validated run: stages in dependency order with their schema objects."""
+    """A validated run: stages in dependency order with their schema objects, and the
+    top-level keys (``top.paths``: resolved once, not at every use)."""
 
+    top: RunConfig
     order: list[str]
     configs: dict[str, Any]
     inputs: dict[str, tuple[str, ...]]
@@ -64,12 +66,12 @@ def _as_list(value: Any) -> list[str]:
     return [str(value)]
 
 
-def _validate_stage(schema: type, node: Any, key: str) -> Any:
+def _validate_stage(schema: type, node: Any, key: str, tree: references.Unresolved) -> Any:
     """``validate(..., memo=True)`` of a stage config, on the node resolved without
-    OmegaConf's grammar where it is all references (:mod:`pipeline.references`). A
-    rejected value is validated again on the node itself, whose message names the source
-    key of an interpolated value."""
-    plain = references.resolved(node) if OmegaConf.is_config(node) else None
+    OmegaConf's grammar where it is all references (:mod:`pipeline.references`, looked up
+    in ``tree``). A rejected value is validated again on the node itself, whose message
+    names the source key of an interpolated value."""
+    plain = references.resolved(node, tree) if OmegaConf.is_config(node) else None
     if plain is None:
         return validate(schema, node, key, memo=True)
     try:
@@ -81,11 +83,12 @@ def _validate_stage(schema: type, node: Any, key: str) -> Any:
 def plan(cfg: DictConfig, stages: Mapping[str, Stage]) -> Plan:
     """Validate ``target``, every needed stage config, ``force``, ``runtime`` and
     ``tracking``; no side effects. ``cfg`` may hold Hydra's node (a run's start)."""
-    validate_run(cfg, stages, ignore=("hydra",))
+    top = validate_run(cfg, stages, ignore=("hydra",))
     order: list[str] = []
     configs: dict[str, Any] = {}
     inputs: dict[str, tuple[str, ...]] = {}
     visiting: set[str] = set()
+    tree = references.Unresolved(cfg)
 
     def visit(name: str, via: str) -> None:
         if name in order:
@@ -95,16 +98,16 @@ def plan(cfg: DictConfig, stages: Mapping[str, Stage]) -> Plan:
         if name in visiting:
             raise ConfigError(f"{via}: stage graph has a cycle through {name!r}")
         visiting.add(name)
-        configs[name] = _validate_stage(stages[name].schema, cfg.get(name), name)
+        configs[name] = _validate_stage(stages[name].schema, cfg.get(name), name, tree)
         inputs[name] = stage_inputs(stages[name], configs[name])
         for dep in inputs[name]:
             visit(dep, f"{name}.inputs")
         visiting.discard(name)
         order.append(name)
 
-    for target in _as_list(cfg.target):
+    for target in _as_list(top.target):
         visit(target, "target")
-    force = cfg.get("force", False)
+    force = top.force
     if isinstance(force, bool):
         forced = frozenset(order if force else ())
     else:
@@ -114,7 +117,7 @@ def plan(cfg: DictConfig, stages: Mapping[str, Stage]) -> Plan:
         forced = frozenset(_as_list(force))
     runtime = rt.resolve(validate(rt.RuntimeConfig, cfg.get("runtime", {}), "runtime"))
     tracking = validate(TrackingConfig, cfg.get("tracking", {}), "tracking")
-    return Plan(order, configs, inputs, runtime, tracking, forced)
+    return Plan(top, order, configs, inputs, runtime, tracking, forced)
 
 
 def store_forced(stage: Stage, name: str, inputs: Sequence[str], forced: frozenset[str]) -> bool:
@@ -205,8 +208,9 @@ def run(cfg: DictConfig, experiment: str, invocation: Invocation | None = None) 
     stages = registry()
     p = PLANNED.pop(str(inv.run_dir), None) if inv.run_dir else None
     p = p or plan(cfg, stages)
-    store = Store(cfg.paths.data, verify=cfg.get("verify", "quick"))
-    tracker = Tracker(p.tracking, cfg.paths.outputs, cfg.paths.data, inv)
+    paths = p.top.paths
+    store = Store(paths.data, verify=p.top.verify)
+    tracker = Tracker(p.tracking, paths.outputs, paths.data, inv)
     results: dict[str, Result] = {}
     published: Path | None = None
     try:
@@ -217,7 +221,7 @@ def run(cfg: DictConfig, experiment: str, invocation: Invocation | None = None) 
                 report = provenance.report_name(experiment, inv.overrides)
                 facts = run_provenance(inv, results, p.runtime, report)
                 finish = resolve(stage.finalize) if stage.finalize else None
-                published = publish(results[name].path, Path(cfg.paths.outputs) / stage.publish_to / report,
+                published = publish(results[name].path, Path(paths.outputs) / stage.publish_to / report,
                                     (lambda tree, f=finish, facts=facts: f(tree, facts)) if finish else None)
     except BaseException:
         tracker.finish(failed=True)
@@ -253,7 +257,8 @@ def _run_stage(stage: Stage, stages: Mapping[str, Stage], p: Plan, store: Store,
         return stage.compute(p.configs[name], ctx)
 
     force = store_forced(stage, name, p.inputs[name], p.forced)
-    if force or store.manifest(name, key) is None:
+    # a hit's check is remembered for get_or_compute's own
+    if force or store.problem(name, key, store.verify) is not None:
         tracker.connect()  # import mlflow and open its DB before the stage's clock starts
     try:
         res = store.get_or_compute(name, key, record, compute, force=force,
