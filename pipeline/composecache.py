@@ -4,7 +4,9 @@ Composing the config tree (defaults list, yaml loading, OmegaConf merges, overri
 most of the start-up of a run, and Hydra composes twice per run (once to read
 ``hydra.mode``). :func:`install` wraps Hydra's ``ConfigLoaderImpl.load_configuration``
 so that a composition whose inputs are all unchanged is read back from a pickle instead:
-the result is Hydra's own, from an earlier process.
+the result is Hydra's own, from an earlier process. For the first composition, which
+``Hydra.get_mode`` makes only to read ``hydra.mode``, that value alone is kept beside
+the pickle and read back instead of the whole config.
 
 The key covers every input of a composition: its arguments (config name, overrides,
 run mode, flags), the working directory and job name Hydra records, the versions of
@@ -27,6 +29,7 @@ import pickle
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 from pipeline.codehash import ROOT
@@ -114,23 +117,63 @@ def load(entry: Path) -> Any | None:
     return cfg
 
 
+def _write(path: Path, data: Any) -> None:
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_bytes(pickle.dumps(data, protocol=pickle.HIGHEST_PROTOCOL))
+    os.replace(tmp, path)
+
+
 def save(entry: Path, cfg: Any) -> None:
     try:
         entry.parent.mkdir(parents=True, exist_ok=True)
-        tmp = entry.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_bytes(pickle.dumps((_env(cfg), cfg), protocol=pickle.HIGHEST_PROTOCOL))
-        os.replace(tmp, entry)
+        _write(entry, (_env(cfg), cfg))
         entries = sorted(entry.parent.glob("*.pkl"), key=lambda p: p.stat().st_mtime, reverse=True)
         for old in entries[KEEP:]:
             old.unlink(missing_ok=True)
+            old.with_suffix(".mode").unlink(missing_ok=True)
     except OSError:  # a read-only checkout: compose again next time
         pass
+
+
+def load_mode(entry: Path) -> Any | None:
+    """A stand-in for the config kept at ``entry`` that holds its ``hydra.mode`` alone
+    (all ``Hydra.get_mode`` reads), if it was kept; the entry itself counts as used."""
+    try:
+        (mode,) = pickle.loads(entry.with_suffix(".mode").read_bytes())
+        os.utime(entry)  # most recently used; a mode without its entry is not served
+    except Exception:  # noqa: BLE001 - absent, partly written or from an older format
+        return None
+    return SimpleNamespace(hydra=SimpleNamespace(mode=mode))
+
+
+def save_mode(entry: Path, cfg: Any) -> None:
+    try:
+        _write(entry.with_suffix(".mode"), (cfg.hydra.mode,))
+    except OSError:
+        pass
+
+
+_MODE_ONLY = [False]  # Hydra.get_mode is composing: only hydra.mode will be read
 
 
 def install(cache_dir: Path = CACHE_DIR) -> None:
     """Serve Hydra's compositions from ``cache_dir`` (idempotent)."""
     from hydra._internal.config_loader_impl import ConfigLoaderImpl
+    from hydra._internal.hydra import Hydra
 
+    if not getattr(Hydra.get_mode, "mode_only", False):
+        get_mode = Hydra.get_mode
+
+        @functools.wraps(get_mode)
+        def mode_only(self: Any, *args: Any, **kwargs: Any) -> Any:
+            _MODE_ONLY[0] = True
+            try:
+                return get_mode(self, *args, **kwargs)
+            finally:
+                _MODE_ONLY[0] = False
+
+        mode_only.mode_only = True  # type: ignore[attr-defined]
+        Hydra.get_mode = mode_only  # type: ignore[method-assign]
     compose = ConfigLoaderImpl.load_configuration
     if getattr(compose, "cache_dir", None) == cache_dir:
         return
@@ -139,10 +182,15 @@ def install(cache_dir: Path = CACHE_DIR) -> None:
     @functools.wraps(compose)
     def cached(self: Any, *args: Any, **kwargs: Any) -> Any:
         entry = cache_dir / f"{key(self, (args, sorted(kwargs.items())))}.pkl"
+        mode_only = _MODE_ONLY[0]
+        if mode_only and (cfg := load_mode(entry)) is not None:
+            return cfg
         cfg = load(entry)
         if cfg is None:
             cfg = compose(self, *args, **kwargs)
             save(entry, cfg)
+        if mode_only:
+            save_mode(entry, cfg)
         return cfg
 
     cached.cache_dir = cache_dir  # type: ignore[attr-defined]

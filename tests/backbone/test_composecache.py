@@ -3,6 +3,7 @@ import shutil
 import pytest
 from hydra import initialize_config_dir
 from hydra._internal.config_loader_impl import ConfigLoaderImpl
+from hydra._internal.hydra import Hydra
 from hydra.core.global_hydra import GlobalHydra
 from hydra.types import RunMode
 from omegaconf import OmegaConf
@@ -15,6 +16,7 @@ from pipeline.config import PROJECT_ROOT
 def conf(tmp_path, monkeypatch):
     """A copy of conf/ and a cache directory, with the cache installed for this test only."""
     monkeypatch.setattr(ConfigLoaderImpl, "load_configuration", ConfigLoaderImpl.load_configuration)
+    monkeypatch.setattr(Hydra, "get_mode", Hydra.get_mode)
     composecache.install(tmp_path / "cache")
     shutil.copytree(PROJECT_ROOT / "conf", tmp_path / "conf")
     return tmp_path / "conf"
@@ -28,6 +30,10 @@ def _compose(conf, overrides=("experiment=smoke",)):
 
 def _uncomposable(*args, **kwargs):
     raise AssertionError("composed again: the cache missed")
+
+
+def _failing(*args, **kwargs):
+    pytest.fail("composed again: the cache missed")  # not an Exception: Hydra.get_mode lets it through
 
 
 def test_an_unchanged_composition_is_served_from_the_cache_as_hydra_composed_it(conf, monkeypatch):
@@ -59,3 +65,16 @@ def test_an_edited_config_file_other_overrides_or_env_copy_compose_again(conf, m
         monkeypatch.setenv("DWELL_TEST_VAR", "b")
         assert loader.load_configuration("config", over, RunMode.RUN).hydra.job.env_set.DWELL_TEST_VAR == "b"
         assert len(calls) == 2
+
+
+def test_hydras_mode_probe_reads_back_the_mode_alone(conf, monkeypatch):
+    with initialize_config_dir(str(conf), version_base="1.3"):
+        hydra = GlobalHydra.instance().hydra
+        multirun = ["experiment=smoke", "hydra.mode=MULTIRUN"]
+        assert hydra.get_mode("config", ["experiment=smoke"]) is None  # composed and kept
+        assert hydra.get_mode("config", multirun) == RunMode.MULTIRUN
+        # pytest.fail: get_mode turns an Exception into None, the mode of the smoke preset
+        monkeypatch.setattr(ConfigLoaderImpl, "_load_configuration_impl", _failing)
+        monkeypatch.setattr(composecache, "load", lambda entry: pytest.fail("read the whole config back"))
+        assert hydra.get_mode("config", ["experiment=smoke"]) is None
+        assert hydra.get_mode("config", multirun) == RunMode.MULTIRUN
