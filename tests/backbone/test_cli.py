@@ -117,21 +117,30 @@ def test_identical_rerun_is_all_cached_and_logs_nothing(smoke):
 
 
 
+def probe(tmp: Path, *overrides: str, expect: int = 0) -> list[str]:
+    """Run the CLI in a process that prints which of HEAVY (and importlib.metadata) it
+    loaded; returns them."""
+    code = ("import runpy, sys\n"
+            f"HEAVY = set({HEAVY!r}) | {{'importlib.metadata'}}\n"
+            "try:\n    runpy.run_module('pipeline', run_name='__main__', alter_sys=True)\n"
+            "finally:\n    print('loaded:', *sorted({m if m in HEAVY else m.split('.')[0]"
+            " for m in sys.modules} & HEAVY))\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("MLFLOW_TRACKING_URI", "DWELL_ROOT")}
+    res = subprocess.run([sys.executable, "-c", code, "experiment=smoke", f"paths.data={tmp / 'data'}",
+                          f"paths.outputs={tmp / 'outputs'}", *overrides], cwd=ROOT, capture_output=True,
+                         text=True, timeout=900, env=env)
+    assert res.returncode == expect, res.stderr[-3000:]
+    return res.stdout.strip().splitlines()[-1].split()[1:]
+
+
 def test_a_fully_cached_run_imports_no_heavy_library(smoke):
     """The fast cached path (issue 13): store, tracker, report publishing and every stage's
-    registration stay clear of the heavy libraries when nothing needs computing."""
+    registration stay clear of the heavy libraries when nothing needs computing; a config
+    error does not read package metadata either (that is for a report's provenance)."""
     tmp, _ = smoke
-    probe = ("import runpy, sys\n"
-             f"HEAVY = set({HEAVY!r})\n"
-             "try:\n    runpy.run_module('pipeline', run_name='__main__', alter_sys=True)\n"
-             "finally:\n    print('loaded:', sorted({m.split('.')[0] for m in sys.modules} & HEAVY))\n")
-    env = {k: v for k, v in os.environ.items() if k not in ("MLFLOW_TRACKING_URI", "DWELL_ROOT")}
-    res = subprocess.run([sys.executable, "-c", probe, "experiment=smoke", f"paths.data={tmp / 'data'}",
-                          f"paths.outputs={tmp / 'outputs'}"], cwd=ROOT, capture_output=True, text=True,
-                         timeout=900, env=env)
-    assert res.returncode == 0, res.stderr[-3000:]
+    assert set(probe(tmp)) <= {"importlib.metadata"}  # read for the report's provenance
     assert computed(last_record(tmp)) == set()
-    assert res.stdout.strip().splitlines()[-1] == "loaded: []"
+    assert probe(tmp, "relay_explorer.dt=-1", expect=2) == []
 
 
 def test_a_parameter_change_recomputes_its_cone_and_publishes_beside_the_report(smoke):
