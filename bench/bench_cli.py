@@ -9,12 +9,12 @@ cached <= 1.0 s, config error and --cfg job <= 0.6 s median wall on the 2-core m
 The store is filled once (untimed) if it is not yet complete; every timed run must then
 find all stages cached. The project's modules are byte-compiled once first (untimed, as
 ``pip install`` does for an installed package, and as Python itself does on the first
-run unless ``PYTHONDONTWRITEBYTECODE`` is set): a rerun loads cached bytecode.
-``--bytecode as-is`` times the checkout and environment as they are instead; with
-``PYTHONDONTWRITEBYTECODE=1`` and no ``__pycache__``, every run compiles every project
-module it imports, about 0.2 s of CPU on the cached path. The first output line says
-which. Commands run interleaved, round by round, so that a change in the
-machine's load hits all of them alike; the median CPU seconds (user + system) printed
+run unless ``PYTHONDONTWRITEBYTECODE`` is set; it writes ``__pycache__/`` in each checkout
+timed): a rerun loads cached bytecode. ``--bytecode as-is`` times the checkouts and the
+environment as they are instead: with ``PYTHONDONTWRITEBYTECODE=1`` and no
+``__pycache__``, every run compiles every project module it imports, about 0.2 s of CPU
+on the cached path. The output's second line says which. Commands run interleaved,
+round by round, so that a change in the machine's load hits all of them alike; the median CPU seconds (user + system) printed
 beside each wall median are much less sensitive to the load. ``--against`` times the same
 commands of another checkout (with its own ``.venv`` and outputs) in the same rounds, on
 the same store: keys follow the code, so the two checkouts' entries live side by side.
