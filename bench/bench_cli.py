@@ -14,10 +14,11 @@ timed): a rerun loads cached bytecode. ``--bytecode as-is`` times the checkouts 
 environment as they are instead: with ``PYTHONDONTWRITEBYTECODE=1`` and no
 ``__pycache__``, every run compiles every project module it imports, about 0.2 s of CPU
 on the cached path. The output's second line says which. Commands run interleaved,
-round by round, so that a change in the machine's load hits all of them alike; the median CPU seconds (user + system) printed
-beside each wall median are much less sensitive to the load. ``--against`` times the same
-commands of another checkout (with its own ``.venv`` and outputs) in the same rounds, on
-the same store: keys follow the code, so the two checkouts' entries live side by side.
+round by round, so that a change in the machine's load hits all of them alike; the
+median CPU seconds (user + system) printed beside each wall median are much less
+sensitive to the load. ``--against`` times the same commands of another checkout (with
+its own ``.venv`` and outputs) in the same rounds, on the same store: keys follow the
+code, so the two checkouts' entries live side by side.
 """
 
 from __future__ import annotations
