@@ -8,7 +8,15 @@ obstacles:                      # m, polygons; clear of the landmarks and of the
   - [[2.6, 1.0], [3.4, 1.0], [3.4, 1.6], [2.6, 1.6]]
   - [[1.2, -1.3], [1.8, -1.3], [1.8, -0.8], [1.2, -0.8]]
 start_region: 0                 # tours start in F_1, like the hand-built tour (Assumption 3.3)
-sensing_radius: 0.5             # m, sensor footprint (disc)
+sensor:                         # footprint coverage is measured with, for every tour (the hand-built one too)
+  model: disc                   # disc | camera
+  radius_m: 0.5                 # m, disc about the vehicle
+  range_m: 1.5                  # m, camera: farthest floor point counted as seen (ours; its straight swath ~ the disc's)
+  fov_deg: ${landmarks.camera.fov_deg}          # the chapter-3 camera (Section 3.4, conf/landmarks)
+  width: ${landmarks.camera.width}
+  height: ${landmarks.camera.height}
+  mount_height: ${landmarks.camera.mount_height}
+  mount_yaw_deg: ${landmarks.camera.mount_yaw_deg}
 limits:
   speed: ${nonholonomic.reference.speed}  # m/s, v_d1: the hand-built tour's; |v_1| < c = 0.8 of (3-74) while phi = u (audited)
   omega_max: 1.5                # rad/s, |v_d2| inside the regions; the hand-built tour's omega_peak

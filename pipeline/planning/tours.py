@@ -27,6 +27,7 @@ import numpy as np
 from pipeline.errors import DwellError
 from pipeline.planning import dwell as dw
 from pipeline.planning.dubins import DubinsPlanner
+from pipeline.planning.sensor import Sensor
 from pipeline.planning.world import Raster, World
 
 POLICIES = ("coverage", "frontier")
@@ -50,7 +51,7 @@ class Spec:
     margin: float  # m, tracking margin: regions shrunk, obstacles grown by it
     margin_s: float  # s, slack kept on (3-72) and (3-78)
     ds: float  # m, pose spacing along paths
-    sensing_radius: float  # m
+    sensor: Sensor  # footprint coverage is counted with
     horizon: float  # s, time budget
     start_region: int
     initial_error: tuple[float, float, float]
@@ -196,7 +197,6 @@ class Stations:
         gap = self._gap(grid)
         pts = grid[(gap >= 2 * s.margin) & (2 * gap <= self.reach)]
         yaw = np.arange(s.headings) * TWO_PI / s.headings - np.pi
-        self.view_points = pts  # viewpoint v sits at view_points[v % len(view_points)]
         return np.concatenate([np.column_stack([pts, np.full(len(pts), a)]) for a in yaw])
 
     def _all_lengths(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
@@ -227,20 +227,13 @@ class _Engine:
         cells = Raster.of(w.denied, w.area.bounds, s.ds).centres()
         self.cells, self.tree = cells, cKDTree(cells)
         self.uncovered = np.ones(len(cells), dtype=bool)
-        # the cells each viewpoint position sees, flattened: near_cells[near_owner == p]
-        near = self.tree.query_ball_point(st.view_points, s.sensing_radius)
-        self.near_cells = np.concatenate([np.asarray(n, dtype=int) for n in near])
-        self.near_owner = np.repeat(np.arange(len(near)), [len(n) for n in near])
+        # the cells each viewpoint pose sees, flattened: near_cells[near_owner == v]
+        self.near_cells, self.near_owner = s.sensor.seen(self.tree, cells, st.viewpoints)
         self._cache: dict[tuple, tuple[np.ndarray, float] | None] = {}
 
     # ------------------------------------------------------------------ geometry
     def footprint(self, poses: np.ndarray) -> np.ndarray:
-        hits = self.tree.query_ball_point(poses[:, :2], self.st.spec.sensing_radius)
-        return (
-            np.unique(np.concatenate([np.asarray(h, dtype=int) for h in hits]))
-            if len(hits)
-            else np.zeros(0, int)
-        )
+        return np.unique(self.st.spec.sensor.seen(self.tree, self.cells, poses)[0])
 
     def segment(self, a: np.ndarray, b: np.ndarray, dub: DubinsPlanner) -> tuple[np.ndarray, float] | None:
         """The shortest Dubins path a -> b (poses, length) of ``dub`` if it is in the free space."""
@@ -387,8 +380,7 @@ class _Engine:
 
     def _rank(self, cand, time: np.ndarray, here: np.ndarray) -> np.ndarray:
         """Candidates in the order the policy tries them (``time``: what each one costs)."""
-        position = cand[1] % len(self.st.view_points)
-        n = len(self.st.view_points)
+        position, n = cand[1], len(self.st.viewpoints)
         fresh = self.uncovered[self.near_cells]
         if self.policy == "coverage":  # uncovered cells the viewpoint sees, per second
             seen = np.bincount(self.near_owner, weights=fresh, minlength=n)
@@ -556,14 +548,14 @@ def plan_dwell_aware(st: Stations, model: dw.SwitchModel, policy: str, margin_s:
 
 
 def plan_lawnmower(world: World, spec: Spec, dub: DubinsPlanner) -> Plan:
-    """Boustrophedon lanes along x, ``2 * sensing_radius`` apart, over the free area, from the
+    """Boustrophedon lanes along x, one sensor swath apart, over the free area, from the
     start region's loiter pose; blind to the feedback regions and the dwell-time conditions.
     Lanes cut by obstacles are joined by RRT* detours. Cut at the time budget. ``dub``:
     the excursion motions (the sweep is mostly without feedback)."""
     free_geom = world.free(spec.margin + spec.ds)
     x0, y0, x1, y1 = free_geom.bounds
-    spacing = 2 * spec.sensing_radius
-    lanes = y0 + spec.sensing_radius + spacing * np.arange(max(int((y1 - y0) // spacing), 1))
+    spacing = spec.sensor.swath
+    lanes = y0 + spacing / 2 + spacing * np.arange(max(int((y1 - y0) // spacing), 1))
     waypoints = []
     for i, y in enumerate(lanes):
         span = free_geom.intersection(_hline(x0 - 1, x1 + 1, y))

@@ -1,9 +1,9 @@
 """The exploration world: area, obstacles, feedback regions, and coverage of the
-feedback-denied part by a sensing disc (shapely geometry, numpy rasters for lookups).
+feedback-denied part by a sensor footprint (shapely geometry, numpy rasters for lookups).
 
 The feedback-denied region is ``area - obstacles - union of F_j`` (Assumption 3.4: no
-feedback outside the regions). A pose path covers the points within ``sensing radius`` of
-it; the coverage of a path is the area of its buffer within the denied region.
+feedback outside the regions). A pose path covers the ground its sensor's footprint sweeps
+(:mod:`pipeline.planning.sensor`); its coverage is that ground's area within the denied region.
 """
 
 from __future__ import annotations
@@ -13,7 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
-from shapely.geometry import LineString, Point, Polygon
+from shapely.geometry import Point, Polygon
+
+from pipeline.planning.sensor import Sensor
 
 DISC_SEGMENTS = 64  # polygon resolution of a disc (per quarter: 16)
 
@@ -114,26 +116,21 @@ class Raster:
         return self.origin + (np.stack([j, i], axis=1) + 0.5) * self.h
 
 
-def covered(xy: np.ndarray, radius: float, denied):
-    """The part of ``denied`` within ``radius`` of the polyline ``xy`` (n, 2)."""
-    if len(xy) < 2:
-        return Point(xy[0]).buffer(radius).intersection(denied)
-    return LineString(xy).buffer(radius, quad_segs=8).intersection(denied)
-
-
-def sweep_ceiling(length: float, radius: float, denied_area: float) -> float:
-    """The largest fraction of ``denied_area`` a disc of ``radius`` can cover along any path of
-    ``length``: the path's ``radius``-buffer has area at most 2 r L + pi r^2 (equality for a
-    straight path), whatever the dwell-time conditions, so no planner can exceed it."""
-    return min((2 * radius * length + np.pi * radius**2) / denied_area, 1.0)
+def covered(poses: np.ndarray, sensor: Sensor, denied):
+    """The part of ``denied`` the ``sensor`` sees along the pose path ``poses`` (n, 3)."""
+    return sensor.swept(poses).intersection(denied)
 
 
 def coverage_curve(
-    t: np.ndarray, xy: np.ndarray, radius: float, denied, points: int
+    t: np.ndarray, poses: np.ndarray, sensor: Sensor, denied, points: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Covered fraction of ``denied`` at ``points`` times evenly spread over ``t``."""
-    total = denied.area
+    """Covered fraction of ``denied`` at ``points`` times evenly spread over ``t`` (the swept
+    ground grows piece by piece; consecutive pieces share their end pose)."""
     times = np.linspace(t[0], t[-1], points)
-    idx = np.searchsorted(t, times, side="right")
-    frac = np.array([covered(xy[: max(k, 1)], radius, denied).area / total for k in idx])
-    return times, frac
+    idx = np.maximum(np.searchsorted(t, times, side="right"), 1)
+    seen, done, frac = Polygon(), 0, []
+    for k in idx:
+        if k > done:
+            seen, done = seen.union(sensor.swept(poses[max(done - 1, 0) : k])), k
+        frac.append(seen.intersection(denied).area / denied.area)
+    return times, np.array(frac)

@@ -9,12 +9,15 @@ import sys
 
 import numpy as np
 import pytest
+import shapely
+from shapely.geometry import Polygon
 
 from pipeline.planning import dwell as dw
 from pipeline.planning import tours
 from pipeline.planning.dubins import DubinsPlanner
 from pipeline.planning.reference import hann, timeline, to_reference
-from pipeline.planning.world import Raster, World, covered, problems, sweep_ceiling
+from pipeline.planning.sensor import Sensor, to_world
+from pipeline.planning.world import Raster, World, coverage_curve, covered, problems
 from pipeline.sim import nonholonomic as nh
 from pipeline.sim.bounds_ch3 import BoundParams
 from pipeline.sim.disturbance import sinusoid_disturbance
@@ -132,17 +135,23 @@ def test_calibration_factor_is_the_worst_observed_ratio_with_safety_capped_at_on
     )
 
 
+def straight(x0: float, x1: float, y: float, n: int = 41) -> np.ndarray:
+    """Poses along a straight east-bound line."""
+    return np.column_stack([np.linspace(x0, x1, n), np.full(n, y), np.zeros(n)])
+
+
 def test_world_denied_area_coverage_and_raster():
     w = World.of(AREA, [[[2.6, 1.0], [3.4, 1.0], [3.4, 1.6], [2.6, 1.6]]], WP, 0.8)
     assert w.denied.area == pytest.approx(9 * 5.6 - 5 * np.pi * 0.64 - 0.48, rel=2e-3)
-    line = np.array([[2.0, -1.0], [4.0, -1.0]])  # clear of regions and obstacles
-    assert covered(line, 0.2, w.denied).area == pytest.approx(2 * 0.2 * 2 + np.pi * 0.04, rel=1e-2)
-    ceiling = sweep_ceiling(2.0, 0.2, w.denied.area) * w.denied.area  # attained by the straight line
-    assert covered(line, 0.2, w.denied).area <= ceiling + 1e-12
-    assert covered(line, 0.2, w.denied).area == pytest.approx(ceiling, rel=1e-2)
-    bent = np.array([[2.0, -1.0], [3.0, -1.0], [2.5, -0.6]])  # 2.0 m that overlap themselves
-    assert covered(bent, 0.2, w.denied).area < ceiling
-    assert sweep_ceiling(1e6, 0.2, w.denied.area) == 1.0
+    disc = Sensor.disc(0.2)
+    line = straight(2.0, 4.0, -1.0)  # clear of regions and obstacles
+    assert covered(line, disc, w.denied).area == pytest.approx(2 * 0.2 * 2 + np.pi * 0.04, rel=1e-2)
+    ceiling = disc.ceiling(2.0, 1.0, 1.5, w.denied.area) * w.denied.area  # attained by the straight line
+    assert covered(line, disc, w.denied).area <= ceiling + 1e-12
+    assert covered(line, disc, w.denied).area == pytest.approx(ceiling, rel=1e-2)
+    bent = np.array([[2.0, -1.0, 0.0], [3.0, -1.0, 0.0], [2.5, -0.6, 2.5]])  # 2.0 m that overlap themselves
+    assert covered(bent, disc, w.denied).area < ceiling
+    assert disc.ceiling(1e6, 1.0, 1.5, w.denied.area) == 1.0
     free = Raster.of(w.free(0.1), w.area.bounds, 0.05)
     assert free(np.array([3.0, 0.0]), np.array([1.3, -1.0])).tolist() == [False, True]  # obstacle, free
     assert not free(np.array([100.0]), np.array([0.0]))[0]
@@ -223,6 +232,62 @@ def test_reference_satisfies_3_6_and_assumption_3_5():
         to_reference(np.column_stack([x, y, heading]), s, 0.5, 0.01, 9.0, 0.6)
 
 
+CAMERA = Sensor.from_camera(1.5, 60.0, 96, 96, 0.25, 90.0)  # the chapter-3 camera, 1.5 m range
+
+
+def test_camera_footprint_is_the_visible_floor_wedge():
+    cam = CAMERA
+    assert cam.near == pytest.approx(0.25 / np.tan(np.radians(30)))  # bottom image row meets the floor
+    assert cam.half_fov == pytest.approx(np.radians(30))  # square image: horizontal field = vertical
+    # sector of half angle 30 deg minus the triangle in front of the near line
+    assert cam.area == pytest.approx(cam.half_fov * 1.5**2 - cam.near**2 * np.tan(cam.half_fov), rel=1e-4)
+    # looks left: (0, 1) is on the axis; behind, right, too near and too far are not seen
+    xb, yb = np.array([0.0, 0.0, 0.0, 0.0, 0.9, 0.3]), np.array([1.0, -1.0, 0.3, 1.6, 0.9, 1.4])
+    assert cam.contains(xb, yb).tolist() == [True, False, False, False, False, True]
+    assert cam.swath == pytest.approx(1.5 - cam.near)  # a straight line sweeps [near, range] sideways
+    # a range inside the near line's corners leaves a circular segment
+    short = Sensor.from_camera(0.46, 60.0, 96, 96, 0.25, 0.0)
+    a = np.arccos(short.near / 0.46)
+    assert short.area == pytest.approx(0.46**2 * (a - np.sin(a) * np.cos(a)), rel=1e-4)
+
+
+def test_seen_cells_are_the_cells_inside_each_footprint():
+    from scipy.spatial import cKDTree
+
+    cells = Raster.of(Polygon(AREA), Polygon(AREA).bounds, 0.05).centres()
+    poses = np.array([[2.0, 1.0, 0.3], [5.0, 2.0, -2.0]])
+    for sensor in (Sensor.disc(0.5), CAMERA):
+        idx, owner = sensor.seen(cKDTree(cells), cells, poses)
+        for k, pose in enumerate(poses):
+            inside = shapely.contains_xy(Polygon(to_world(pose[None], sensor.vertices(512))[0]), *cells.T)
+            assert sorted(idx[owner == k]) == np.flatnonzero(inside).tolist()
+            assert inside.sum() * 0.05**2 == pytest.approx(sensor.area, rel=0.05)
+
+
+def test_camera_coverage_and_its_sweep_bound():
+    w = World.of(AREA, [], WP, 0.8)
+    line = straight(2.0, 4.0, -1.0)  # east-bound: the camera looks north
+    area = CAMERA.swept(line).area
+    assert area == pytest.approx(CAMERA.area + 2.0 * CAMERA.swath, rel=1e-3)  # a translated convex set
+    assert CAMERA.sweep_rate(1.0, 0.0) == pytest.approx(CAMERA.swath, rel=1e-6)
+    assert area <= CAMERA.ceiling(2.0, 1.0, 0.0, area) * area + 1e-9
+    assert covered(line, CAMERA, w.denied).area < area  # part of it is a feedback region
+    # turning clockwise, the camera on the outside of the turn sweeps faster than a straight line...
+    assert CAMERA.sweep_rate(0.7, -1.5) > CAMERA.sweep_rate(0.7, 0.0)
+    # ...and a clockwise arc (0.7 m/s, -1.0 rad/s, 3 s) stays below the bound at that turn rate
+    # (which it nearly attains: its footprints never overlap; the hulls over-count by < 0.1 %)
+    tt = np.linspace(0, 3.0, 31)
+    th = -1.0 * tt
+    arc = np.column_stack([3.0 - 0.7 * np.sin(th), 1.0 + 0.7 * np.cos(th) - 0.7, th])
+    swept = CAMERA.swept(arc).area
+    assert swept > CAMERA.swept(straight(3.0, 3.0 + 2.1, 1.0)).area
+    assert swept <= (CAMERA.area + 3.0 * CAMERA.sweep_rate(0.7, -1.0)) * (1 + 1e-3)
+    # coverage over time grows to the whole path's
+    t, frac = coverage_curve(np.linspace(0, 2.0, len(line)), line, CAMERA, w.denied, 7)
+    final = covered(line, CAMERA, w.denied).area / w.denied.area
+    assert (np.diff(frac) >= -1e-12).all() and frac[-1] == pytest.approx(final, rel=1e-9)
+
+
 def test_timeline_alternates():
     xy = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [3.1, 0.0]])
     starts, inside = timeline(xy, np.arange(5.0), np.array([[0.0, 0.0], [3.0, 0.0]]), 0.5)
@@ -237,7 +302,7 @@ def small_spec(horizon: float, **kw) -> tours.Spec:
         margin=0.1,
         margin_s=0.1,
         ds=0.1,
-        sensing_radius=0.5,
+        sensor=Sensor.disc(0.5),
         horizon=horizon,
         start_region=0,
         initial_error=tuple(ERROR0),

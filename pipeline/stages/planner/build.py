@@ -9,6 +9,7 @@ import numpy as np
 
 from pipeline.planning import dwell as dw
 from pipeline.planning import tours
+from pipeline.planning.sensor import Sensor
 from pipeline.planning.world import World
 from pipeline.planning.world import problems as world_problems
 from pipeline.stages.planner.schema import PlannerConfig
@@ -35,6 +36,14 @@ def world(cfg: PlannerConfig) -> World:
     return World.of(cfg.area, cfg.obstacles, cfg.loop.landmarks, cfg.loop.region_radius)
 
 
+def sensor(cfg: PlannerConfig) -> Sensor:
+    """The footprint every tour's coverage is measured with."""
+    s = cfg.sensor
+    if s.model == "disc":
+        return Sensor.disc(s.radius_m)
+    return Sensor.from_camera(s.range_m, s.fov_deg, s.width, s.height, s.mount_height, s.mount_yaw_deg)
+
+
 def planning_margin(cfg: PlannerConfig) -> float:
     """How far the planned (unsmoothed) path keeps from region boundaries and obstacles: the
     tracking margin plus the smoothing margin, so that the smoothed reference keeps the
@@ -55,7 +64,7 @@ def spec(cfg: PlannerConfig, horizon: float) -> tours.Spec:
         margin=planning_margin(cfg),
         margin_s=cfg.margins.time_s,
         ds=s.sample_m,
-        sensing_radius=cfg.sensing_radius,
+        sensor=sensor(cfg),
         horizon=horizon,
         start_region=cfg.start_region,
         initial_error=tuple(float(e) for e in cfg.loop.initial_error),

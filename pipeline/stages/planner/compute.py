@@ -25,7 +25,7 @@ from pipeline.planning import dwell as dw
 from pipeline.planning import tours
 from pipeline.planning.dubins import DubinsPlanner
 from pipeline.planning.reference import timeline, to_reference
-from pipeline.planning.world import Raster, World, coverage_curve, covered, sweep_ceiling
+from pipeline.planning.world import Raster, World, coverage_curve, covered
 from pipeline.sim import nonholonomic as nh
 from pipeline.sim.tour import Reference
 from pipeline.stage import StageContext
@@ -193,7 +193,7 @@ def summarise(
     denied = world.denied
     row = {
         "planner": name,
-        "coverage_fraction": covered(ref.q_d[:, :2], cfg.sensing_radius, denied).area / denied.area,
+        "coverage_fraction": covered(ref.q_d, build.sensor(cfg), denied).area / denied.area,
         "time_s": float(ref.t[-1]),
         "path_length_m": float(ref.v_d[0, 0]) * float(ref.t[-1]),  # v_d1 is constant on every tour
         "excursions": int((loss["draw"] == 0).sum()),
@@ -230,7 +230,7 @@ def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
         events.append(ev)
         intervals.append(iv)
         t, frac = coverage_curve(
-            refs[name].t, refs[name].q_d[:, :2], cfg.sensing_radius, world.denied, cfg.coverage_points
+            refs[name].t, refs[name].q_d, build.sensor(cfg), world.denied, cfg.coverage_points
         )
         curves.append(pd.DataFrame({"planner": name, "t": t, "fraction": frac}))
         if name == "planned":
@@ -253,8 +253,8 @@ def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
                 "speed": cfg.limits.speed,
                 "calibration": {
                     # (3-72) at the least predicted departure error: the dwell budget of any excursion
-        "max_dwell_budget_s": dw.longest_excursion(model),
-        "scale_departure": model.scale_departure,
+                    "max_dwell_budget_s": dw.longest_excursion(model),
+                    "scale_departure": model.scale_departure,
                     "scale_arrival": model.scale_arrival,
                 },
                 "steps": plans["planned"].steps,
@@ -270,7 +270,8 @@ def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
     pd.concat(events, ignore_index=True).to_parquet(ctx.out / "events.parquet", index=False)
     pd.concat(curves, ignore_index=True).to_parquet(ctx.out / "coverage.parquet", index=False)
     by = table.set_index("planner")
-    area, r, budget = world.denied.area, cfg.sensing_radius, dw.longest_excursion(model)
+    area, sensor, budget = world.denied.area, build.sensor(cfg), dw.longest_excursion(model)
+    lim = cfg.limits
     metrics = {
         "coverage_planned": float(by.loc["planned", "coverage_fraction"]),
         "coverage_tour": float(by.loc["tour", "coverage_fraction"]),
@@ -284,11 +285,12 @@ def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
         "max_dwell_budget_s": budget,
         "scale_departure": model.scale_departure,
         "scale_arrival": model.scale_arrival,
-        # what no planner can exceed over the time budget (sweep bound), at the hand-built tour's
-        # speed and at c of (3-74), which every speed stays below; and one excursion's share
-        "coverage_ceiling_tour_speed": sweep_ceiling(float(tour.v_d[0, 0]) * horizon, r, area),
-        "coverage_ceiling_c": sweep_ceiling(loop.bounds.c * horizon, r, area),
-        "excursion_ceiling_fraction": sweep_ceiling(cfg.limits.speed * budget, r, area),
+        # what no planner can exceed over the time budget (sweep bound, turn rates up to omega_max),
+        # at the hand-built tour's speed and at c of (3-74), which every speed stays below; and one
+        # excursion's share (turn rates up to omega_u)
+        "coverage_ceiling_tour_speed": sensor.ceiling(horizon, float(tour.v_d[0, 0]), lim.omega_max, area),
+        "coverage_ceiling_c": sensor.ceiling(horizon, loop.bounds.c, lim.omega_max, area),
+        "excursion_ceiling_fraction": sensor.ceiling(budget, lim.speed, lim.omega_u, area),
     }
     (ctx.out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
     return metrics

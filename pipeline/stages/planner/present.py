@@ -76,7 +76,7 @@ def fig_plan(cfg: PlannerConfig, refs: dict, pred: pd.DataFrame):
     q = refs["planned_q_d"]
     _shade(
         ax,
-        covered(q[:, :2], cfg.sensing_radius, build.world(cfg).denied),
+        covered(q, build.sensor(cfg), build.world(cfg).denied),
         "tab:blue",
         "covered (denied space)",
     )
@@ -112,7 +112,7 @@ def fig_compare(cfg: PlannerConfig, refs: dict, curves: pd.DataFrame, table: pd.
         ax = axd[name]
         _world(ax, cfg, shrunk=False)
         q = refs[f"{name}_q_d"]
-        _shade(ax, covered(q[:, :2], cfg.sensing_radius, build.world(cfg).denied), COLORS[name], None)
+        _shade(ax, covered(q, build.sensor(cfg), build.world(cfg).denied), COLORS[name], None)
         ax.plot(q[:, 0], q[:, 1], color=COLORS[name], lw=0.9)
         ax.set_title(f"{name}: {100 * by.loc[name, 'coverage_fraction']:.1f} % covered", fontsize=9)
     axd["c"].set_xlabel("t (s)")
@@ -299,6 +299,16 @@ def audit_rows(
     )
 
 
+def sensor_words(cfg: PlannerConfig) -> str:
+    s = cfg.sensor
+    if s.model == "disc":
+        return f"a sensing disc of radius {s.radius_m:g} m"
+    return (
+        f"the camera's floor footprint ({s.fov_deg:g} deg field at {s.mount_height:g} m, yawed "
+        f"{s.mount_yaw_deg:g} deg from the heading, range {s.range_m:g} m)"
+    )
+
+
 def report(cfg: PlannerConfig, artifact_dir: Path, paper: dict) -> Section:
     table = read_parquet(artifact_dir / "planners.parquet")
     pred = read_parquet(artifact_dir / "predicted.parquet")
@@ -357,8 +367,11 @@ def report(cfg: PlannerConfig, artifact_dir: Path, paper: dict) -> Section:
         f"{pct('tour')} for the hand-built tour ({ratio:.2f}x), with {viol('planned')} dwell violations in "
         f"{cfg.draws} draws; the nearest-frontier planner covers {pct('frontier')}, and the lawnmower sweep "
         f"{pct('lawnmower')} at the price of {viol('lawnmower')} violated intervals. "
-        "No tour can exceed the sweep bound 2 r L + pi r^2 of a sensing disc of radius r along a path "
-        f"of length L: {100 * metrics['coverage_ceiling_tour_speed']:.1f} % at the hand-built tour's "
+        f"Coverage is measured with {sensor_words(cfg)}, the same for every tour. "
+        "No tour can exceed the sweep bound of that footprint: its area plus the time budget times "
+        "the fastest rate at which its boundary can advance into new ground at the tour's speed and turn "
+        "rates up to omega_max (2 r L + pi r^2 for a disc of radius r along a path of length L): "
+        f"{100 * metrics['coverage_ceiling_tour_speed']:.1f} % at the hand-built tour's "
         f"speed and {100 * metrics['coverage_ceiling_c']:.1f} % at c = {cfg.loop.bounds.c:g} m/s of (3-74), "
         f"which every planned speed stays below ({ceiling_ratio:.2f}x "
         "the hand-built tour, reached only by a path that never overlaps itself and never senses a region); "

@@ -14,7 +14,37 @@ from pipeline.config import param
 from pipeline.stages.nonholonomic.schema import NonholonomicConfig
 
 PLANNERS = ("tour", "planned", "frontier", "lawnmower")  # rows of ch3_planner.csv, in this order
+SENSORS = ("disc", "camera")  # footprints coverage is measured with (pipeline/planning/sensor.py)
 LOOP_BLOCK = 250 * 40  # floats per draw the switched loop holds at once (250-step blocks, ~40 per step)
+
+
+@dataclass
+class SensorConfig:
+    """The footprint every tour's coverage is measured with (the hand-built tour's too):
+    a disc about the vehicle, or the floor the chapter-3 camera sees (its field of view,
+    aspect, height and yaw are the landmark dataset's; the range is ours)."""
+
+    model: str = param("disc", doc="disc | camera")
+    radius_m: float = param(0.5, gt=0, doc="m, disc radius")
+    range_m: float = param(1.5, gt=0, doc="m, camera: the farthest floor point counted as seen")
+    fov_deg: float = param(60.0, gt=0, lt=180, doc="deg, camera vertical field of view (Section 3.4)")
+    width: int = param(96, ge=1, doc="px, camera image width (with height: the horizontal field)")
+    height: int = param(96, ge=1, doc="px, camera image height")
+    mount_height: float = param(0.25, gt=0, doc="m, camera above the floor (optical axis level)")
+    mount_yaw_deg: float = param(90.0, gt=-360, lt=360, doc="deg, optical axis from the heading (+: left)")
+
+    def problems(self) -> Iterator[tuple[str, str]]:
+        import math
+
+        if self.model not in SENSORS:
+            yield "model", f"must be one of {', '.join(SENSORS)} (got {self.model!r})"
+        near = self.mount_height / math.tan(math.radians(self.fov_deg) / 2)
+        if self.model == "camera" and self.range_m <= near:
+            yield (
+                "range_m",
+                f"must exceed {near:.3g} m: a level camera at mount_height = {self.mount_height:g} m "
+                f"with a {self.fov_deg:g} deg field sees no floor nearer than that",
+            )
 
 
 @dataclass
@@ -82,7 +112,7 @@ class PlannerConfig:
     )
     obstacles: list[list[list[float]]] = param([], doc="obstacle polygons (m)")
     start_region: int = param(0, ge=0, doc="index of the feedback region the tours start in (Assumption 3.3)")
-    sensing_radius: float = param(0.5, gt=0, doc="m, footprint of the sensor (a disc about the vehicle)")
+    sensor: SensorConfig = field(default_factory=SensorConfig)
     limits: LimitsConfig = field(default_factory=LimitsConfig)
     margins: MarginsConfig = field(default_factory=MarginsConfig)
     search: SearchConfig = field(default_factory=SearchConfig)
