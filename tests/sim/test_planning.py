@@ -319,10 +319,14 @@ def small_spec(horizon: float, **kw) -> tours.Spec:
     return tours.Spec(**{**base, **kw})
 
 
-@pytest.mark.parametrize("policy", tours.POLICIES)
-def test_dwell_aware_tours_keep_their_predicted_bounds(free_world, policy):
+@pytest.mark.parametrize(
+    "policy, sensor",
+    [(p, Sensor.disc(0.5)) for p in tours.POLICIES] + [("coverage", CAMERA)],
+    ids=[*(f"{p}-disc" for p in tours.POLICIES), "coverage-camera"],
+)
+def test_dwell_aware_tours_keep_their_predicted_bounds(free_world, policy, sensor):
     w, free = free_world
-    spec = small_spec(16.0)
+    spec = small_spec(16.0, sensor=sensor)
     with (
         DubinsPlanner(spec.rho, free, seed=0, resolution=0.02, iterations=50) as inside,
         DubinsPlanner(spec.rho_u, free, seed=None, resolution=0.02, iterations=50) as outside,

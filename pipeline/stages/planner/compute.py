@@ -38,6 +38,8 @@ POLICY = {"planned": "coverage", "frontier": "frontier"}
 MARGIN_ROUNDS = 3
 MARGIN_STEP_S = 0.02  # s, extra margin added with each deficit
 REFERENCE_FIELDS = ("t", "q_d", "v_d", "dv_d")
+SHIFT_STEP_M = 0.01  # m, resampling of the planned path for the smoothing shift
+SHIFT_WINDOW_M = 0.5  # m of arc length either side searched for the nearest planned point
 
 
 def save_npz(path: Path, **arrays: np.ndarray) -> None:
@@ -172,11 +174,29 @@ def predicted_intervals(ref: Reference, cfg: PlannerConfig, model: dw.SwitchMode
     )
 
 
-def smoothing_deviation(plan: tours.Plan, ref: Reference) -> float:
-    """Largest distance between the smoothed reference and the planned path at equal arc length."""
-    s = ref.v_d[:, 0] * ref.t
-    x, y = np.interp(s, plan.s, plan.poses[:, 0]), np.interp(s, plan.s, plan.poses[:, 1])
-    return float(np.hypot(ref.q_d[:, 0] - x, ref.q_d[:, 1] - y).max())
+def smoothing_deviation(plan: tours.Plan, ref: Reference, cfg: PlannerConfig) -> float:
+    """How much the smoothing changed what the smoothing margin protects: the distance to the
+    regions. Each point of the smoothed reference is paired with the nearest point of the planned
+    path within ``SHIFT_WINDOW_M`` of arc length (smoothing cuts corners, so equal arc lengths
+    drift apart; the timing that changes with it is verified on the reference itself), and the
+    change of the distance to the landmark nearest the planned point is taken, except where both
+    points are inside that shrunk region (feedback either way). Obstacle clearance is checked on
+    the reference directly."""
+    s = np.arange(0.0, plan.s[-1], SHIFT_STEP_M)
+    path = np.column_stack([np.interp(s, plan.s, plan.poses[:, i]) for i in (0, 1)])
+    w = int(round(SHIFT_WINDOW_M / SHIFT_STEP_M))
+    at = np.searchsorted(s, ref.v_d[:, 0] * ref.t)
+    near = np.clip(at[:, None] + np.arange(-w, w + 1)[None], 0, len(s) - 1)
+    d = np.linalg.norm(path[near] - ref.q_d[:, None, :2], axis=-1)
+    paired = path[near[np.arange(len(near)), d.argmin(axis=1)]]
+    centres = np.asarray(cfg.loop.landmarks, float)
+    to_plan = np.linalg.norm(paired[:, None] - centres[None], axis=-1)
+    k = to_plan.argmin(axis=1)
+    plan_d, ref_d = to_plan[np.arange(len(k)), k], np.linalg.norm(ref.q_d[:, :2] - centres[k], axis=1)
+    r_in = cfg.loop.region_radius - cfg.margins.tracking_m
+    change = np.abs(ref_d - plan_d)
+    change[(plan_d <= r_in) & (ref_d <= r_in)] = 0.0
+    return float(change.max())
 
 
 def summarise(
@@ -225,7 +245,9 @@ def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
             loop, cfg.draws, refs[name], progress=lambda it, n=name: ctx.progress(it, desc=f"planner {n}")
         )
         row, ev, iv = summarise(name, cfg, refs[name], res, world, wall[name])
-        row["smoothing_deviation_m"] = smoothing_deviation(plans[name], refs[name]) if name in plans else 0.0
+        row["smoothing_deviation_m"] = (
+            smoothing_deviation(plans[name], refs[name], cfg) if name in plans else 0.0
+        )
         rows.append(row)
         events.append(ev)
         intervals.append(iv)

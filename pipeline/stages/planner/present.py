@@ -264,12 +264,13 @@ def audit_rows(
             False,
         ),
         (
-            "largest shift of the planned path by the smoothing",
+            "largest change of the distance to the nearest region by the smoothing",
             "Assumption 3.5",
             float(by.loc["planned", "smoothing_deviation_m"]),
             f"<= {cfg.margins.smoothing_m:g} m (smoothing margin)",
             float(by.loc["planned", "smoothing_deviation_m"]) <= cfg.margins.smoothing_m,
-            "the plan keeps tracking + smoothing margin, the reference the tracking margin",
+            "the plan keeps tracking + smoothing margin, the reference the tracking margin (left out: "
+            "plan and reference inside the same shrunk region)",
             False,
         ),
         (
