@@ -153,11 +153,16 @@ def test_plans_are_identical_for_one_seed(tmp_path):
         ),
         ("planner.limits.speed=0.9", "planner.limits.speed: must be below c"),
         ("planner.area=[[-1.5,-1.5],[9.5,-1.5],[9.5,4.1],[-1.5,4.1]]", "planner.area: must lie inside"),
+        ("planner.sensor.model=lidar", "planner.sensor.model: must be one of disc, camera"),
+        (
+            "planner.sensor.model=camera planner.sensor.range_m=0.4",
+            "planner.sensor.range_m: must exceed 0.433 m",
+        ),
     ],
 )
 def test_bad_input_is_one_line_naming_the_key(override, key):
     with pytest.raises(ConfigError) as err:
-        smoke_config(override)
+        smoke_config(*override.split())
     message = str(err.value)
     assert message.startswith(key) and "\n" not in message, message
 
