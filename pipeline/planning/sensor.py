@@ -39,9 +39,9 @@ def to_world(poses: np.ndarray, body: np.ndarray) -> np.ndarray:
 
 def resample(poses: np.ndarray, max_turn: float, max_step: float) -> np.ndarray:
     """The poses of a path (n, 3) at which a footprint's hulls are built: the first and last,
-    one wherever the heading has turned by ``max_turn`` or the path run ``max_step`` since
-    the last one kept (straight stretches need no more), and poses linearly interpolated
-    where a single step turns by more than ``max_turn``."""
+    one wherever the accumulated turn crosses a multiple of ``max_turn`` or the accumulated
+    length one of ``max_step`` (straight stretches need no more), and poses linearly
+    interpolated where a single step turns by more than ``max_turn``."""
     if len(poses) < 2:
         return poses
     turn = np.concatenate([[0.0], np.cumsum(np.abs(np.diff(poses[:, 2])))])
