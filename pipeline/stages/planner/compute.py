@@ -25,7 +25,7 @@ from pipeline.planning import dwell as dw
 from pipeline.planning import tours
 from pipeline.planning.dubins import DubinsPlanner
 from pipeline.planning.reference import timeline, to_reference
-from pipeline.planning.world import Raster, World, coverage_curve, covered, sweep_ceiling
+from pipeline.planning.world import Raster, World, coverage_curve, covered
 from pipeline.sim import nonholonomic as nh
 from pipeline.sim.tour import Reference
 from pipeline.stage import StageContext
@@ -38,6 +38,8 @@ POLICY = {"planned": "coverage", "frontier": "frontier"}
 MARGIN_ROUNDS = 3
 MARGIN_STEP_S = 0.02  # s, extra margin added with each deficit
 REFERENCE_FIELDS = ("t", "q_d", "v_d", "dv_d")
+SHIFT_STEP_M = 0.01  # m, resampling of the planned path for the smoothing shift
+SHIFT_WINDOW_M = 0.5  # m of arc length either side searched for the nearest planned point
 
 
 def save_npz(path: Path, **arrays: np.ndarray) -> None:
@@ -172,11 +174,29 @@ def predicted_intervals(ref: Reference, cfg: PlannerConfig, model: dw.SwitchMode
     )
 
 
-def smoothing_deviation(plan: tours.Plan, ref: Reference) -> float:
-    """Largest distance between the smoothed reference and the planned path at equal arc length."""
-    s = ref.v_d[:, 0] * ref.t
-    x, y = np.interp(s, plan.s, plan.poses[:, 0]), np.interp(s, plan.s, plan.poses[:, 1])
-    return float(np.hypot(ref.q_d[:, 0] - x, ref.q_d[:, 1] - y).max())
+def smoothing_deviation(plan: tours.Plan, ref: Reference, cfg: PlannerConfig) -> float:
+    """How much the smoothing changed what the smoothing margin protects: the distance to the
+    regions. Each point of the smoothed reference is paired with the nearest point of the planned
+    path within ``SHIFT_WINDOW_M`` of arc length (smoothing cuts corners, so equal arc lengths
+    drift apart; the timing that changes with it is verified on the reference itself), and the
+    change of the distance to the landmark nearest the planned point is taken, except where both
+    points are inside that shrunk region (feedback either way). Obstacle clearance is checked on
+    the reference directly."""
+    s = np.arange(0.0, plan.s[-1], SHIFT_STEP_M)
+    path = np.column_stack([np.interp(s, plan.s, plan.poses[:, i]) for i in (0, 1)])
+    w = int(round(SHIFT_WINDOW_M / SHIFT_STEP_M))
+    at = np.searchsorted(s, ref.v_d[:, 0] * ref.t)
+    near = np.clip(at[:, None] + np.arange(-w, w + 1)[None], 0, len(s) - 1)
+    d = np.linalg.norm(path[near] - ref.q_d[:, None, :2], axis=-1)
+    paired = path[near[np.arange(len(near)), d.argmin(axis=1)]]
+    centres = np.asarray(cfg.loop.landmarks, float)
+    to_plan = np.linalg.norm(paired[:, None] - centres[None], axis=-1)
+    k = to_plan.argmin(axis=1)
+    plan_d, ref_d = to_plan[np.arange(len(k)), k], np.linalg.norm(ref.q_d[:, :2] - centres[k], axis=1)
+    r_in = cfg.loop.region_radius - cfg.margins.tracking_m
+    change = np.abs(ref_d - plan_d)
+    change[(plan_d <= r_in) & (ref_d <= r_in)] = 0.0
+    return float(change.max())
 
 
 def summarise(
@@ -193,7 +213,7 @@ def summarise(
     denied = world.denied
     row = {
         "planner": name,
-        "coverage_fraction": covered(ref.q_d[:, :2], cfg.sensing_radius, denied).area / denied.area,
+        "coverage_fraction": covered(ref.q_d, build.sensor(cfg), denied).area / denied.area,
         "time_s": float(ref.t[-1]),
         "path_length_m": float(ref.v_d[0, 0]) * float(ref.t[-1]),  # v_d1 is constant on every tour
         "excursions": int((loss["draw"] == 0).sum()),
@@ -225,12 +245,14 @@ def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
             loop, cfg.draws, refs[name], progress=lambda it, n=name: ctx.progress(it, desc=f"planner {n}")
         )
         row, ev, iv = summarise(name, cfg, refs[name], res, world, wall[name])
-        row["smoothing_deviation_m"] = smoothing_deviation(plans[name], refs[name]) if name in plans else 0.0
+        row["smoothing_deviation_m"] = (
+            smoothing_deviation(plans[name], refs[name], cfg) if name in plans else 0.0
+        )
         rows.append(row)
         events.append(ev)
         intervals.append(iv)
         t, frac = coverage_curve(
-            refs[name].t, refs[name].q_d[:, :2], cfg.sensing_radius, world.denied, cfg.coverage_points
+            refs[name].t, refs[name].q_d, build.sensor(cfg), world.denied, cfg.coverage_points
         )
         curves.append(pd.DataFrame({"planner": name, "t": t, "fraction": frac}))
         if name == "planned":
@@ -253,8 +275,8 @@ def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
                 "speed": cfg.limits.speed,
                 "calibration": {
                     # (3-72) at the least predicted departure error: the dwell budget of any excursion
-        "max_dwell_budget_s": dw.longest_excursion(model),
-        "scale_departure": model.scale_departure,
+                    "max_dwell_budget_s": dw.longest_excursion(model),
+                    "scale_departure": model.scale_departure,
                     "scale_arrival": model.scale_arrival,
                 },
                 "steps": plans["planned"].steps,
@@ -270,7 +292,8 @@ def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
     pd.concat(events, ignore_index=True).to_parquet(ctx.out / "events.parquet", index=False)
     pd.concat(curves, ignore_index=True).to_parquet(ctx.out / "coverage.parquet", index=False)
     by = table.set_index("planner")
-    area, r, budget = world.denied.area, cfg.sensing_radius, dw.longest_excursion(model)
+    area, sensor, budget = world.denied.area, build.sensor(cfg), dw.longest_excursion(model)
+    lim = cfg.limits
     metrics = {
         "coverage_planned": float(by.loc["planned", "coverage_fraction"]),
         "coverage_tour": float(by.loc["tour", "coverage_fraction"]),
@@ -284,11 +307,12 @@ def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
         "max_dwell_budget_s": budget,
         "scale_departure": model.scale_departure,
         "scale_arrival": model.scale_arrival,
-        # what no planner can exceed over the time budget (sweep bound), at the hand-built tour's
-        # speed and at c of (3-74), which every speed stays below; and one excursion's share
-        "coverage_ceiling_tour_speed": sweep_ceiling(float(tour.v_d[0, 0]) * horizon, r, area),
-        "coverage_ceiling_c": sweep_ceiling(loop.bounds.c * horizon, r, area),
-        "excursion_ceiling_fraction": sweep_ceiling(cfg.limits.speed * budget, r, area),
+        # what no planner can exceed over the time budget (sweep bound, turn rates up to omega_max),
+        # at the hand-built tour's speed and at c of (3-74), which every speed stays below; and one
+        # excursion's share (turn rates up to omega_u)
+        "coverage_ceiling_tour_speed": sensor.ceiling(horizon, float(tour.v_d[0, 0]), lim.omega_max, area),
+        "coverage_ceiling_c": sensor.ceiling(horizon, loop.bounds.c, lim.omega_max, area),
+        "excursion_ceiling_fraction": sensor.ceiling(budget, lim.speed, lim.omega_u, area),
     }
     (ctx.out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
     return metrics
