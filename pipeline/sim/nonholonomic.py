@@ -12,6 +12,7 @@ theta^); ``(w, z_1, z_2)`` are the transformed errors (3-16)/(3-17).
 from __future__ import annotations
 
 import contextlib
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -129,6 +130,17 @@ class ProjectionBox:
     hi: np.ndarray
     layer: float
 
+    def holds(self, q_hat: Sequence[Arr]) -> bool:
+        """Whether every component of q^ (3 components, each (N,) or a scalar) lies in the box
+        itself, where the projection (3-11) is the identity."""
+        if np.ndim(q_hat[0]):
+            return all(bool(((lo <= c) & (c <= hi)).all()) for c, lo, hi in zip(q_hat, self.lo, self.hi))
+        return all(lo <= c <= hi for c, lo, hi in zip(q_hat, *self._bounds))
+
+    @functools.cached_property
+    def _bounds(self) -> tuple[list[float], list[float]]:
+        return self.lo.tolist(), self.hi.tolist()
+
     def contains(self, q: Arr) -> Arr:
         """Whether poses q (3, ...) lie in the box (where (3-76) holds under projection)."""
         shape = (3,) + (1,) * (np.ndim(q) - 1)
@@ -201,22 +213,24 @@ class Mode:
                     continuous=self.continuous)
 
 
-def switched_rhs(x: Arr, q_d: Arr, v_d: Arr, d: Arr, mode: Mode, tau: Arr, cp: ControllerParams,
-                 box: ProjectionBox) -> tuple[Arr, Arr, Arr, Arr]:
-    """Right-hand side of the switched loop; ``x`` (8, N) = [q, q^, z_d] component-major.
+def switched_rhs(x: Sequence[Arr], q_d: Sequence[Arr], v_d: Sequence[Arr], d: Sequence[Arr], mode: Mode,
+                 tau: Arr, cp: ControllerParams, box: ProjectionBox) -> tuple[list[Arr], Arr, Arr, Arr]:
+    """Right-hand side of the switched loop; ``x`` = [q, q^, z_d] as 8 components, each (N,)
+    or, for a single draw, a scalar (a Python-number loop is several times cheaper than one
+    on 1-element arrays, which is what a single run is made of).
 
     The controller always acts on q^ (3-29). With exact state feedback (``mode.continuous``)
     the reset map psi makes ``q^ = q`` at each arrival and q^ moves with q while phi = a,
     so there ``e^ = e``; otherwise (sampled measurements) and while phi = u, q^ follows the
     predictor (3-11). ``tau`` is the time since the last switch (it sets delta_d). Returns
-    (x', v_1, v_2, largest projection weight per draw).
+    (x' as 8 components, v_1, v_2, largest projection weight per draw: 0.0 where q^ is in
+    the box, so no projection acts).
     """
-    thh = x[5]
+    thh, zd1, zd2 = x[5], x[6], x[7]
     xe, ye, te = x[3] - q_d[0], x[4] - q_d[1], thh - q_d[2]
     c, s = np.cos(thh), np.sin(thh)
     w, z1, z2 = to_auxiliary(xe, ye, te, c, s)
     delta, ddelta = delta_profile(tau, mode.alpha, mode.rate, mode.eps)
-    zd1, zd2 = x[6], x[7]
     if mode.all_u:  # constant gains k_ie^ (3-35)
         k1, k2 = mode.k1, mode.k2
     else:  # (3-46)/(3-47) with the bounding functions (3-48)/(3-49)
@@ -224,21 +238,20 @@ def switched_rhs(x: Arr, q_d: Arr, v_d: Arr, d: Arr, mode: Mode, tau: Arr, cp: C
         k1, k2 = mode.k1 + mode.gain * kap1 * kap1, mode.k2 + mode.gain * kap2 * kap2
     v1, v2, dzd1, dzd2 = dixon_control(w, z1, z2, xe, ye, c, s, zd1, zd2, delta, ddelta, k1, k2,
                                        v_d[0], v_d[1])
-    out = np.empty_like(x)
     exact = mode.all_fb and mode.continuous
     cq, sq = (c, s) if exact else (np.cos(x[2]), np.sin(x[2]))  # theta^ = theta under exact feedback
-    out[0] = v1 * cq + d[0]  # (3-1)
-    out[1] = v1 * sq + d[1]
-    out[2] = v2 + d[2]
-    out[6], out[7] = dzd1, dzd2
+    dq = [v1 * cq + d[0], v1 * sq + d[1], v2 + d[2]]  # (3-1)
     if exact:
-        out[3:6] = out[0:3]
-        return out, v1, v2, np.zeros_like(v1)
-    shape = (3,) + (1,) * (x.ndim - 1)
-    proj, p = project(x[3:6], np.stack([v1 * c, v1 * s, v2]), box.lo.reshape(shape), box.hi.reshape(shape),
-                      box.layer)
-    out[3:6] = np.where(mode.fb, out[0:3], proj) if mode.continuous else proj
-    return out, v1, v2, p.max(axis=0)
+        return [*dq, *dq, dzd1, dzd2], v1, v2, 0.0
+    dqh, p = [v1 * c, v1 * s, v2], 0.0
+    if not box.holds(x[3:6]):
+        shape = (3,) + (1,) * np.ndim(v1)
+        proj, weight = project(np.array(x[3:6]), np.array(dqh), box.lo.reshape(shape), box.hi.reshape(shape),
+                               box.layer)
+        dqh, p = list(proj), weight.max(axis=0)
+    if mode.continuous and not mode.all_u:
+        dqh = [np.where(mode.fb, a, b) for a, b in zip(dq, dqh)]
+    return [*dq, *dqh, dzd1, dzd2], v1, v2, p
 
 
 class Feedback(Protocol):
@@ -312,6 +325,11 @@ def filter_update(q_hat: Arr, var: Arr, y: Arr, avail: Arr, elapsed: float, fp: 
     used = avail & ((nu * nu / s).sum(axis=0) <= fp.gate ** 2)
     gain = np.where(used, grown / s, 0.0)
     return q_hat + gain * nu, (1 - gain) * grown, used
+
+
+def _euler(x: Sequence[Arr], h: float, rate: Sequence[Arr]) -> list[Arr]:
+    """``x + h rate`` component by component (an RK4 stage's argument)."""
+    return [a + h * b for a, b in zip(x, rate)]
 
 
 EVENT_FIELDS = ("draw", "step", "t", "arrival", "region", "rho_sq", "etilde", "e_norm", "bound",
@@ -399,7 +417,9 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
     T = steps + 1
     x = np.concatenate([q0.T, q0.T, np.zeros((2, N))])
     qd, vd = ref.q_d.T.copy(), ref.v_d.T.copy()
-    fb = np.zeros(N, dtype=bool)
+    qd_rows, vd_rows, dc_rows = ref.q_d.tolist(), ref.v_d.tolist(), []  # a single draw's, as Python numbers
+    fb, lost = np.zeros(N, dtype=bool), np.zeros(N, dtype=bool)  # lost: held where it left the walls
+    unswitched = np.zeros(N, dtype=bool)
     mode = Mode.of(fb, cp, feedback.continuous)
     mode_1 = mode.first()
     t_sw, rho_sq, et0 = np.zeros(N), np.zeros(N), np.zeros(N)
@@ -418,13 +438,11 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
     buf_fb = np.empty((chunk, N), dtype=bool)
     dc, base = np.zeros((3, 0, N)), 0
 
-    def rhs(xs: Arr, i: int, ts: Arr) -> tuple[Arr, Arr, Arr, Arr]:
-        """switched_rhs at reference index i; a single draw runs on scalars."""
+    def rhs(xs: Sequence[Arr], i: int, ts: Arr | float) -> tuple[list[Arr], Arr, Arr, Arr]:
+        """switched_rhs at reference index i (a single draw's components are Python numbers)."""
         if N > 1:
             return switched_rhs(xs, qd[:, i], vd[:, i], dc[:, i - base], mode, ts, cp, plant.box)
-        out, v1, v2, p = switched_rhs(xs[:, 0], qd[:, i], vd[:, i], dc[:, i - base, 0], mode_1, float(ts[0]),
-                                      cp, plant.box)
-        return out[:, None], v1, v2, p
+        return switched_rhs(xs, qd_rows[i], vd_rows[i], dc_rows[i - base], mode_1, ts, cp, plant.box)
 
     def flush(k0: int, n: int) -> None:
         sig, ratios = _chunk_statistics(buf_x[:n], ref.q_d[2 * k0: 2 * (k0 + n): 2], buf_fb[:n], buf_tau[:n],
@@ -454,14 +472,15 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
             if row == 0:
                 base = i0
                 dc = np.ascontiguousarray(disturbance(ref.t[base: base + 2 * chunk + 1]).transpose(2, 1, 0))
+                if N == 1:
+                    dc_rows = dc[:, :, 0].T.tolist()
             t = ref.t[i0]
+            switched = unswitched  # phi changes only at measurement instants
             if k % feedback.every == 0:
                 inside, region = region_membership(x[0], x[1], plant.centers, plant.radius)
-                inside &= stats["lost_step"] < 0
+                inside &= ~lost
                 phi, x[3:6] = feedback(k // feedback.every, x[0:3], x[3:6], inside, region)
                 switched = (phi != fb) if k else np.ones(N, dtype=bool)
-            else:
-                switched = np.zeros(N, dtype=bool)
             if switched.any():
                 fb = phi
                 mode = Mode.of(fb, cp, feedback.continuous)
@@ -486,24 +505,29 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
                 for name, val in zip(EVENT_FIELDS, values):
                     events[name].append(np.asarray(val))
             tau = t - t_sw
-            k1, v1, v2, p1 = rhs(x, i0, tau)
+            xs, ts = (x, tau) if N > 1 else (x[:, 0].tolist(), float(tau[0]))
+            k1 = rhs(xs, i0, ts)
             buf_x[row], buf_tau[row], buf_rho[row], buf_et0[row], buf_fb[row] = x, tau, rho_sq, et0, fb
-            buf_v[row, 0], buf_v[row, 1] = v1, v2
+            buf_v[row, 0], buf_v[row, 1] = k1[1], k1[2]
             if row == chunk - 1 or k == steps:
                 flush(k - row, row + 1)
             if k == steps:
                 break
-            k2 = rhs(x + dt / 2 * k1, i0 + 1, tau + dt / 2)
-            k3 = rhs(x + dt / 2 * k2[0], i0 + 1, tau + dt / 2)
-            k4 = rhs(x + dt * k3[0], i0 + 2, tau + dt)
-            x_new = x + dt / 6 * (k1 + 2 * k2[0] + 2 * k3[0] + k4[0])
+            k2 = rhs(_euler(xs, dt / 2, k1[0]), i0 + 1, ts + dt / 2)
+            k3 = rhs(_euler(xs, dt / 2, k2[0]), i0 + 1, ts + dt / 2)
+            k4 = rhs(_euler(xs, dt, k3[0]), i0 + 2, ts + dt)
+            x_new = np.array([a + dt / 6 * (b + 2 * c + 2 * d + e)
+                              for a, b, c, d, e in zip(xs, k1[0], k2[0], k3[0], k4[0])]).reshape(8, N)
             if plant.arena is not None:
                 gone = ~np.isfinite(x_new).all(axis=0) | np.any((x_new[:2].T < plant.arena[0]) |
                                                                 (x_new[:2].T > plant.arena[1]), axis=1)
-                stats["lost_step"] = np.where(gone & (stats["lost_step"] < 0), k + 1, stats["lost_step"])
-                x_new[:, stats["lost_step"] >= 0] = x[:, stats["lost_step"] >= 0]
+                if gone.any() or lost.any():
+                    stats["lost_step"] = np.where(gone & ~lost, k + 1, stats["lost_step"])
+                    lost = stats["lost_step"] >= 0
+                    x_new[:, lost] = x[:, lost]
             x = x_new
-            np.maximum(stats["proj_max"], np.maximum.reduce([p1, k2[3], k3[3], k4[3]]), out=stats["proj_max"])
+            np.maximum(stats["proj_max"], np.maximum(np.maximum(k1[3], k2[3]), np.maximum(k3[3], k4[3])),
+                       out=stats["proj_max"])
     ev = {f: np.concatenate(v) if v else np.zeros(0) for f, v in events.items()}
     if single:
         trace = {name: a[:, 0] for name, a in trace.items()}

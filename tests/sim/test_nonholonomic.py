@@ -107,6 +107,28 @@ def test_projection_is_identity_inside_and_caps_outward_motion():
     assert abs(edge[0] - edge[1]) < 1e-6
 
 
+@pytest.mark.parametrize("phi, continuous", [(True, True), (False, True), (True, False), (False, False)])
+def test_one_draw_on_python_numbers_gets_the_batch_rates(phi, continuous):
+    """The single-draw path of simulate (components as Python numbers) and the batched one
+    (components as arrays) compute the same right-hand side, with the projection (3-11)
+    acting (headings in the boundary layer above and below the box) and not acting."""
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(8, 6)) * 0.3
+    x[5] = [0.3, -0.2, 4 * np.pi + 0.1, 4 * np.pi + 0.1, -2 * np.pi - 0.1, -2 * np.pi - 0.1]
+    q_d, v_d, d = x[3:6].mean(axis=1) + 0.1, np.array([0.5, 0.2]), rng.normal(size=(3, 6)) * 0.01
+    mode = nh.Mode.of(np.full(6, phi), CP, continuous)
+    rates, v1, v2, p = nh.switched_rhs(x, q_d, v_d, d, mode, np.full(6, 0.7), CP, BOX)
+    for n in range(6):
+        one = nh.switched_rhs(x[:, n].tolist(), q_d.tolist(), v_d.tolist(), d[:, n].tolist(), mode.first(),
+                              0.7, CP, BOX)
+        np.testing.assert_allclose(np.array(one[0], float), np.array(rates)[:, n], rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose([one[1], one[2], one[3]], [v1[n], v2[n], np.broadcast_to(p, 6)[n]],
+                                   rtol=1e-12, atol=1e-15)
+        assert np.ndim(one[1]) == 0 and BOX.holds(x[3:6, n].tolist()) == BOX.holds(x[3:6, n:n + 1]) == (n < 2)
+    if not (phi and continuous):  # q^ follows the predictor: projected where it leaves the box
+        assert np.all(np.broadcast_to(p, 6)[:2] == 0) and np.any(np.broadcast_to(p, 6)[2:] > 0)
+
+
 def test_reference_solves_3_6_and_visits_every_region(ref):
     dq = np.diff(ref.q_d, axis=0) / ref.h
     mid = (ref.q_d[1:] + ref.q_d[:-1]) / 2
