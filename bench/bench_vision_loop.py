@@ -6,10 +6,12 @@
    given), one batch (goal: 100 draws x 4 variants <= 5 min).
 
 Needs the paper preset's ``landmarks`` and ``localizer`` artifacts in ``--data`` (computed
-there first if missing: ``python -m pipeline target=localizer``).
+there first if missing: ``python -m pipeline target=localizer``), or given as artifact
+directories with ``--inputs LANDMARKS_DIR LOCALIZER_DIR`` (used as they are, whatever
+their key: e.g. an earlier session's store).
 
     .venv/bin/python bench/bench_vision_loop.py [--draws 100] [--estimators reset filtered] [--workers 2]
-        [--data data] [override ...]
+        [--data data | --inputs LANDMARKS_DIR LOCALIZER_DIR] [override ...]
 
 Overrides are Hydra's (e.g. ``localizer.max_epochs=4``); ``--draws 0`` times the one draw only.
 """
@@ -57,13 +59,18 @@ def main() -> None:
     ap.add_argument("--estimators", nargs="+", default=["reset", "filtered"])
     ap.add_argument("--workers", type=int, default=available_cpus())
     ap.add_argument("--data", default="data", help="the stage store holding the paper artifacts")
+    ap.add_argument("--inputs", nargs=2, metavar=("LANDMARKS_DIR", "LOCALIZER_DIR"),
+                    help="the two artifact directories themselves (no store look-up)")
     ap.add_argument("overrides", nargs="*", help="Hydra overrides of the paper preset")
     args = ap.parse_args()
     with initialize_config_dir(config_dir=str(CONF), version_base=None):
         node = compose("config", overrides=["target=localizer", "tracking=none", f"paths.data={args.data}",
                                             *args.overrides])
-    results = runner.run(node, "paper")
-    inputs = {"landmarks": results["landmarks"].path, "localizer": results["localizer"].path}
+    if args.inputs:
+        inputs = dict(zip(("landmarks", "localizer"), map(Path, args.inputs)))
+    else:
+        results = runner.run(node, "paper")
+        inputs = {"landmarks": results["landmarks"].path, "localizer": results["localizer"].path}
     cfg = validate(VisionLoopConfig, node.vision_loop, "vision_loop")
     one = dataclasses.replace(cfg, variants=["atloc"], estimators=["reset"],
                               montecarlo=dataclasses.replace(cfg.montecarlo, draws=1))
@@ -77,7 +84,8 @@ def main() -> None:
     print(f"machine: {available_cpus()} CPUs, load average {load:.1f} at start; {args.workers} workers")
     print(f"one draw, atloc/reset: horizon {single['horizon_s']:.1f} s simulated in {single['loop_s']:.2f} s "
           f"(loop incl. rendering + inference) -> real-time factor {single['realtime_factor_batch']:.1f}x "
-          f"(goal >= 20x); stage {single['stage_s']:.1f} s with loading")
+          f"(goal >= 20x); stage {single['stage_s']:.1f} s with loading (of it, building the renderers "
+          f"{single['renderers_s']:.2f} s)")
     combos = len(batch.variants) * len(batch.estimators)
     if many is None:
         return

@@ -12,7 +12,8 @@ Artifacts: ``trace.npz`` (draw 0 of every combination), ``events.parquet``,
 ``rows.parquet`` (per-row worst ratios and statistics), ``measurements.parquet``,
 ``frames.npz`` (camera frames at region entries), ``combos.json``, ``loop.parquet`` and
 ``budget.parquet`` (the two result tables), ``metrics.json``; ``timing.json`` (wall
-times, kept out of the tables).
+times, kept out of the tables: ``loop_s`` the closed loop with its rendering and
+inference, ``renderers_s`` building the renderers before it, ``stage_s`` all).
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from pipeline.stages.nonholonomic.params import plant as loop_plant
 from pipeline.stages.vision_loop.measure import CameraFeedback, Combo
 from pipeline.stages.vision_loop.schema import CAMERA_VARIANTS, VisionLoopConfig
 from pipeline.stages.vision_loop.tables import budget_table, interval_ordinals, loop_table
+from pipeline.vision.appearance import AppearanceDraws
 from pipeline.vision.world import WORLD_FILE, FramePool, World, load_world
 
 CHECKPOINTS = "checkpoints.json"
@@ -126,6 +128,15 @@ def confidence_thresholds(cfg: VisionLoopConfig, ckpts: dict[str, list[dict]], s
     return out
 
 
+def build_renderers(pool: FramePool, appearance: AppearanceDraws, q: np.ndarray) -> None:
+    """Render a throwaway frame of pose ``q`` (1, 3) per decor of ``appearance``: the pool
+    builds a world per decor on first use (in a worker process: the one that gets the
+    frame), so this moves that set-up out of the timed loop. A frame depends only on its
+    pose and draws, never on what was rendered before."""
+    _, first = np.unique(appearance.decor, return_index=True)
+    pool.render(np.repeat(q, len(first), axis=0), appearance.take(first))
+
+
 def plant(cfg: VisionLoopConfig, world: World) -> nh.Plant:
     """The loop's plant inside the rendered world's walls (a draw that reaches them is lost)."""
     lm = np.asarray(world.spec.landmarks, float)
@@ -173,6 +184,10 @@ def run(cfg: VisionLoopConfig, ctx: StageContext) -> dict[str, float]:
     thresholds = confidence_thresholds(cfg, ckpts, ctx.inputs["localizer"] / CHECKPOINTS)
     with FramePool(world, workers) as pool:  # fork the renderers before torch (or CUDA) starts
         predict = _predictor(ctx.inputs["localizer"], ckpts, ctx.runtime)
+        t_setup = time.perf_counter()
+        if camera_rows:
+            build_renderers(pool, appearance, q0[:1])
+        setup = time.perf_counter() - t_setup
         fb = CameraFeedback(every=every, dt=lc.dt, combos=combos, draws=D, world=world, render=pool.render,
                             predict=predict, min_confidence=thresholds, appearance=appearance,
                             instants=instants, noise=noise, filter_params=fp, keep_rows=set(recorded),
@@ -182,7 +197,7 @@ def run(cfg: VisionLoopConfig, ctx: StageContext) -> dict[str, float]:
                           record=recorded, feedback=fb)
     bar.close()
     wall = time.perf_counter() - t0
-    timing = {"loop_s": wall, "stage_s": time.perf_counter() - t_start}
+    timing = {"loop_s": wall, "renderers_s": setup, "stage_s": time.perf_counter() - t_start}
     return write(cfg, ctx.out, combos, ref, res, fb, timing)
 
 

@@ -170,7 +170,8 @@ class CameraFeedback:
     def __call__(self, m: int, q: np.ndarray, q_hat: np.ndarray, inside: np.ndarray, region: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
         seen = inside.copy()
-        seen[inside] = self.in_view(q[:, inside], region[inside])
+        if inside.any():
+            seen[inside] = self.in_view(q[:, inside], region[inside])
         y, confident = self.measure(m, q, seen, region)
         usable = seen & confident
         out = nh.reset_map(q_hat, y, usable & ~self.filtered)
