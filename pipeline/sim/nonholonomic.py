@@ -131,10 +131,11 @@ class ProjectionBox:
     layer: float
 
     def holds(self, q_hat: Sequence[Arr]) -> bool:
-        """Whether every component of q^ (3 components, each (N,) or a scalar) lies in the box
-        itself, where the projection (3-11) is the identity."""
-        if np.ndim(q_hat[0]):
-            return all(bool(((lo <= c) & (c <= hi)).all()) for c, lo, hi in zip(q_hat, self.lo, self.hi))
+        """Whether q^ ((3, N), or a single draw's 3 Python numbers) lies in the box itself,
+        where the projection (3-11) is the identity."""
+        if isinstance(q_hat, np.ndarray):
+            shape = (3,) + (1,) * (q_hat.ndim - 1)
+            return bool(((self.lo.reshape(shape) <= q_hat) & (q_hat <= self.hi.reshape(shape))).all())
         return all(lo <= c <= hi for c, lo, hi in zip(q_hat, *self._bounds))
 
     @functools.cached_property
@@ -246,11 +247,11 @@ def switched_rhs(x: Sequence[Arr], q_d: Sequence[Arr], v_d: Sequence[Arr], d: Se
     dqh, p = [v1 * c, v1 * s, v2], 0.0
     if not box.holds(x[3:6]):
         shape = (3,) + (1,) * np.ndim(v1)
-        proj, weight = project(np.array(x[3:6]), np.array(dqh), box.lo.reshape(shape), box.hi.reshape(shape),
-                               box.layer)
-        dqh, p = list(proj), weight.max(axis=0)
+        dqh, weight = project(np.asarray(x[3:6]), np.array(dqh), box.lo.reshape(shape), box.hi.reshape(shape),
+                              box.layer)
+        p = weight.max(axis=0)
     if mode.continuous and not mode.all_u:
-        dqh = [np.where(mode.fb, a, b) for a, b in zip(dq, dqh)]
+        dqh = np.where(mode.fb, dq, dqh)
     return [*dq, *dqh, dzd1, dzd2], v1, v2, p
 
 
@@ -327,9 +328,17 @@ def filter_update(q_hat: Arr, var: Arr, y: Arr, avail: Arr, elapsed: float, fp: 
     return q_hat + gain * nu, (1 - gain) * grown, used
 
 
-def _euler(x: Sequence[Arr], h: float, rate: Sequence[Arr]) -> list[Arr]:
-    """``x + h rate`` component by component (an RK4 stage's argument)."""
-    return [a + h * b for a, b in zip(x, rate)]
+def _euler(x: Arr | list[float], h: float, rate: Arr | list[float]) -> Arr | list[float]:
+    """``x + h rate``, on arrays or component by component on a single draw's Python numbers."""
+    return x + h * rate if isinstance(x, np.ndarray) else [a + h * b for a, b in zip(x, rate)]
+
+
+def _weighted(k1: Arr | list[float], k2: Arr | list[float], k3: Arr | list[float], k4: Arr | list[float]
+              ) -> Arr | list[float]:
+    """RK4's ``k1 + 2 k2 + 2 k3 + k4``, on arrays or component by component."""
+    if isinstance(k1, np.ndarray):
+        return k1 + 2 * k2 + 2 * k3 + k4
+    return [a + 2 * b + 2 * c + d for a, b, c, d in zip(k1, k2, k3, k4)]
 
 
 EVENT_FIELDS = ("draw", "step", "t", "arrival", "region", "rho_sq", "etilde", "e_norm", "bound",
@@ -438,10 +447,11 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
     buf_fb = np.empty((chunk, N), dtype=bool)
     dc, base = np.zeros((3, 0, N)), 0
 
-    def rhs(xs: Sequence[Arr], i: int, ts: Arr | float) -> tuple[list[Arr], Arr, Arr, Arr]:
-        """switched_rhs at reference index i (a single draw's components are Python numbers)."""
+    def rhs(xs: Arr | list[float], i: int, ts: Arr | float) -> tuple[Arr | list[float], Arr, Arr, Arr]:
+        """switched_rhs at reference index i: on (8, N) arrays, or a single draw's Python numbers."""
         if N > 1:
-            return switched_rhs(xs, qd[:, i], vd[:, i], dc[:, i - base], mode, ts, cp, plant.box)
+            rates, v1, v2, p = switched_rhs(xs, qd[:, i], vd[:, i], dc[:, i - base], mode, ts, cp, plant.box)
+            return np.array(rates), v1, v2, p
         return switched_rhs(xs, qd_rows[i], vd_rows[i], dc_rows[i - base], mode_1, ts, cp, plant.box)
 
     def flush(k0: int, n: int) -> None:
@@ -516,8 +526,7 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
             k2 = rhs(_euler(xs, dt / 2, k1[0]), i0 + 1, ts + dt / 2)
             k3 = rhs(_euler(xs, dt / 2, k2[0]), i0 + 1, ts + dt / 2)
             k4 = rhs(_euler(xs, dt, k3[0]), i0 + 2, ts + dt)
-            x_new = np.array([a + dt / 6 * (b + 2 * c + 2 * d + e)
-                              for a, b, c, d, e in zip(xs, k1[0], k2[0], k3[0], k4[0])]).reshape(8, N)
+            x_new = np.reshape(_euler(xs, dt / 6, _weighted(k1[0], k2[0], k3[0], k4[0])), (8, N))
             if plant.arena is not None:
                 gone = ~np.isfinite(x_new).all(axis=0) | np.any((x_new[:2].T < plant.arena[0]) |
                                                                 (x_new[:2].T > plant.arena[1]), axis=1)
