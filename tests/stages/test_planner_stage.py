@@ -158,6 +158,11 @@ def test_plans_are_identical_for_one_seed(tmp_path):
             "planner.sensor.model=camera planner.sensor.range_m=0.4",
             "planner.sensor.range_m: must exceed 0.433 m",
         ),
+        ("planner.sensor.radius_m=1e300", "planner.sensor.radius_m: must be <= "),
+        (
+            "planner.sensor.model=camera planner.sensor.range_m=1e300",
+            "planner.sensor.range_m: must be <= ",
+        ),
     ],
 )
 def test_bad_input_is_one_line_naming_the_key(override, key):

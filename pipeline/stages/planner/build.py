@@ -3,6 +3,7 @@ must pass before anything runs (config validation calls :func:`problems`)."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 
 import numpy as np
@@ -114,6 +115,12 @@ def problems(cfg: PlannerConfig) -> Iterator[tuple[str, str]]:
         return
     lo, hi = loop.projection.lo, loop.projection.hi
     x0, y0, x1, y1 = w.area.bounds
+    diagonal = math.hypot(x1 - x0, y1 - y0)
+    key, reach = (("sensor.radius_m", cfg.sensor.radius_m) if cfg.sensor.model == "disc"
+                  else ("sensor.range_m", cfg.sensor.range_m))
+    if reach > diagonal:
+        yield (key, f"must be <= {diagonal:.3g} m, the exploration area's diagonal: a larger footprint "
+                    "sees the whole area from anywhere, so coverage measures nothing")
     if x0 < lo[0] or y0 < lo[1] or x1 > hi[0] or y1 > hi[1]:
         yield (
             "area",
