@@ -13,8 +13,6 @@ from pipeline import sweep
 from pipeline.runner import JOB_ERROR, RUN_RECORD
 
 ROOT = Path(__file__).resolve().parents[2]
-# the smoke relay_explorer shortened for the real sweeps: a 4 s horizon, 2 Monte Carlo draws
-SHORT_RELAY = ("relay_explorer.horizon_s=4", "relay_explorer.montecarlo.draws=2")
 
 
 def _job(sweep_dir: Path, num: int, overrides: list[str], metrics: dict | None, cached: bool = False) -> None:
@@ -57,11 +55,9 @@ def test_a_vector_swept_along_its_diagonal_plots_as_a_number(tmp_path):
 
 @pytest.mark.parametrize("launcher", ["local", "submitit_local_cpu"])
 def test_real_sweep_writes_summary_and_a_failed_job_does_not_stop_it(tmp_path, launcher):
-    """Four jobs (2 seeds x a valid and an invalid step); the stage runs a short horizon
-    with few draws (what is tested is the sweep machinery, not the stage)."""
     args = [sys.executable, "-m", "pipeline", "-m", f"hydra/launcher={launcher}", "experiment=smoke",
             "target=relay_explorer", "relay_explorer.seed=0,1", "relay_explorer.dt=0.02,-1",
-            *SHORT_RELAY, f"paths.data={tmp_path / 'data'}", f"paths.outputs={tmp_path / 'outputs'}"]
+            f"paths.data={tmp_path / 'data'}", f"paths.outputs={tmp_path / 'outputs'}"]
     res = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert res.returncode == 2, res.stderr[-3000:]  # the worst job's exit code
     (summary,) = (tmp_path / "outputs" / "multirun").glob(f"*/*/{sweep.SUMMARY}")
