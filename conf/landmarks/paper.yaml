@@ -44,6 +44,18 @@ appearance:               # per-frame draws, uniform in [low, high] (pipeline/vi
     occluder_prob: 0.15
     occluder_size: [0.05, 0.15]
     decor_seeds: [0, 1, 2]      # wall/floor/clutter textures (the landmarks never change)
+  shifted:                # validation only: outside the training ranges, between them and `held_out`
+    light_jitter: 0.7     # where ranges meet (ends shared), and its own unseen decor (docs/deviations)
+    ambient: [0.35, 0.4]
+    diffuse: [0.2, 0.5]
+    colour_shift: [0.12, 0.18]
+    exposure: [0.75, 0.8]
+    noise_std: [4.0, 5.0]
+    blur_prob: 0.25
+    blur_px: [2, 4]
+    occluder_prob: 0.15
+    occluder_size: [0.05, 0.15]
+    decor_seeds: [5]
   held_out:               # outside every training range, and an unseen decor
     light_jitter: 0.9
     ambient: [0.22, 0.35]       # dim
@@ -57,6 +69,7 @@ appearance:               # per-frame draws, uniform in [low, high] (pipeline/vi
     occluder_size: [0.05, 0.15]
     decor_seeds: [7]
 # Sets: per landmark, `sequences` x `frames` (schema.SetConfig). Splits by sequence and seed;
+# val: the training appearance, plus `shifted_appearance` (tunes augmentation for robustness);
 # test conditions: iid (held-out sequences of the training families and appearance),
 # held_out_trajectory (families never trained on), held_out_appearance, tour.
 # `free` bearing 40 deg: past the 30 deg half field of view, so the landmark cut by the image
@@ -66,6 +79,8 @@ sets:
   train_free:   {split: train, family: free, sequences: 10, frames: 200, distance_m: [0.35, 0.9], bearing_deg: 40.0}
   val_circle:   {split: val, family: circle, sequences: 1, frames: 200, distance_m: [0.4, 1.0]}
   val_free:     {split: val, family: free, sequences: 1, frames: 200, distance_m: [0.35, 0.9], bearing_deg: 40.0}
+  val_shifted_circle: {split: val, condition: shifted_appearance, appearance: shifted, family: circle, sequences: 1, frames: 100, distance_m: [0.4, 1.0]}
+  val_shifted_free:   {split: val, condition: shifted_appearance, appearance: shifted, family: free, sequences: 1, frames: 100, distance_m: [0.35, 0.9], bearing_deg: 40.0}
   iid_circle:   {split: test, condition: iid, family: circle, sequences: 2, frames: 200, distance_m: [0.4, 1.0]}
   iid_free:     {split: test, condition: iid, family: free, sequences: 1, frames: 200, distance_m: [0.35, 0.9], bearing_deg: 40.0}
   pass:         {split: test, condition: held_out_trajectory, family: pass, sequences: 20, frames: 40, distance_m: [0.35, 0.75], reach_m: 0.9, curvature: [-0.5, 0.5]}

@@ -6,6 +6,8 @@ sets:
   train_free: {sequences: 1, frames: 20}
   val_circle: {frames: 8}
   val_free: {frames: 8}
+  val_shifted_circle: {frames: 8}
+  val_shifted_free: {frames: 8}
   iid_circle: {sequences: 1, frames: 8}
   iid_free: {frames: 8}
   pass: {sequences: 2, frames: 8}

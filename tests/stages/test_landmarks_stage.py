@@ -54,8 +54,8 @@ def test_every_split_and_condition_is_there_and_shows_its_landmark(smoke):
     cfg, _, data, _ = smoke
     assert data.images().shape[1:] == (32, 32, 3) and len(data.landmarks) == 5
     seen = data.index[data.index["in_view"]]
-    assert set(seen["condition"]) == {"train", "val", "iid", "held_out_trajectory", "held_out_appearance",
-                                      "tour"}
+    assert set(seen["condition"]) == {"train", "val", "shifted_appearance", "iid", "held_out_trajectory",
+                                      "held_out_appearance", "tour"}
     assert (seen.groupby("condition")["landmark"].nunique() == 5).all()
     assert data.index.groupby("sequence")["split"].nunique().eq(1).all()  # splits are by sequence
     passes = data.index[data.index["family"] == "pass"]
@@ -63,12 +63,14 @@ def test_every_split_and_condition_is_there_and_shows_its_landmark(smoke):
     np.testing.assert_array_equal(data.index["in_view"], data.index["visible"] >= cfg.in_view_fraction)
 
 
-def test_held_out_appearance_uses_its_own_decor_and_the_rest_the_training_decors(smoke):
+def test_held_out_and_shifted_appearance_use_their_own_decors_and_the_rest_the_training_decors(smoke):
     cfg, _, data, _ = smoke
     decor = data.index.groupby("condition")["decor"].unique()
-    assert set(decor["held_out_appearance"]) == set(cfg.appearance["held_out"].decor_seeds)
-    assert set(decor["train"]) <= set(cfg.appearance["train"].decor_seeds)
-    assert not set(cfg.appearance["held_out"].decor_seeds) & set(cfg.appearance["train"].decor_seeds)
+    seeds = {name: set(a.decor_seeds) for name, a in cfg.appearance.items()}
+    assert set(decor["held_out_appearance"]) == seeds["held_out"]
+    assert set(decor["shifted_appearance"]) == seeds["shifted"]   # validation's own shift
+    assert set(decor["train"]) <= seeds["train"]
+    assert not (seeds["held_out"] & seeds["train"] or seeds["shifted"] & (seeds["train"] | seeds["held_out"]))
 
 
 def test_the_world_file_renders_the_dataset_frames_again(smoke):
@@ -116,6 +118,8 @@ def test_report_section(smoke):
     ("+landmarks.sets.tour.appearance=night", "landmarks.sets.tour.appearance"),
     ("landmarks.sets.appearance_free.appearance=train", "landmarks.sets.appearance_free.appearance"),
     ("landmarks.sets.val_circle.split=test", "landmarks.sets.val_circle.condition"),
+    ("+landmarks.sets.val_circle.condition=iid", "landmarks.sets.val_circle.condition"),
+    ("landmarks.sets.val_shifted_free.appearance=train", "landmarks.sets.val_shifted_free.appearance"),
     ("landmarks.sets.train_circle.distance_m=[0.4,2.0]", "landmarks.sets.train_circle.distance_m"),
     ("landmarks.sets.approach.reach_m=3.0", "landmarks.sets.approach.reach_m"),
     ("landmarks.sets.train_free.distance_m=[0.1,0.5]", "landmarks.sets.train_free.distance_m"),
@@ -134,7 +138,8 @@ def test_bad_config_names_the_key(override, key):
 
 def test_an_empty_split_is_rejected():
     with pytest.raises(ConfigError, match="'val' split is empty"):
-        preset_config("~landmarks.sets.val_circle", "~landmarks.sets.val_free")
+        preset_config(*(f"~landmarks.sets.{s}" for s in ("val_circle", "val_free", "val_shifted_circle",
+                                                          "val_shifted_free")))
 
 
 def test_footprint_counts_every_frame():

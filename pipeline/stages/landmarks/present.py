@@ -12,14 +12,14 @@ from pipeline import plotting
 from pipeline.artifacts import read_json, read_parquet
 from pipeline.stage import Section
 from pipeline.stages.landmarks.compute import METRICS, SEQUENCES
-from pipeline.stages.landmarks.schema import CONDITIONS, LandmarksConfig
+from pipeline.stages.landmarks.schema import CONDITIONS, VAL_CONDITIONS, LandmarksConfig
 from pipeline.vision import dataset as ds
 from pipeline.vision import render as r
 from pipeline.vision import world as lw
 
-ROWS = ("train", "val", *CONDITIONS)   # the conditions column of the index, in report order
-COLOURS = {"train": "tab:blue", "val": "tab:orange", "iid": "tab:green", "held_out_trajectory": "tab:purple",
-           "held_out_appearance": "tab:brown", "tour": "tab:red"}
+ROWS = ("train", "val", *VAL_CONDITIONS, *CONDITIONS)   # the conditions column of the index, in report order
+COLOURS = {"train": "tab:blue", "val": "tab:orange", "shifted_appearance": "tab:olive", "iid": "tab:green",
+           "held_out_trajectory": "tab:purple", "held_out_appearance": "tab:brown", "tour": "tab:red"}
 
 
 def _overview(world: lw.World, data: ds.LandmarkDataset) -> np.ndarray:

@@ -3,7 +3,10 @@
 The dataset is a set of named *sets* (``sets.<name>``), each one trajectory family about
 every landmark, rendered under one named appearance model (``appearance.<name>``) and
 assigned to a split (train / val / test); a test set also names its *condition*, the
-generalisation question it answers (:data:`CONDITIONS`).
+generalisation question it answers (:data:`CONDITIONS`). A val set may name a validation
+condition (:data:`VAL_CONDITIONS`): ``shifted_appearance`` frames, outside the training
+appearance but disjoint from the held-out test ranges, let augmentation be tuned for
+appearance robustness on validation data only.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from pipeline.vision import PILLAR_HALF_WIDTH, ROBOT_RADIUS
 
 SPLITS = ("train", "val", "test")
 CONDITIONS = ("iid", "held_out_trajectory", "held_out_appearance", "tour")
+VAL_CONDITIONS = ("shifted_appearance",)
 FAMILIES = ("circle", "free", "pass", "approach", "tour")
 MIN_PIXELS = 16            # smallest image side the stage renders
 CLEARANCE_M = PILLAR_HALF_WIDTH + ROBOT_RADIUS  # the robot's centre never gets closer to a pillar's centre
@@ -112,7 +116,7 @@ class SetConfig:
     """
 
     split: str = "train"
-    condition: str = ""   # test sets: one of CONDITIONS; train and val sets: empty
+    condition: str = ""   # test sets: one of CONDITIONS; val sets: empty or one of VAL_CONDITIONS
     family: str = "circle"
     appearance: str = "train"
     sequences: int = param(1, ge=1, le=100_000, doc="per landmark")
@@ -130,8 +134,11 @@ class SetConfig:
             yield "family", f"unknown trajectory family {self.family!r} (known: {', '.join(FAMILIES)})"
         if self.split == "test" and self.condition not in CONDITIONS:
             yield "condition", f"a test set needs one of {', '.join(CONDITIONS)} (got {self.condition!r})"
-        if self.split != "test" and self.condition:
-            yield "condition", f"only test sets have a condition (this one is in {self.split!r})"
+        if self.split == "val" and self.condition not in ("", *VAL_CONDITIONS):
+            yield "condition", f"a val set's condition is empty or one of {', '.join(VAL_CONDITIONS)} " \
+                               f"(got {self.condition!r})"
+        if self.split == "train" and self.condition:
+            yield "condition", "training sets have no condition"
         yield from _band_problems(self, ("distance_m", "curvature"))
         if len(self.jitter) != 3:
             yield "jitter", "needs three components (x, y, theta)"
