@@ -122,11 +122,14 @@ class Encoder(nn.Module):
             layers.append(BasicBlock(c_in, c_out, 2))
             layers += [BasicBlock(c_out, c_out, 1) for _ in range(blocks - 1)]
         self.stages = nn.Sequential(*layers)
+        self.pool_grid = pool_grid
         self.pool = nn.AdaptiveAvgPool2d(pool_grid)
         self.fc = nn.Linear(widths[-1] * pool_grid**2, feat_dim)
 
     def forward(self, x: Tensor) -> Tensor:
-        x = self.pool(self.stages(self.stem(x)))
+        x = self.stages(self.stem(x))
+        if x.shape[-2:] != (self.pool_grid, self.pool_grid):  # pooling to its own size is the identity
+            x = self.pool(x)
         return F.relu(self.fc(x.flatten(1)))
 
 

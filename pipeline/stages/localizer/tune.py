@@ -1,5 +1,6 @@
 """Tune the localizer on the validation split only: train candidate configs (tuning seeds)
-on a rendered ``landmarks`` artifact and print their validation errors (never a test number).
+on a rendered ``landmarks`` artifact and print their validation errors per validation
+condition (``val``; ``shifted_appearance``), never a test number.
 
     .venv/bin/python -m pipeline.stages.localizer.tune DATA_DIR [--stride 2] [--workers 2] \
         --candidate base= --candidate grid3=model.pool_grid=3 --candidate noaug=augment.noise_std=0+...
@@ -52,7 +53,8 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     ds = LandmarkDataset.open(args.data, verify=False)
-    val = in_view_rows(ds, "val")[POSE].to_numpy()
+    rows = in_view_rows(ds, "val")
+    val, conditions = rows[POSE].to_numpy(), rows["condition"].to_numpy()
     jobs, names = [], []
     for spec in args.candidate:
         name, _, over = spec.partition("=")
@@ -71,13 +73,16 @@ def main() -> None:
     results = train_all(jobs, ctx, len(in_view_rows(ds, "train")) // args.stride)
     print(f"{len(jobs)} trainings in {time.perf_counter() - t0:.0f} s (load {os.getloadavg()[0]:.1f}); "
           f"val frames {len(val)}, training stride {args.stride}")
-    print(f"{'candidate':14s} {'variant':8s} {'seed':>4s} {'epochs':>6s} {'val med m':>9s} {'p90 m':>7s} "
-          f"{'med deg':>7s} {'img/s':>6s}")
+    print(f"{'candidate':14s} {'variant':8s} {'seed':>4s} {'epochs':>6s} {'val condition':18s} "
+          f"{'frames':>6s} {'med m':>7s} {'p90 m':>7s} {'med deg':>7s} {'img/s':>6s}")
     for name, job, res in zip(names, jobs, results):
         pos, rot = ev.pose_errors(res["poses"]["val"], val)
         t = res["timing"]
-        print(f"{name:14s} {job.variant:8s} {job.seed:4d} {t['epochs']:6d} {np.median(pos):9.4f} "
-              f"{np.quantile(pos, 0.9):7.4f} {np.median(rot):7.3f} {t['train_images_per_s']:6.0f}")
+        for cond in sorted(set(conditions)):  # val, and the validation conditions (shifted_appearance)
+            on = conditions == cond
+            print(f"{name:14s} {job.variant:8s} {job.seed:4d} {t['epochs']:6d} {cond:18s} {on.sum():6d} "
+                  f"{np.median(pos[on]):7.4f} {np.quantile(pos[on], 0.9):7.4f} {np.median(rot[on]):7.3f} "
+                  f"{t['train_images_per_s']:6.0f}")
 
 
 if __name__ == "__main__":
