@@ -31,7 +31,7 @@ augment:                       # in the training loop, per batch (pipeline/visio
   contrast: 0.2
   colour: 0.1
   shift_px: 3                  # horizontal shifts turn the heading label by atan(du / f)
-  noise_std: 4.0
+  noise_std: 10.0             # grey levels; 4 before: 10 won on val and shifted_appearance (deviations)
 knn: 3                         # pixel-kNN baseline: neighbours
 knn_size: 24                   # ... in 24 x 24 downsampled, per-image normalised pixel space
 saliency_per_landmark: 1       # iid frames per landmark in fig_3_attention

@@ -258,6 +258,9 @@ def run(cfg: LocalizerConfig, ctx: StageContext) -> dict[str, float]:
     checkpoints, timing = [], {"train_frames": len(train), "val_frames": len(val), "test_frames": len(test),
                                "baselines_s": baseline_s}
     val_true = val[POSE].to_numpy()
+    in_dist = val["condition"].to_numpy() == "val"   # the training appearance (not shifted_appearance)
+    if not in_dist.any():
+        in_dist[:] = True
     for job, res in zip(jobs, results):
         parts.append(score(test, job.variant, job.seed, res["poses"]["test"], ds.landmarks, novelty,
                            res["confidence"]["test"]))
@@ -265,7 +268,7 @@ def run(cfg: LocalizerConfig, ctx: StageContext) -> dict[str, float]:
         checkpoints.append({"variant": job.variant, "seed": job.seed, "file": f"{job.name}.npz",
                             "val_median_position_m": float(np.median(pos)),
                             "val_median_orientation_deg": float(np.median(rot)),
-                            "confidence_threshold": float(np.quantile(res["confidence"]["val"],
+                            "confidence_threshold": float(np.quantile(res["confidence"]["val"][in_dist],
                                                                       cfg.confidence_quantile)),
                             "epochs": res["timing"]["epochs"], "best_epoch": res["timing"]["best_epoch"] + 1})
         timing[job.name] = res["timing"]
