@@ -264,3 +264,25 @@ def test_the_landmark_fraction_is_what_the_segmentation_mask_counts():
         world.close()
     assert len(q) > 5 and 0 < shown.max() and shown.min() == 0.0
     np.testing.assert_allclose(shown, mask, atol=1.0 / cam.width + 1e-9)
+
+
+@pytest.mark.parametrize("anchors", [(), ((0.0, 0.0), (3.0, 0.0), (6.0, 0.0))])
+def test_the_traced_localizer_gives_the_eager_poses_bit_for_bit(anchors):
+    """Any batch size, direct and mixture heads: the loop's fast path changes no digit."""
+    from models.localizer import predict_with_confidence
+    from pipeline.stages.vision_loop.infer import TracedLocalizer
+
+    torch.manual_seed(1)
+    model = Localizer(LocalizerSpec(widths=(8, 16), feat_dim=16, anchors=anchors, input_norm="gain",
+                                    stem="stride4", pool_grid=2)).eval()
+    with torch.no_grad():  # away from the initial running statistics, so BatchNorm does something
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.1, 0.1)
+                m.running_var.uniform_(0.5, 2.0)
+    traced = TracedLocalizer(model, 32, 32)
+    images = np.random.default_rng(0).integers(0, 256, (9, 32, 32, 3), dtype=np.uint8)
+    for batch in (images[:1], images[1:2], images[2:9]):
+        for ours, eager in zip(traced(batch), predict_with_confidence(model, batch, len(batch))):
+            assert ours.dtype == eager.dtype and ours.shape == eager.shape
+            np.testing.assert_array_equal(ours, eager)

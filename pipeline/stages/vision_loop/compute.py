@@ -13,7 +13,9 @@ Artifacts: ``trace.npz`` (draw 0 of every combination), ``events.parquet``,
 ``frames.npz`` (camera frames at region entries), ``combos.json``, ``loop.parquet`` and
 ``budget.parquet`` (the two result tables), ``metrics.json``; ``timing.json`` (wall
 times, kept out of the tables: ``loop_s`` the closed loop with its rendering and
-inference, ``renderers_s`` building the renderers before it, ``stage_s`` all).
+inference, ``loop_cpu_s`` the CPU time this process spent in it (all of it with one render
+worker: a measure that the machine's other load barely changes), ``renderers_s`` building
+the renderers before it, ``stage_s`` all).
 """
 
 from __future__ import annotations
@@ -100,19 +102,21 @@ def combinations(cfg: VisionLoopConfig, ckpts: dict[str, list[dict]]) -> list[Co
     return out
 
 
-def _predictor(localizer_dir: Path, ckpts: dict[str, list[dict]], runtime: Runtime | None):
+def _predictor(localizer_dir: Path, ckpts: dict[str, list[dict]], world: World, runtime: Runtime | None):
     """``predict(checkpoint_name, images) -> (poses, confidences)`` with every checkpoint
-    loaded once (one forward pass per call, so a pose does not depend on how frames are
-    batched)."""
+    loaded and traced once (one forward pass per call, so a pose does not depend on how
+    frames are batched; :class:`~pipeline.stages.vision_loop.infer.TracedLocalizer`)."""
     import torch
 
-    from models.localizer import load_localizer, predict_with_confidence
+    from models.localizer import load_localizer
+    from pipeline.stages.vision_loop.infer import TracedLocalizer
 
     if runtime is not None:
         torch.set_num_threads(runtime.threads)
-    models = {checkpoint_name(e): load_localizer(localizer_dir / e["file"])
+    h, w = world.camera.height, world.camera.width
+    models = {checkpoint_name(e): TracedLocalizer(load_localizer(localizer_dir / e["file"]), h, w)
               for es in ckpts.values() for e in es}
-    return lambda name, images: predict_with_confidence(models[name], images, max(len(images), 1))
+    return lambda name, images: models[name](images)
 
 
 def confidence_thresholds(cfg: VisionLoopConfig, ckpts: dict[str, list[dict]], source: Path
@@ -183,7 +187,7 @@ def run(cfg: VisionLoopConfig, ctx: StageContext) -> dict[str, float]:
     bar = ctx.progress(total=instants, desc="vision_loop", unit="instant")
     thresholds = confidence_thresholds(cfg, ckpts, ctx.inputs["localizer"] / CHECKPOINTS)
     with FramePool(world, workers) as pool:  # fork the renderers before torch (or CUDA) starts
-        predict = _predictor(ctx.inputs["localizer"], ckpts, ctx.runtime)
+        predict = _predictor(ctx.inputs["localizer"], ckpts, world, ctx.runtime)
         t_setup = time.perf_counter()
         if camera_rows:
             build_renderers(pool, appearance, q0[:1])
@@ -192,12 +196,13 @@ def run(cfg: VisionLoopConfig, ctx: StageContext) -> dict[str, float]:
                             predict=predict, min_confidence=thresholds, appearance=appearance,
                             instants=instants, noise=noise, filter_params=fp, keep_rows=set(recorded),
                             progress=bar.update)
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         res = nh.simulate(ref, q0, controller_params(lc), bound_params(lc), plant(cfg, world), dist,
                           record=recorded, feedback=fb)
     bar.close()
-    wall = time.perf_counter() - t0
-    timing = {"loop_s": wall, "renderers_s": setup, "stage_s": time.perf_counter() - t_start}
+    wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+    timing = {"loop_s": wall, "loop_cpu_s": cpu, "renderers_s": setup,
+              "stage_s": time.perf_counter() - t_start}
     return write(cfg, ctx.out, combos, ref, res, fb, timing)
 
 
