@@ -182,11 +182,12 @@ class CameraFeedback:
             out[:, f], self.var[:, f], used[f] = nh.filter_update(q_hat[:, f], self.var[:, f], y[:, f],
                                                                   usable[f], self.elapsed, fp)
         rows = np.flatnonzero(seen)
-        d = y[:, rows] - q[:, rows]
-        self.log.add(row=rows, instant=np.full(rows.size, m), region=region[rows],
-                     error=pose_error(y[:, rows], q[:, rows]), error_xy=np.hypot(d[0], d[1]),
-                     error_theta=np.abs(wrap_angle(d[2])), post=pose_error(out[:, rows], q[:, rows]),
-                     used=used[rows])
+        if rows.size:
+            d = y[:, rows] - q[:, rows]
+            self.log.add(row=rows, instant=np.full(rows.size, m), region=region[rows],
+                         error=pose_error(y[:, rows], q[:, rows]), error_xy=np.hypot(d[0], d[1]),
+                         error_theta=np.abs(wrap_angle(d[2])), post=pose_error(out[:, rows], q[:, rows]),
+                         used=used[rows])
         if self.progress is not None:
             self.progress(1)
         return seen, out
