@@ -1,7 +1,10 @@
 """Stage `vision_loop`: the camera-in-the-loop speed, side by side in one process.
 
 1. One draw with atloc feedback (reset estimator): the loop including rendering and
-   inference, as a real-time factor (goal >= 20x on the 2-core machine).
+   inference, as a real-time factor (goal >= 20x on the 2-core machine), ``--repeat``
+   times: by wall time, and by the CPU time the loop's process spent (with one draw it
+   renders in-process, so that is all of the loop's work: the factor an idle machine would
+   give, much less sensitive to the other load than the wall time).
 2. The paper preset's Monte Carlo: ``--draws`` draws x the four variants (x the estimators
    given), one batch (goal: 100 draws x 4 variants <= 5 min).
 
@@ -10,8 +13,8 @@ there first if missing: ``python -m pipeline target=localizer``), or given as ar
 directories with ``--inputs LANDMARKS_DIR LOCALIZER_DIR`` (used as they are, whatever
 their key: e.g. an earlier session's store).
 
-    .venv/bin/python bench/bench_vision_loop.py [--draws 100] [--estimators reset filtered] [--workers 2]
-        [--data data | --inputs LANDMARKS_DIR LOCALIZER_DIR] [override ...]
+    .venv/bin/python bench/bench_vision_loop.py [--draws 100] [--repeat 3] [--estimators reset filtered]
+        [--workers 2] [--data data | --inputs LANDMARKS_DIR LOCALIZER_DIR] [override ...]
 
 Overrides are Hydra's (e.g. ``localizer.max_epochs=4``); ``--draws 0`` times the one draw only.
 """
@@ -56,6 +59,7 @@ def timed_run(cfg: VisionLoopConfig, inputs: dict[str, Path], workers: int) -> d
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--draws", type=int, default=100)
+    ap.add_argument("--repeat", type=int, default=3, help="one-draw runs (the loop is timed in each)")
     ap.add_argument("--estimators", nargs="+", default=["reset", "filtered"])
     ap.add_argument("--workers", type=int, default=available_cpus())
     ap.add_argument("--data", default="data", help="the stage store holding the paper artifacts")
@@ -78,14 +82,19 @@ def main() -> None:
                                 montecarlo=dataclasses.replace(cfg.montecarlo, draws=args.draws))
     load = os.getloadavg()[0]
     t0 = time.perf_counter()
-    single = timed_run(one, inputs, args.workers)
+    singles = [timed_run(one, inputs, args.workers) for _ in range(args.repeat)]
     many = timed_run(batch, inputs, args.workers) if args.draws else None
     total = time.perf_counter() - t0
-    print(f"machine: {available_cpus()} CPUs, load average {load:.1f} at start; {args.workers} workers")
-    print(f"one draw, atloc/reset: horizon {single['horizon_s']:.1f} s simulated in {single['loop_s']:.2f} s "
-          f"(loop incl. rendering + inference) -> real-time factor {single['realtime_factor_batch']:.1f}x "
-          f"(goal >= 20x); stage {single['stage_s']:.1f} s with loading (of it, building the renderers "
-          f"{single['renderers_s']:.2f} s)")
+    end = os.getloadavg()[0]
+    print(f"machine: {available_cpus()} CPUs, load average {load:.1f} at start, {end:.1f} at end; "
+          f"{args.workers} workers")
+    for s in singles:
+        h = s["horizon_s"]
+        print(f"one draw, atloc/reset: horizon {h:.1f} s simulated in {s['loop_s']:.2f} s wall, "
+              f"{s['loop_cpu_s']:.2f} s CPU (loop incl. {s['frames_rendered']:.0f} frames rendered + "
+              f"inferred) -> real-time factor {h / s['loop_s']:.1f}x wall, {h / s['loop_cpu_s']:.1f}x CPU "
+              f"(goal >= 20x); stage {s['stage_s']:.1f} s with loading (of it, building the renderers "
+              f"{s['renderers_s']:.2f} s)")
     combos = len(batch.variants) * len(batch.estimators)
     if many is None:
         return
