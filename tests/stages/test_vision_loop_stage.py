@@ -266,15 +266,16 @@ def test_the_landmark_fraction_is_what_the_segmentation_mask_counts():
     np.testing.assert_allclose(shown, mask, atol=1.0 / cam.width + 1e-9)
 
 
-@pytest.mark.parametrize("anchors", [(), ((0.0, 0.0), (3.0, 0.0), (6.0, 0.0))])
-def test_the_traced_localizer_gives_the_eager_poses_bit_for_bit(anchors):
-    """Any batch size, direct and mixture heads: the loop's fast path changes no digit."""
+@pytest.mark.parametrize("anchors, pool_grid", [((), 2), (((0.0, 0.0), (3.0, 0.0), (6.0, 0.0)), 2),
+                                                 ((), 4)])  # 4: the 4 x 4 map is not pooled
+def test_the_traced_localizer_gives_the_eager_poses_bit_for_bit(anchors, pool_grid):
+    """Any batch size, direct and mixture heads, pooled or not: the loop's fast path changes no digit."""
     from models.localizer import predict_with_confidence
     from pipeline.stages.vision_loop.infer import TracedLocalizer
 
     torch.manual_seed(1)
     model = Localizer(LocalizerSpec(widths=(8, 16), feat_dim=16, anchors=anchors, input_norm="gain",
-                                    stem="stride4", pool_grid=2)).eval()
+                                    stem="stride4", pool_grid=pool_grid)).eval()
     with torch.no_grad():  # away from the initial running statistics, so BatchNorm does something
         for m in model.modules():
             if isinstance(m, torch.nn.BatchNorm2d):
@@ -286,3 +287,5 @@ def test_the_traced_localizer_gives_the_eager_poses_bit_for_bit(anchors):
         for ours, eager in zip(traced(batch), predict_with_confidence(model, batch, len(batch))):
             assert ours.dtype == eager.dtype and ours.shape == eager.shape
             np.testing.assert_array_equal(ours, eager)
+    with pytest.raises(ValueError, match="traced for"):
+        traced(images[:, :16])

@@ -11,6 +11,8 @@ eager mode.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 from torch import nn
@@ -29,17 +31,22 @@ class _Codes(nn.Module):
 
 class TracedLocalizer:
     """``predict(images) -> (poses (N, 3), confidences (N,))`` of an eval-mode CPU localizer
-    for uint8 frames (N, height, width, 3), one forward pass per call."""
+    for uint8 frames (N, height, width, 3), one forward pass per call. The trace holds for
+    frames of the size it was made with (the encoder's shape tests are fixed by it): the
+    camera's, the only size the loop renders; any N."""
 
     def __init__(self, model: Localizer, height: int, width: int) -> None:
-        self.model = model.eval()
+        self.model, self.size = model.eval(), (height, width)
         example = to_input(torch.zeros((1, height, width, 3), dtype=torch.uint8))
-        with torch.inference_mode():
+        with torch.inference_mode(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape tests: fixed, as said above
             self.codes = torch.jit.trace(_Codes(self.model), example, check_trace=False)
             for _ in range(2):  # the profiling executor optimises the graph on its first calls
                 self.codes(example)
 
     def __call__(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if images.shape[1:3] != self.size:
+            raise ValueError(f"frames of {images.shape[1:3]} px, but the network was traced for {self.size}")
         with torch.inference_mode():
             code = self.codes(to_input(torch.from_numpy(np.ascontiguousarray(images))))
             return (self.model.decode(code).numpy().astype(np.float64),
