@@ -46,7 +46,13 @@ def to_reference(
     kernel = hann(smoothing_s, h / 2)
     pad = len(kernel)
     smooth = np.convolve(np.pad(rate, pad, mode="edge"), kernel, mode="same")[pad:-pad]
-    th = theta[0] + np.concatenate([[0.0], np.cumsum(smooth) * (h / 2)])
+    # the smoothed heading is the kernel average of the planned one, extended before the start at
+    # its first turn rate: it starts at that average (not at theta[0], which would offset the
+    # whole heading wherever the turn rate changes within half a kernel of the start)
+    half = len(kernel) // 2
+    before = theta[0] - rate[0] * (h / 2) * np.arange(half, 0, -1)
+    th0 = float(kernel @ np.concatenate([before, theta[: half + 1]]))
+    th = th0 + np.concatenate([[0.0], np.cumsum(smooth) * (h / 2)])
     c, sn = np.cos(th), np.sin(th)
 
     def simpson(f: np.ndarray) -> np.ndarray:

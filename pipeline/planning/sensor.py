@@ -116,6 +116,14 @@ class Sensor:
         return float(Polygon(self.vertices(BOUND_POINTS, outer=True)).area)
 
     @property
+    def side(self) -> int:
+        """Which side of the heading the footprint leans to: +1 left, -1 right, 0 neither
+        (the disc). A loiter turning away from that side (clockwise for +1) keeps it
+        looking out of the region."""
+        y = float(Polygon(self.vertices(BOUND_POINTS)).centroid.y)
+        return int(np.sign(round(y, 9)))
+
+    @property
     def swath(self) -> float:
         """Width of the strip the footprint sweeps along a straight line (across the heading)."""
         y = self.vertices(BOUND_POINTS)[:, 1]

@@ -34,6 +34,7 @@ POLICIES = ("coverage", "frontier")
 EVALUATIONS_PER_PICK = 40  # candidates tried per feasible one wanted, at most
 VIA_TRIES = 4  # interior poses tried per exit (shortest first) before falling back to the loiter
 LINGER_RAD = 0.5  # rad of heading kept free after every step for the loiter the tour may end on
+LINGER_CHOICES = 2  # loiter joins per sense (shortest first) the tour's ending is chosen among
 
 
 class PlanningError(DwellError):
@@ -175,6 +176,8 @@ class Stations:
         # (N, W, X): interior pose -> exit
         self.via_exit = np.stack([self._all_lengths(self.via[j], self.exits[j]) for j in range(n)])
         self.nx = self.exits.shape[1]
+        # s, a lower bound on any excursion: exit -> viewpoint -> entry of the nearest kind
+        self.shortest_excursion = float((self.d_out.min(axis=0) + self.in_min.min(axis=1)).min()) / spec.speed
 
     def _via_poses(self, center: np.ndarray) -> np.ndarray:
         """Interior poses of a pass-through visit (entry -> pose -> exit): the centre and a ring
@@ -336,8 +339,9 @@ class _Engine:
         return parts
 
     # ------------------------------------------------------------------ one step
-    def step(self, pose: np.ndarray, k: int, t: float, t_arr: float, rho2: float):
-        """The next visit + excursion from ``pose`` in region k, or None."""
+    def step(self, pose: np.ndarray, k: int, t: float, t_arr: float, rho2: float, ending: bool = False):
+        """The next visit + excursion from ``pose`` in region k, or None; ``ending``: as the
+        last step, with the tour's ending after it."""
         st, s, m = self.st, self.st.spec, self.model
         need_t = float(dw.min_dwell(rho2, m)) + s.margin_s - (t - t_arr)
         L_in, choice = self.visit_options(pose, k, s.speed * max(need_t, 0.0))
@@ -356,13 +360,19 @@ class _Engine:
         # end of the time budget (the last visit is not bound by it: time left then is spent anyway)
         after = dw.min_dwell(dw.arrival_rho_sq(rho2_dep[xi], cand[3] / s.speed, m), m) + s.margin_s
         time = np.minimum((L_in[xi] + cand[3]) / s.speed + after, s.horizon - t)
+        # a step after which no other fits ends the tour: its ending (a loiter for the rest of the
+        # budget) is part of it, and it is charged all the time left
+        rest = s.horizon - t - (L_in[xi] + cand[3]) / s.speed
+        last = ending | (rest < after + st.shortest_excursion)
+        time = np.where(last, s.horizon - t, time)
         # the coverage policy compares the first ``shortlist`` candidates that turn out feasible
         # (in proxy order); the frontier policy takes the first feasible one
         wanted = 1 if self.policy == "frontier" else s.shortlist
         best, best_rate, found = None, -1.0, 0
         for c in self._rank(cand, time, st.world.centers[k])[: EVALUATIONS_PER_PICK * wanted]:
             x, v, e, length = int(cand[0][c]), int(cand[1][c]), int(cand[2][c]), float(cand[3][c])
-            res = self._evaluate(pose, k, x, v, e, choice[x], float(L_in[x]), length)
+            res = self._evaluate(pose, k, x, v, e, choice[x], float(L_in[x]), length,
+                                 float(rest[c]) if last[c] else None)
             if res is None:
                 continue
             found += 1
@@ -392,7 +402,9 @@ class _Engine:
         np.minimum.at(front, self.near_owner[fresh], dist)
         return np.lexsort((time, front[position]))
 
-    def _evaluate(self, pose, k, x, v, e, choice, L_in, L_out):
+    def _evaluate(self, pose, k, x, v, e, choice, L_in, L_out, rest):
+        """The candidate's parts and what it newly sees; ``rest`` (s, or None): the step ends the
+        tour, whose closing loiter in the region reached lasts ``rest`` and counts too."""
         st = self.st
         inside = self.visit_path(pose, k, x, choice)
         if inside is None:
@@ -412,7 +424,12 @@ class _Engine:
             return None  # the tour must be able to end in the region it arrives at
         cells = self.footprint(np.concatenate([p for p, _ in parts]))
         gain = int(self.uncovered[cells].sum())
+        ending = None
+        if rest is not None:
+            ending = self._linger(st.entries.reshape(-1, 3)[e], m, st.spec.speed * rest, float(end), cells)
+            gain += self._gain(ending, cells)
         return {
+            "ending": ending,
             "parts": parts,
             "L_in": L_in,
             "L_out": L_out,
@@ -426,76 +443,90 @@ class _Engine:
 
     # ------------------------------------------------------------------ tour
     def run(self, start: np.ndarray, rho2: float) -> Plan:
+        s = self.st.spec
+        state = (start, s.start_region, 0.0, rho2)  # pose, region, arrival time, arrival rho^2
+        self.heading = start_heading(s, float(start[2]))
+        taken = []  # (state, heading, uncovered) before each step, and the step
+        while (res := self.step(*state[:3], state[2], state[3])) is not None:
+            taken.append(((state, self.heading, self.uncovered.copy()), res))
+            state = self._advance(state, res)
+        ending = self._linger(state[0], state[1], s.speed * (s.horizon - state[2]), self.heading,
+                              np.zeros(0, int))
+        if taken:  # choose the last excursion and the ending together
+            (before, heading, uncovered), res = taken[-1]
+            greedy = res["gain"] + self._gain(ending, res["cells"], uncovered)
+            self.heading, self.uncovered = heading, uncovered.copy()
+            alt = self.step(*before[:3], before[2], before[3], ending=True)
+            if alt is not None and alt["gain"] > greedy:
+                taken[-1] = ((before, heading, uncovered), alt)
+                state, ending = self._advance(before, alt), alt["ending"]
+            else:
+                self._advance(before, res)
+        if ending is None:  # only the start region can get here (every step checks its ending)
+            raise PlanningError(f"no path keeps the vehicle inside region {state[1] + 1} to end the tour")
+        return self._plan([r for _, r in taken], ending, start, rho2)
+
+    def _advance(self, state: tuple, res: dict) -> tuple:
+        """Take step ``res`` from ``state``: mark what it sees, turn the heading; the next state."""
+        self.uncovered[res["cells"]] = False
+        self.heading = float(res["heading"])
+        t_arr = state[2] + (res["L_in"] + res["L_out"]) / self.st.spec.speed
+        rho2 = float(dw.arrival_rho_sq(res["rho2_dep"], res["L_out"] / self.st.spec.speed, self.model))
+        return res["entry"], res["region"], t_arr, rho2
+
+    def _plan(self, taken: list[dict], ending: list, start: np.ndarray, rho2: float) -> Plan:
+        """The tour of the steps ``taken`` from ``start`` (arrival error ``rho2``) and the
+        ``ending`` in the region the last step reaches."""
         s, m = self.st.spec, self.model
         pieces, steps = _Pieces(), []
-        pose, k, t, t_arr = start, s.start_region, 0.0, 0.0
-        self.heading = float(start[2])
-        while True:
-            res = self.step(pose, k, t, t_arr, rho2)
-            if res is None:
-                break
-            L_in, L_out = res["L_in"], res["L_out"]
+        k, t_arr = s.start_region, 0.0
+        for res in taken:
             for part in res["parts"]:
                 pieces.add(*part)
-            self.uncovered[res["cells"]] = False
-            self.heading = float(res["heading"])
-            t_dep = t + L_in / s.speed
-            steps.append(
-                {
-                    "kind": "visit",
-                    "region": k,
-                    "t_arrival": t_arr,
-                    "t_departure": t_dep,
-                    "dwell_s": res["dwell_a"],
-                    "rho_sq": rho2,
-                    "min_dwell_s": res["min_dwell"],
-                }
-            )
-            steps.append(
-                {
-                    "kind": "excursion",
-                    "from": k,
-                    "to": res["region"],
-                    "t_departure": t_dep,
-                    "duration_s": L_out / s.speed,
-                    "rho_sq": res["rho2_dep"],
-                    "max_dwell_s": res["max_dwell"],
-                    "viewpoint": [float(q) for q in res["viewpoint"]],
-                }
-            )
-            rho2 = float(dw.arrival_rho_sq(res["rho2_dep"], L_out / s.speed, m))
-            t = t_arr = t_dep + L_out / s.speed
-            pose, k = res["entry"], res["region"]
-        linger = self._linger(pose, k, s.speed * (s.horizon - t), self.heading)
-        if linger is None:  # only the start region can get here (every step checks its ending)
-            raise PlanningError(f"no path keeps the vehicle inside region {k + 1} to end the tour there")
-        for part in linger:
+            t_dep = t_arr + res["L_in"] / s.speed
+            steps.append({"kind": "visit", "region": k, "t_arrival": t_arr, "t_departure": t_dep,
+                          "dwell_s": res["dwell_a"], "rho_sq": rho2, "min_dwell_s": res["min_dwell"]})
+            steps.append({"kind": "excursion", "from": k, "to": res["region"], "t_departure": t_dep,
+                          "duration_s": res["L_out"] / s.speed, "rho_sq": res["rho2_dep"],
+                          "max_dwell_s": res["max_dwell"], "viewpoint": [float(q) for q in res["viewpoint"]]})
+            rho2 = float(dw.arrival_rho_sq(res["rho2_dep"], res["L_out"] / s.speed, m))
+            t_arr, k = t_dep + res["L_out"] / s.speed, res["region"]
+        for part in ending:
             pieces.add(*part)
-        steps.append(
-            {
-                "kind": "visit",
-                "region": k,
-                "t_arrival": t_arr,
-                "t_departure": None,
-                "dwell_s": sum(L for _, L in linger) / s.speed,
-                "rho_sq": rho2,
-                "min_dwell_s": float(dw.min_dwell(rho2, m)),
-            }
-        )
-        return pieces.plan(steps)
+        steps.append({"kind": "visit", "region": k, "t_arrival": t_arr, "t_departure": None,
+                      "dwell_s": sum(L for _, L in ending) / s.speed, "rho_sq": rho2,
+                      "min_dwell_s": float(dw.min_dwell(rho2, m))})
+        plan = pieces.plan(steps)
+        plan.poses[:, 2] = np.unwrap(plan.poses[:, 2]) + (start_heading(s, float(start[2])) - start[2])
+        return plan
+
+    def _gain(self, parts: list[tuple[np.ndarray, float]] | None, claimed: np.ndarray,
+              uncovered: np.ndarray | None = None) -> int:
+        """Cells the parts' footprint sees beyond the ``claimed`` ones that are ``uncovered``
+        (default: the engine's)."""
+        if parts is None:
+            return 0
+        cells = np.setdiff1d(self.footprint(np.concatenate([p for p, _ in parts])), claimed)
+        return int((self.uncovered if uncovered is None else uncovered)[cells].sum())
 
     def _linger(
-        self, pose: np.ndarray, k: int, length: float, heading: float
+        self, pose: np.ndarray, k: int, length: float, heading: float, claimed: np.ndarray | None = None
     ) -> list[tuple[np.ndarray, float]] | None:
         """End the tour inside region k: join a loiter circle and circle for ``length`` metres,
         or for as long as the heading may still turn inside its limits (the tour then ends
         early: a vehicle at constant speed cannot reverse its sense of rotation inside a region
-        narrower than two turning circles)."""
+        narrower than two turning circles), or pass through an interior pose to an exit if that
+        lasts longer. Without ``claimed``, the longest such ending (the first that lasts
+        ``length``); with it, the ending whose footprint sees the most uncovered cells beyond
+        the ``claimed`` ones, among the ``LINGER_CHOICES`` shortest joins of each sense."""
         st, R, (lo, hi) = self.st, self.st.spec.loiter_radius, self.st.spec.heading_limits
         lengths = st.inside.lengths(np.repeat(pose[None], len(st.loiter[k]), 0), st.loiter[k])
-        best, best_len = None, 0.0
+        options: list[tuple[list, float]] = []
+        taken = {1: 0, -1: 0}
         for la in np.argsort(lengths, kind="stable"):
             sigma = int(st.loiter_sigma[la])
+            if claimed is not None and taken[sigma] >= LINGER_CHOICES:
+                continue
             join = self.segment(pose, st.loiter[k, la], st.inside)
             if join is None or not self.inside_ok(join[0], k):
                 continue
@@ -504,12 +535,14 @@ class _Engine:
             if turned.min() < lo or turned.max() > hi or room <= 0:
                 continue
             sweep = min(max(length - join[1], 0.0), R * room) / R + st.spec.ds / R
-            if join[1] + R * sweep > best_len:
+            taken[sigma] += 1
+            if not options or claimed is not None or join[1] + R * sweep > options[-1][1]:
                 arc = _arc(st.world.centers[k], R, float(st.loiter_angle[la]), sweep, sigma, st.spec.ds)
-                best, best_len = [join, (arc, R * sweep)], join[1] + R * sweep
-            if best_len >= length:
+                options.append(([join, (arc, R * sweep)], join[1] + R * sweep))
+            if claimed is None and options[-1][1] >= length:
                 break
-        if best_len < length:  # or pass through an interior pose to an exit, if that lasts longer
+        if max((L for _, L in options), default=0.0) < length:  # pass through an interior pose
+            best_len = max((L for _, L in options), default=0.0)
             to_via = st.inside.lengths(np.repeat(pose[None], len(st.via[k]), 0), st.via[k])
             via = to_via[:, None] + st.via_exit[k]
             order = np.argsort(np.where(via >= length, via, 2 * length + 1e3 - via), axis=None, kind="stable")
@@ -519,9 +552,14 @@ class _Engine:
                     continue
                 turned = heading + unwrapped_turn(parts)
                 if lo <= turned.min() and turned.max() <= hi:
-                    best, best_len = parts, float(via[w, x])
+                    options.append((parts, float(via[w, x])))
                     break
-        return best
+        if not options:
+            return None
+        if claimed is None:
+            return max(options, key=lambda o: o[1])[0]
+        gains = [self._gain(parts, claimed) for parts, _ in options]
+        return options[max(range(len(options)), key=lambda i: (gains[i], options[i][1]))][0]
 
 
 def unwrapped_turn(parts: list[tuple[np.ndarray, float]]) -> np.ndarray:
@@ -530,10 +568,31 @@ def unwrapped_turn(parts: list[tuple[np.ndarray, float]]) -> np.ndarray:
     return np.unwrap(yaw) - yaw[0]
 
 
-def start_pose(world: World, spec: Spec) -> np.ndarray:
-    """The first loiter pose (angle 0, counter-clockwise) of the start region."""
+def start_pose(world: World, spec: Spec, sigma: int) -> np.ndarray:
+    """The loiter pose at angle 0 of the start region circling in sense ``sigma`` (+1
+    counter-clockwise, -1 clockwise); yaw in [-pi, pi]."""
     c = world.centers[spec.start_region]
-    return np.array([c[0] + spec.loiter_radius, c[1], np.pi / 2])
+    return np.array([c[0] + spec.loiter_radius, c[1], sigma * np.pi / 2])
+
+
+def outward_sense(sensor: Sensor) -> int:
+    """The loiter sense that keeps the sensor looking out of the region: clockwise for a
+    footprint on the left of the heading, counter-clockwise otherwise (the disc)."""
+    return -1 if sensor.side > 0 else 1
+
+
+def start_heading(spec: Spec, yaw: float) -> float:
+    """The unwrapped heading a tour starting at ``yaw`` begins with, ``yaw`` modulo 2 pi: the
+    heading is bounded (``spec.heading_limits``), so it sets how far the tour may turn either way.
+    A footprint to one side sees most while loitering in the sense that keeps it looking out of
+    the regions (:func:`outward_sense`): the start leaves the most room for turning that way and
+    ``LINGER_RAD`` the other way. A symmetric footprint (the disc) starts in the middle."""
+    lo, hi = spec.heading_limits
+    if spec.sensor.side == 0:
+        return float(yaw + TWO_PI * np.round((0.5 * (lo + hi) - yaw) / TWO_PI))
+    k = np.arange(np.ceil((lo + LINGER_RAD - yaw) / TWO_PI), np.floor((hi - LINGER_RAD - yaw) / TWO_PI) + 1)
+    options = yaw + TWO_PI * k
+    return float(options.max() if outward_sense(spec.sensor) < 0 else options.min())
 
 
 def plan_dwell_aware(st: Stations, model: dw.SwitchModel, policy: str, margin_s: float | None = None) -> Plan:
@@ -542,7 +601,7 @@ def plan_dwell_aware(st: Stations, model: dw.SwitchModel, policy: str, margin_s:
     if margin_s is not None:
         st = copy.copy(st)
         st.spec = dataclasses.replace(st.spec, margin_s=margin_s)
-    start = start_pose(st.world, st.spec)
+    start = start_pose(st.world, st.spec, outward_sense(st.spec.sensor))
     rho2 = dw.initial_rho_sq(np.asarray(st.spec.initial_error), float(start[2]), model)
     return _Engine(st, model, policy).run(start, rho2)
 
@@ -566,7 +625,8 @@ def plan_lawnmower(world: World, spec: Spec, dub: DubinsPlanner) -> Plan:
         ends = [(xa, y, 0.0), (xb, y, 0.0)] if i % 2 == 0 else [(xb, y, np.pi), (xa, y, np.pi)]
         waypoints.extend(ends)
     pieces = _Pieces()
-    pose, budget = start_pose(world, spec), spec.speed * spec.horizon
+    # counter-clockwise: the first lanes leave northwards (a southward start has no room to turn)
+    pose, budget = start_pose(world, spec, 1), spec.speed * spec.horizon
     for wp in waypoints:
         wp = np.asarray(wp)
         seg = dub.sample(pose, wp, spec.ds)

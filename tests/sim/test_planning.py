@@ -232,7 +232,34 @@ def test_reference_satisfies_3_6_and_assumption_3_5():
         to_reference(np.column_stack([x, y, heading]), s, 0.5, 0.01, 9.0, 0.6)
 
 
+def test_smoothed_heading_has_no_offset_when_the_turn_rate_changes_at_the_start():
+    # 0.1 m of a right turn (radius 0.5), then straight: the rate changes 0.2 s after the start,
+    # within half the 0.6 s kernel; beyond the kernel the smoothed heading must be the planned one
+    s = np.linspace(0.0, 4.0, 401)
+    heading = -np.minimum(s, 0.1) / 0.5
+    x = np.where(s < 0.1, 0.5 * np.sin(-heading), 0.5 * np.sin(0.2) + (s - 0.1) * np.cos(0.2))
+    y = np.where(s < 0.1, 0.5 * (np.cos(heading) - 1), 0.5 * (np.cos(0.2) - 1) - (s - 0.1) * np.sin(0.2))
+    ref = to_reference(np.column_stack([x, y, heading]), s, 0.5, 0.01, 7.0, 0.6)
+    np.testing.assert_allclose(ref.q_d[ref.t > 0.2 + 0.3, 2], -0.2, atol=1e-9)
+    gap = np.hypot(ref.q_d[:, 0] - np.interp(0.5 * ref.t, s, x), ref.q_d[:, 1] - np.interp(0.5 * ref.t, s, y))
+    assert gap.max() < 0.01  # the path does not drift away from the plan
+
+
 CAMERA = Sensor.from_camera(1.5, 60.0, 96, 96, 0.25, 90.0)  # the chapter-3 camera, 1.5 m range
+
+
+def test_tours_start_loitering_with_the_sensor_looking_out_and_room_to_turn_that_way():
+    assert CAMERA.side == 1 and Sensor.disc(0.5).side == 0
+    assert Sensor.from_camera(1.5, 60.0, 96, 96, 0.25, -90.0).side == -1
+    assert tours.outward_sense(CAMERA) == -1 and tours.outward_sense(Sensor.disc(0.5)) == 1
+    w = World.of(AREA, [], WP, 0.8)
+    pose = tours.start_pose(w, small_spec(10.0), -1)
+    assert np.allclose(pose, [0.6, 0.0, -np.pi / 2])  # clockwise on the loiter circle at angle 0
+    lo, hi = -5.8, 12.1
+    cw = tours.start_heading(small_spec(10.0, sensor=CAMERA), -np.pi / 2)
+    assert cw == pytest.approx(-np.pi / 2 + 4 * np.pi) and hi - tours.LINGER_RAD >= cw > hi - 2 * np.pi
+    mid = tours.start_heading(small_spec(10.0), np.pi / 2)  # the disc: the middle of the limits
+    assert mid == pytest.approx(np.pi / 2) and abs(mid - 0.5 * (lo + hi)) <= np.pi
 
 
 def test_camera_footprint_is_the_visible_floor_wedge():

@@ -18,6 +18,7 @@ from omegaconf import OmegaConf
 from pipeline.artifacts import load_npz
 from pipeline.config import validate
 from pipeline.errors import ConfigError
+from pipeline.planning.world import covered
 from pipeline.sim.tour import region_membership
 from pipeline.stage import AUDIT_COLUMNS, StageContext
 from pipeline.stages.nonholonomic import compute as loop_compute
@@ -88,6 +89,24 @@ def test_planned_tour_is_certified_and_the_lawnmower_is_not(smoke):
     assert metrics["coverage_ceiling_tour_speed"] < metrics["coverage_ceiling_c"]
     curves = pd.read_parquet(smoke[1] / "coverage.parquet")
     assert all((np.diff(c["fraction"]) >= -1e-12).all() for _, c in curves.groupby("planner"))
+
+
+def test_camera_plan_covers_twice_the_hand_built_tour_with_no_dwell_violation():
+    # the issue's goal with the chapter-3 camera (1.5 m range) in the smoke preset: the paper
+    # world, the same time budget, speed and footprint for both tours
+    cfg, _ = smoke_config("planner.sensor.model=camera")
+    tour = compute.hand_built_tour(cfg.loop)
+    plans, refs, _, _ = compute.plan_all(cfg, tour, names=("planned",))
+    ref, world, sensor = refs["planned"], build.world(cfg), build.sensor(cfg)
+    assert ref.t[-1] <= tour.t[-1] + 1e-9 and ref.v_d[0, 0] == pytest.approx(tour.v_d[0, 0])
+    ratio = covered(ref.q_d, sensor, world.denied).area / covered(tour.q_d, sensor, world.denied).area
+    assert ratio >= 2.0
+    row = compute.summarise("planned", cfg, ref, compute.certify(cfg.loop, cfg.draws, ref), world, 0.0)[0]
+    assert row["dwell_violations"] == 0 and row["not_certifiable_intervals"] == 0
+    assert row["v1_max_u"] < cfg.loop.bounds.c  # (3-74)'s premise holds on every draw
+    assert compute.smoothing_deviation(plans["planned"], ref, cfg) <= cfg.margins.smoothing_m
+    pred = compute.predicted_intervals(ref, cfg, build.switch_model(cfg))
+    assert (pred.loc[pred["closed"], "slack_s"] >= 0).all()
 
 
 def test_plan_artifact_is_a_reference_the_loop_can_follow(smoke):

@@ -69,10 +69,12 @@ def calibrate(cfg: PlannerConfig, tour: Reference, model: dw.SwitchModel) -> dw.
     return dataclasses.replace(model, scale_departure=dep, scale_arrival=arr)
 
 
-def plan_all(cfg: PlannerConfig, tour: Reference, log=None) -> tuple[dict, dict, dict, dw.SwitchModel]:
-    """Plan every tour but the hand-built one over its time budget: plans, references, planning
-    wall times (calibration included) and the calibrated switch model. OMPL is seeded once,
-    and the planners run in :data:`PLANNERS` order."""
+def plan_all(
+    cfg: PlannerConfig, tour: Reference, log=None, names: tuple[str, ...] = PLANNERS[1:]
+) -> tuple[dict, dict, dict, dw.SwitchModel]:
+    """Plan every tour of ``names`` (default: all but the hand-built one) over the hand-built
+    tour's time budget: plans, references, planning wall times (calibration included) and the
+    calibrated switch model. OMPL is seeded once, and the planners run in :data:`PLANNERS` order."""
     horizon, h = float(tour.t[-1]), tour.h
     t0 = time.perf_counter()
     model = calibrate(cfg, tour, build.switch_model(cfg))
@@ -83,7 +85,7 @@ def plan_all(cfg: PlannerConfig, tour: Reference, log=None) -> tuple[dict, dict,
     o = cfg.ompl
     with (DubinsPlanner(sp.rho, free, cfg.seed, o.resolution_m, o.rrt_iterations) as inside,
           DubinsPlanner(sp.rho_u, free, None, o.resolution_m, o.rrt_iterations) as outside):
-        for name in PLANNERS[1:]:
+        for name in (n for n in PLANNERS[1:] if n in names):
             if log:
                 log.info("planning %s", name)
             t0 = time.perf_counter()
