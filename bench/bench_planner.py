@@ -6,6 +6,8 @@ that certifies the plan, and the coverage of each tour against the hand-built on
 
 ``--sensor camera`` measures coverage with the camera's floor footprint (planner.sensor.model);
 trailing ``KEY=VALUE`` are Hydra overrides for both presets (e.g. planner.sensor.range_m=2.0).
+``--intervals`` also prints, for the hand-built and the planned tour, each feedback (F) and
+excursion (U) interval of the reference as seconds:newly covered percent of the denied region.
 
 Planning includes the calibration draws when ``planner.calibration.draws > 0`` (0 in both
 presets), and each dwell-aware planner is charged the station/viewpoint Dubins tables they
@@ -20,12 +22,15 @@ import os
 import time
 from pathlib import Path
 
+import numpy as np
+
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from hydra import compose, initialize_config_dir  # noqa: E402
 
 from pipeline.config import validate  # noqa: E402
+from pipeline.planning.reference import timeline  # noqa: E402
 from pipeline.planning.world import covered  # noqa: E402
 from pipeline.stages.planner import build, compute  # noqa: E402
 from pipeline.stages.planner.schema import PLANNERS, PlannerConfig  # noqa: E402
@@ -40,11 +45,30 @@ def config(experiment: str, overrides: list[str]) -> PlannerConfig:
     return validate(PlannerConfig, cfg.planner, "planner")
 
 
+def intervals(cfg: PlannerConfig, ref) -> str:
+    """The reference's intervals inside / outside the regions shrunk by the tracking margin, each
+    as F|U seconds:percent of the denied region it newly covers."""
+    from shapely.geometry import Polygon
+
+    world, sensor = build.world(cfg), build.sensor(cfg)
+    r_in = cfg.loop.region_radius - cfg.margins.tracking_m
+    starts, inside = timeline(ref.q_d[:, :2], ref.t, world.centers, r_in)
+    ends, seen, out = np.append(starts[1:], ref.t[-1]), Polygon(), []
+    for a, b, fb in zip(starts, ends, inside):
+        i0, i1 = np.searchsorted(ref.t, [a, b])
+        part = covered(ref.q_d[max(i0 - 1, 0) : i1 + 1], sensor, world.denied)
+        new = 100 * part.difference(seen).area / world.denied.area
+        out.append(f"{'F' if fb else 'U'}{b - a:.1f}:{new:.1f}")
+        seen = seen.union(part)
+    return " ".join(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--draws", type=int, default=100, help="Monte Carlo draws timed beside the planning")
     ap.add_argument("--sensor", choices=("disc", "camera"), default="disc")
+    ap.add_argument("--intervals", action="store_true", help="coverage per interval of tour and plan")
     ap.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. planner.sensor.range_m=2.0")
     args = ap.parse_args()
     overrides = [f"planner.sensor.model={args.sensor}", *args.overrides]
@@ -76,6 +100,9 @@ def main() -> None:
                   f"{plan_s / mc:8.2f} {cov[name]:9.3f} {cov[name] / cov['tour']:8.2f}")
         print(f"{experiment:7} CPU seconds of the three plans together (load-independent): {cpu:.2f}")
         print(f"{experiment:7} planned tour: {violations} dwell violations in {args.draws} draws")
+        if args.intervals:
+            for name in ("tour", "planned"):
+                print(f"{experiment:7} {name:10} {intervals(cfg, refs[name])}")
         horizon = float(tour.t[-1])
         for label, speed in (("the tour's speed", float(tour.v_d[0, 0])), ("c of (3-74)", cfg.loop.bounds.c)):
             top = sensor.ceiling(horizon, speed, cfg.limits.omega_max, denied.area)
