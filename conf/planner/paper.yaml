@@ -9,7 +9,7 @@ obstacles:                      # m, polygons; clear of the landmarks and of the
   - [[1.2, -1.3], [1.8, -1.3], [1.8, -0.8], [1.2, -0.8]]
 start_region: 0                 # tours start in F_1, like the hand-built tour (Assumption 3.3)
 sensor:                         # footprint coverage is measured with, for every tour (the hand-built one too)
-  model: disc                   # disc | camera
+  model: camera                 # disc | camera: the chapter-3 camera's floor footprint (docs/deviations/ch3_planner.md)
   radius_m: 0.5                 # m, disc about the vehicle
   range_m: 1.5                  # m, camera: farthest floor point counted as seen (ours; its straight swath ~ the disc's)
   fov_deg: ${landmarks.camera.fov_deg}          # the chapter-3 camera (Section 3.4, conf/landmarks)

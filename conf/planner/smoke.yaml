@@ -6,3 +6,5 @@ ompl:
   rrt_iterations: 100
 draws: 20
 coverage_points: 20
+sensor:
+  model: disc   # the cheaper footprint for seconds-long runs; a test covers the camera's 2x goal
