@@ -2,7 +2,8 @@
 full report). ``dwell --help`` lists the stages, the main keys and the presets.
 
 The runner, the stages and the tracker are imported when a run needs them, so that
-``--cfg`` and ``--help`` start as fast as Hydra itself."""
+``--cfg`` and ``--help`` start as fast as Hydra itself; a command line run before is
+answered without importing Hydra at all (:mod:`pipeline.fastrun`)."""
 
 from __future__ import annotations
 
@@ -11,18 +12,16 @@ import logging
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
-import hydra
-from hydra.core.hydra_config import HydraConfig
-from hydra.errors import HydraException, MissingConfigException
-from omegaconf import DictConfig
-
-from pipeline import composecache, console, hydrafast
+from pipeline import console, fastrun
 from pipeline.codehash import ROOT
-from pipeline.suggest import did_you_mean, unknown_key_hint
 
 if TYPE_CHECKING:
+    from hydra.errors import HydraException
+    from omegaconf import DictConfig
+
+    from pipeline.provenance import Invocation
     from pipeline.stage import Stage
 
 log = logging.getLogger("dwell")
@@ -57,19 +56,38 @@ console.install()
 ROOT_ENV = "DWELL_ROOT"  # paths.root in conf/config.yaml
 
 
-@hydra.main(version_base="1.3", config_path=str(ROOT / "conf"), config_name="config")
 def main(cfg: DictConfig) -> None:
-    from pipeline import runner
+    """Hydra's task function (see :func:`hydra_main`): :func:`job` with what Hydra says
+    about the run."""
+    from hydra.core.hydra_config import HydraConfig
+
     from pipeline.callbacks import RunDirGuard
-    from pipeline.errors import ConfigError, DwellError
     from pipeline.provenance import Invocation
 
     hc = HydraConfig.get()
-    console.set_verbose(bool(cfg.get("verbose", False)))
     multirun = hc.mode.name == "MULTIRUN"
-    out = Path(hc.runtime.output_dir)
     inv = Invocation(experiment=hc.runtime.choices["experiment"], overrides=tuple(hc.overrides.task),
-                     run_dir=out, sweep_dir=Path(hc.sweep.dir) if multirun else None)
+                     run_dir=Path(hc.runtime.output_dir), sweep_dir=Path(hc.sweep.dir) if multirun else None)
+    job(cfg, inv, multirun=multirun, existed=RunDirGuard.existed)
+
+
+def hydra_main() -> Any:
+    """:func:`main` as Hydra's application (imports Hydra)."""
+    import hydra
+
+    return hydra.main(version_base="1.3", config_path=str(ROOT / "conf"), config_name="config")(main)
+
+
+def job(cfg: DictConfig, inv: Invocation, multirun: bool, existed: set[Path]) -> None:
+    """Run ``cfg`` (one run, or one job of a sweep) and write its run record; a failure is
+    one line and exit 1 (2 for a config error; a rejected run leaves nothing behind,
+    except directories in ``existed``), a bug a traceback. A sweep's failed job writes
+    its error line into its job dir and returns."""
+    from pipeline import runner
+    from pipeline.errors import ConfigError, DwellError
+
+    console.set_verbose(bool(cfg.get("verbose", False)))
+    out = inv.run_dir
     try:
         results = runner.run(cfg, inv.experiment, inv)
     except Exception as err:  # noqa: BLE001 - a sweep's other jobs go on; one line each
@@ -85,7 +103,7 @@ def main(cfg: DictConfig) -> None:
             (out / runner.JOB_ERROR).write_text(json.dumps({"exit_code": code, "error": message}))
             return
         if code == 2:  # rejected before any work: leave nothing behind
-            runner.remove_run_dir(out, Path(cfg.paths.outputs), RunDirGuard.existed)
+            runner.remove_run_dir(out, Path(cfg.paths.outputs), existed)
         sys.exit(code)
     runner.write_run_record(results, out / runner.RUN_RECORD)
 
@@ -93,6 +111,10 @@ def main(cfg: DictConfig) -> None:
 def composition_error(err: HydraException) -> str:
     """One line for a Hydra composition error (unknown key, bad option, syntax), with the
     closest valid key or option where there is one."""
+    from hydra.errors import MissingConfigException
+
+    from pipeline.suggest import did_you_mean, unknown_key_hint
+
     cause = err.__cause__
     key = getattr(cause, "full_key", None)
     if key:
@@ -108,20 +130,33 @@ def composition_error(err: HydraException) -> str:
 
 
 def cli() -> None:
-    """The ``dwell`` console script: :func:`main`, with paths anchored at the checkout
-    (``DWELL_ROOT``), Hydra's multi-line composition errors as one line (unless
-    HYDRA_FULL_ERROR=1 asks for full traces), compositions kept across runs
-    (:mod:`pipeline.composecache`), Hydra's YAML and config copies made cheap
-    (:mod:`pipeline.hydrafast`), the stages after ``--help``, a hint after an
-    unresolved ``--cfg`` print, and a sweep's exit status from its jobs."""
-    traces = os.environ.get("HYDRA_FULL_ERROR") == "1"
-    os.environ["HYDRA_FULL_ERROR"] = "1"  # let composition errors reach us, unformatted
+    """The ``dwell`` console script: a command line run before answered without Hydra
+    (:mod:`pipeline.fastrun`), else :func:`hydra_app`; paths anchored at the checkout
+    (``DWELL_ROOT``), and a hint after an unresolved ``--cfg`` print."""
     os.environ.setdefault(ROOT_ENV, str(ROOT))  # anchor paths at the checkout, not the cwd
     args = sys.argv[1:]
+    if not fastrun.serve(args, job):
+        hydra_app(args)
+    if any(a in ("--cfg", "-c") or a.startswith("--cfg=") for a in args) and "--resolve" not in args:
+        print("# ${...} are interpolations; add --resolve to print their values", file=sys.stderr)
+
+
+def hydra_app(args: list[str]) -> None:
+    """:func:`hydra_main`, with Hydra's multi-line composition errors as one line (unless
+    HYDRA_FULL_ERROR=1 asks for full traces), compositions kept across runs
+    (:mod:`pipeline.composecache`), Hydra's YAML and config copies made cheap
+    (:mod:`pipeline.hydrafast`), the stages after ``--help`` and a sweep's exit status
+    from its jobs."""
+    from hydra.errors import HydraException
+
+    from pipeline import composecache, hydrafast
+
+    traces = os.environ.get("HYDRA_FULL_ERROR") == "1"
+    os.environ["HYDRA_FULL_ERROR"] = "1"  # let composition errors reach us, unformatted
     composecache.install()
     hydrafast.install()
     try:
-        main()
+        hydra_main()()
     except HydraException as err:
         if traces:
             raise
@@ -131,8 +166,6 @@ def cli() -> None:
         if "--help" in args or "-h" in args:
             print(stage_help())
         raise
-    if any(a in ("--cfg", "-c") or a.startswith("--cfg=") for a in args) and "--resolve" not in args:
-        print("# ${...} are interpolations; add --resolve to print their values", file=sys.stderr)
     from pipeline.callbacks import SweepSummary
 
     if SweepSummary.exit_code:

@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
-import sys
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -29,30 +26,21 @@ class RunCheck(Callback):
     by the job)."""
 
     def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
-        from pipeline import runner
+        from pipeline import fastrun, runner
         from pipeline.stage import registry
 
+        fastrun.keep(config)  # before ${now:...} is resolved
         run_dir = os.path.abspath(str(config.hydra.run.dir))  # as Hydra's run_job makes it
-        with _exit_on_config_error():
+        with runner.exit_on_config_error():
             runner.PLANNED[run_dir] = runner.plan(config, registry())
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         from pipeline.config import validate_run
+        from pipeline.runner import exit_on_config_error
         from pipeline.stage import registry
 
-        with _exit_on_config_error():
+        with exit_on_config_error():
             validate_run(config, registry(), ignore=("hydra",))
-
-
-@contextlib.contextmanager
-def _exit_on_config_error() -> Iterator[None]:
-    from pipeline.errors import ConfigError
-
-    try:
-        yield
-    except ConfigError as err:
-        print(f"config error: {err}", file=sys.stderr)
-        sys.exit(2)
 
 
 class RunDirGuard(Callback):

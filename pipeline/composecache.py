@@ -46,7 +46,7 @@ def _files(directory: Path) -> Iterator[Path]:
             yield Path(base, name)
 
 
-def _tree(digest: Any, directory: Path | None) -> None:
+def feed_tree(digest: Any, directory: Path | None) -> None:
     """Feed every file under ``directory`` (path and content) into ``digest``."""
     if directory is None or not directory.is_dir():
         digest.update(f"missing {directory}\n".encode())
@@ -91,12 +91,12 @@ def key(loader: Any, args: tuple[Any, ...]) -> str:
     for source in loader.repository.get_sources():
         digest.update(f"\n{source.scheme()}:{source.path}:{source.provider}\n".encode())
         if source.scheme() == "file":
-            _tree(digest, Path(source.path))
+            feed_tree(digest, Path(source.path))
         elif source.scheme() == "pkg":
             for directory in _package_dirs(source.path) or [None]:
-                _tree(digest, directory)
+                feed_tree(digest, directory)
     for directory in _package_dirs("hydra_plugins"):
-        _tree(digest, directory)
+        feed_tree(digest, directory)
     digest.update("\n".join(_store_names(ConfigStore.instance().repo)).encode())
     return digest.hexdigest()
 
@@ -129,8 +129,8 @@ def save(entry: Path, cfg: Any) -> None:
         _write(entry, (_env(cfg), cfg))
         entries = sorted(entry.parent.glob("*.pkl"), key=lambda p: p.stat().st_mtime, reverse=True)
         for old in entries[KEEP:]:
-            old.unlink(missing_ok=True)
-            old.with_suffix(".mode").unlink(missing_ok=True)
+            for kept in old.parent.glob(f"{old.stem}.*"):  # the entry and what is kept beside it
+                kept.unlink(missing_ok=True)
     except OSError:  # a read-only checkout: compose again next time
         pass
 

@@ -7,13 +7,16 @@ check and the report's publishing without importing torch, pandas, matplotlib or
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import logging
 import os
 import shutil
+import sys
 import time
 import uuid
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -23,6 +26,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from pipeline import console, provenance, references
 from pipeline import runtime as rt
+from pipeline.codehash import PACKAGES, RACY_NS, ROOT, module_file
 from pipeline.config import RunConfig, to_plain, validate, validate_run
 from pipeline.errors import ConfigError
 from pipeline.provenance import Invocation
@@ -53,6 +57,88 @@ class Plan:
 # plans that the run-start check (pipeline.callbacks.RunCheck) made before Hydra's job
 # machinery, by the run dir they are for: that run's job uses its plan
 PLANNED: dict[str, Plan] = {}
+
+
+class _StageCode:
+    """Stage code hashes (``Stage.code``, ``Stage.report_code``) kept across processes in
+    ``pipeline/__pycache__/`` while no source file of the project's packages changed (the
+    set of files, their sizes and modification times; nothing is kept while a file was
+    modified within the last seconds): walking every stage's import closure again is
+    most of the work of a fully cached run. A hash is kept by every attribute its method
+    reads, and only where those are project modules or their functions (a stage of a
+    test file is hashed every time)."""
+
+    def __init__(self) -> None:
+        self.stamp: str | None = None
+        self.hashes: dict[str, str] | None = None
+        self.dirty = False
+
+    @staticmethod
+    def file() -> Path:
+        return ROOT / "pipeline" / "__pycache__" / "dwell-stagecode.json"
+
+    @staticmethod
+    def _stamp() -> str | None:
+        digest = hashlib.sha256(sys.version.encode())
+        now = time.time_ns()
+        for package in PACKAGES:
+            for base, dirs, names in os.walk(ROOT / package):
+                dirs[:] = sorted(d for d in dirs if d != "__pycache__")
+                for name in sorted(n for n in names if n.endswith(".py")):
+                    st = os.stat(os.path.join(base, name))
+                    if now - st.st_mtime_ns < RACY_NS:
+                        return None
+                    digest.update(f"{base}/{name}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+        return digest.hexdigest()
+
+    @staticmethod
+    def _name(ref: Any) -> str | None:
+        """``module:function`` of a code reference (a string or a callable) of a project
+        module; None for anything else."""
+        if not isinstance(ref, str):
+            ref = f"{getattr(ref, '__module__', '')}:{getattr(ref, '__qualname__', '')}"
+        name: str = ref
+        return name if module_file(name.partition(":")[0]) else None
+
+    def _get(self, kind: str, refs: tuple[Any, ...], compute: Callable[[], str]) -> str:
+        names = [self._name(r) for r in refs]
+        if None in names:
+            return compute()
+        if self.hashes is None:
+            self.stamp = self._stamp()
+            try:
+                kept = json.loads(self.file().read_text())
+            except (OSError, ValueError):
+                kept = {}
+            self.hashes = kept.get("hashes", {}) if self.stamp and kept.get("stamp") == self.stamp else {}
+        key = "|".join((kind, *names))
+        if key not in self.hashes:
+            self.hashes[key] = compute()
+            self.dirty = True
+        return self.hashes[key]
+
+    def code(self, stage: Stage) -> str:
+        return self._get("code", (stage.run, stage.schema.__module__), stage.code)
+
+    def report_code(self, stage: Stage, renderer: Any) -> str:
+        return self._get("report", (stage.report, stage.schema.__module__, renderer),
+                         lambda: stage.report_code(renderer))
+
+    def save(self) -> None:
+        if not (self.dirty and self.stamp):
+            return
+        self.dirty = False
+        target = self.file()
+        try:
+            target.parent.mkdir(exist_ok=True)
+            tmp = target.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_text(json.dumps({"stamp": self.stamp, "hashes": self.hashes}))
+            os.replace(tmp, target)
+        except OSError:  # a read-only checkout: hash again next time
+            pass
+
+
+_STAGE_CODE = _StageCode()
 
 
 def stage_inputs(stage: Stage, cfg: Any) -> tuple[str, ...]:
@@ -118,6 +204,17 @@ def plan(cfg: DictConfig, stages: Mapping[str, Stage]) -> Plan:
     runtime = rt.resolve(validate(rt.RuntimeConfig, cfg.get("runtime", {}), "runtime"))
     tracking = validate(TrackingConfig, cfg.get("tracking", {}), "tracking")
     return Plan(top, order, configs, inputs, runtime, tracking, forced)
+
+
+@contextlib.contextmanager
+def exit_on_config_error() -> Iterator[None]:
+    """A config error raised inside is one line on stderr and exit 2 (for the run-start
+    checks, which come before the job's own error handling)."""
+    try:
+        yield
+    except ConfigError as err:
+        print(f"config error: {err}", file=sys.stderr)
+        sys.exit(2)
 
 
 def store_forced(stage: Stage, name: str, inputs: Sequence[str], forced: frozenset[str]) -> bool:
@@ -237,10 +334,12 @@ def _run_stage(stage: Stage, stages: Mapping[str, Stage], p: Plan, store: Store,
                results: Mapping[str, Result], experiment: str) -> Result:
     name = stage.name
     config = to_plain(p.configs[name])
-    input_keys = {d: results[d].key + (f"/r{stages[d].report_version}/{stages[d].report_code(stage.run)}"
+    input_keys = {d: results[d].key + (f"/r{stages[d].report_version}/"
+                                       f"{_STAGE_CODE.report_code(stages[d], stage.run)}"
                                        if stage.consumes_reports else "")
                   for d in p.inputs[name]}
-    code = stage.code()
+    code = _STAGE_CODE.code(stage)
+    _STAGE_CODE.save()
     key = stage_key(name, config, input_keys, f"{stage.version}/{code}")
     record = {"config": config, "inputs": input_keys, "version": stage.version, "code": code,
               "versions": provenance.versions(), "experiment": experiment}

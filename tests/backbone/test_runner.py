@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import os
 import sys
 import textwrap
 from dataclasses import dataclass
@@ -187,3 +188,27 @@ def test_editing_a_stage_function_body_recomputes_it(monkeypatch, tmp_path):
     assert again.cached and again.key == first.key
     assert not edited.cached and edited.key != first.key
     assert (edited.path / "v.txt").read_text() == "2.0"
+
+
+def test_stage_code_hashes_are_kept_until_a_project_source_file_changes(tmp_path, monkeypatch):
+    stages = stage.registry().values()
+    kept = runner._StageCode()
+    monkeypatch.setattr(runner._StageCode, "file", staticmethod(lambda: tmp_path / "kept.json"))
+    assert all(kept.code(st) == st.code() for st in stages)
+    kept.save()
+    again = runner._StageCode()  # another process: served from the file, not hashed
+    assert all(again._get("code", (st.run, st.schema.__module__), lambda: pytest.fail("hashed again"))
+               == st.code() for st in stages)
+    # the stamp: every source file's size and modification time; none while one was just written
+    package = tmp_path / "tree" / "pipeline"
+    package.mkdir(parents=True)
+    monkeypatch.setattr(runner, "ROOT", tmp_path / "tree")
+    (package / "a.py").write_text("x = 1\n")
+    assert runner._StageCode._stamp() is None
+    old = 1_000_000_000_000_000_000
+    os.utime(package / "a.py", ns=(old, old))
+    stamp = runner._StageCode._stamp()
+    assert stamp is not None and runner._StageCode._stamp() == stamp
+    (package / "b.py").write_text("")
+    os.utime(package / "b.py", ns=(old, old))
+    assert runner._StageCode._stamp() not in (None, stamp)
