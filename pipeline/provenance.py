@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import os
 import platform
 import re
 import shutil
 import subprocess
+import sys
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -80,17 +82,47 @@ def git_state(root: Path = ROOT) -> dict[str, Any]:
 
 @functools.cache
 def versions() -> dict[str, str]:
-    """Python and the installed version of each of :data:`DISTRIBUTIONS` (read from the
-    package metadata, nothing imported; once per process)."""
-    from importlib import metadata
-
+    """Python and the installed version of each of :data:`DISTRIBUTIONS`, nothing
+    imported, once per process: from the names of the metadata directories
+    (:func:`listed_versions`), else from the package metadata."""
+    listed = listed_versions()
     found = {"python": platform.python_version()}
     for dist in DISTRIBUTIONS:
-        try:
-            found[dist] = _version(metadata.distribution(dist))
-        except metadata.PackageNotFoundError:
-            continue
+        version = listed.get(_normalised(dist)) or _metadata_version(dist)
+        if version is not None:
+            found[dist] = version
     return found
+
+
+def _normalised(name: str) -> str:
+    return re.sub(r"[-_.]+", "_", name).lower()
+
+
+def listed_versions() -> dict[str, str]:
+    """{normalised name: version} from the ``<name>-<version>.dist-info`` directories on
+    ``sys.path`` (the names the wheel standard gives them), for the distributions found
+    once: reading a directory listing is much cheaper than importing
+    ``importlib.metadata``, the largest cost of a cached run's provenance."""
+    seen: dict[str, list[str]] = {}
+    for directory in dict.fromkeys(sys.path):
+        try:
+            names = os.listdir(directory or ".")
+        except OSError:
+            continue
+        for name in names:
+            if name.endswith(".dist-info"):
+                dist, _, version = name.removesuffix(".dist-info").partition("-")
+                seen.setdefault(_normalised(dist), []).append(version)
+    return {dist: found[0] for dist, found in seen.items() if len(found) == 1 and found[0]}
+
+
+def _metadata_version(dist: str) -> str | None:
+    from importlib import metadata
+
+    try:
+        return _version(metadata.distribution(dist))
+    except metadata.PackageNotFoundError:
+        return None
 
 
 def _version(dist: metadata.Distribution) -> str:

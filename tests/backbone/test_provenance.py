@@ -49,3 +49,14 @@ def test_versions_from_the_metadata_header_are_the_distributions_own():
 
     dists = list(metadata.distributions())
     assert len(dists) > 10 and all(pv._version(d) == d.version for d in dists)
+
+
+def test_versions_from_the_metadata_directory_names_are_the_distributions_own():
+    from importlib import metadata
+
+    listed = pv.listed_versions()
+    dists = {pv._normalised(d.name): d.version for d in metadata.distributions()}
+    assert {"numpy", "hydra_core", "omegaconf"} <= set(listed)
+    assert all(dists[name] == version for name, version in listed.items())
+    found = pv.versions.__wrapped__()
+    assert all(version == metadata.version(dist) for dist, version in found.items() if dist != "python")
