@@ -114,8 +114,11 @@ def keep(config: Any) -> None:
         full.hydra = OmegaConf.to_container(config.hydra, resolve=False, enum_to_str=True)
     OmegaConf.clear_cache(full)
     composecache.save(entry, full)
-    try:  # what --cfg job prints, read without OmegaConf
-        entry.with_suffix(".yaml").write_text(OmegaConf.to_yaml(job_config(config)), encoding="utf-8")
+    text = entry.with_suffix(".yaml")  # what --cfg job prints, read without OmegaConf
+    tmp = text.with_name(f"{text.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(OmegaConf.to_yaml(job_config(config)), encoding="utf-8")
+        os.replace(tmp, text)  # a reader never sees half of it
     except OSError:
         pass
 
