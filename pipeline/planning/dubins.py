@@ -20,9 +20,67 @@ import numpy as np
 from pipeline.planning.world import Raster
 
 Pose = Sequence[float]
+TWO_PI = 2 * np.pi
+EPS, ZERO = 1e-6, -1e-7  # OMPL's DUBINS_EPS and DUBINS_ZERO
 GOAL_BIAS = (
     0.2  # RRT*: fraction of samples drawn at the goal (OMPL's default 0.05 is slow to hit an exact goal)
 )
+
+
+def mod2pi(x: np.ndarray) -> np.ndarray:
+    """Angles wrapped to [0, 2 pi), as OMPL's Dubins code wraps them (tiny negatives and
+    values within EPS/2 of 2 pi become 0)."""
+    xm = x - TWO_PI * np.floor(x / TWO_PI)
+    xm = np.where(TWO_PI - xm < 0.5 * EPS, 0.0, xm)
+    return np.where((x < 0) & (x > ZERO), 0.0, xm)
+
+
+def dubins_lengths(starts: np.ndarray, ends: np.ndarray, rho: float) -> np.ndarray:
+    """Shortest Dubins path lengths (n,) from poses ``starts`` to ``ends`` ((n, 3) arrays of
+    x, y, yaw) with turning radius ``rho``: the minimum over the six words LSL, RSR, RSL, LSR,
+    RLR, LRL (Shkel and Lumelsky's closed forms, as ``ompl.base.DubinsStateSpace.distance``
+    evaluates them, with its tolerances), vectorised. Equal to OMPL's distance to rounding
+    (a test compares them); one Python call per pair through the bindings cost most of a
+    smoke plan's time."""
+    a, b = np.asarray(starts, float), np.asarray(ends, float)
+    dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
+    d = np.sqrt(dx * dx + dy * dy) / rho
+    th = np.arctan2(dy, dx)
+    al, be = mod2pi(a[:, 2] - th), mod2pi(b[:, 2] - th)
+    ca, sa, cb, sb = np.cos(al), np.sin(al), np.cos(be), np.sin(be)
+    c_ab = ca * cb + sa * sb
+    inf = np.inf
+    with np.errstate(invalid="ignore"):
+        out = []
+        tmp = 2.0 + d * d - 2.0 * (c_ab - d * (sa - sb))            # LSL
+        th_ = np.arctan2(cb - ca, d + sa - sb)
+        p = np.sqrt(np.maximum(tmp, 0))
+        out.append(np.where(tmp >= ZERO, mod2pi(-al + th_) + p + mod2pi(be - th_), inf))
+        tmp = 2.0 + d * d - 2.0 * (c_ab - d * (sb - sa))            # RSR
+        th_ = np.arctan2(ca - cb, d - sa + sb)
+        p = np.sqrt(np.maximum(tmp, 0))
+        out.append(np.where(tmp >= ZERO, mod2pi(al - th_) + p + mod2pi(-be + th_), inf))
+        tmp = d * d - 2.0 + 2.0 * (c_ab - d * (sa + sb))            # RSL
+        p = np.sqrt(np.maximum(tmp, 0))
+        th_ = np.arctan2(ca + cb, d - sa - sb) - np.arctan2(2.0, p)
+        out.append(np.where(tmp >= ZERO, mod2pi(al - th_) + p + mod2pi(be - th_), inf))
+        tmp = -2.0 + d * d + 2.0 * (c_ab + d * (sa + sb))           # LSR
+        p = np.sqrt(np.maximum(tmp, 0))
+        th_ = np.arctan2(-ca - cb, d + sa + sb) - np.arctan2(-2.0, p)
+        out.append(np.where(tmp >= ZERO, mod2pi(-al + th_) + p + mod2pi(-be + th_), inf))
+        tmp = 0.125 * (6.0 - d * d + 2.0 * (c_ab + d * (sa - sb)))  # RLR
+        p = TWO_PI - np.arccos(np.clip(tmp, -1, 1))
+        th_ = np.arctan2(ca - cb, d - sa + sb)
+        t = mod2pi(al - th_ + 0.5 * p)
+        out.append(np.where(np.abs(tmp) < 1.0, t + p + mod2pi(al - be - t + p), inf))
+        tmp = 0.125 * (6.0 - d * d + 2.0 * (c_ab - d * (sa - sb)))  # LRL
+        p = TWO_PI - np.arccos(np.clip(tmp, -1, 1))
+        th_ = np.arctan2(-ca + cb, d + sa - sb)
+        t = mod2pi(-al + th_ + 0.5 * p)
+        out.append(np.where(np.abs(tmp) < 1.0, t + p + mod2pi(be - al - t + p), inf))
+    length = np.min(out, axis=0)
+    same = (d < EPS) & (np.abs(al - be) < EPS)
+    return rho * np.where(same, d, length)
 
 
 def _checker(free: Raster) -> Callable[[object], bool]:
@@ -89,19 +147,13 @@ class DubinsPlanner:
         return self.space.distance(self._set(self._a, a), self._set(self._b, b))
 
     def lengths(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
-        """Dubins lengths for pairs of poses (rows of (n, 3) arrays)."""
-        out = np.empty(len(starts))
-        dist, a, b, set_ = self.space.distance, self._a, self._b, self._set
-        for k, (p, q) in enumerate(zip(starts, ends)):
-            out[k] = dist(set_(a, p), set_(b, q))
-        return out
+        """Dubins lengths for pairs of poses (rows of (n, 3) arrays; :func:`dubins_lengths`)."""
+        a, b = (np.asarray(p, float).reshape(-1, 3) for p in (starts, ends))
+        return dubins_lengths(a, b, self.rho)
 
     def pair_lengths(self, starts: np.ndarray, ends: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
         """Dubins lengths from ``starts[i]`` to ``ends[j]`` (index arrays of equal length)."""
-        a = [self._set(self.space.allocState(), p) for p in starts]
-        b = [self._set(self.space.allocState(), q) for q in ends]
-        dist = self.space.distance
-        return np.array([dist(a[p], b[q]) for p, q in zip(i.tolist(), j.tolist())], dtype=float)
+        return self.lengths(np.asarray(starts, float)[i], np.asarray(ends, float)[j])
 
     def sample(self, a: Pose, b: Pose, ds: float) -> tuple[np.ndarray, float]:
         """Poses along the shortest Dubins path from ``a`` to ``b`` at equal arc-length
