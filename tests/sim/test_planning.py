@@ -14,7 +14,7 @@ from shapely.geometry import Polygon
 
 from pipeline.planning import dwell as dw
 from pipeline.planning import tours
-from pipeline.planning.dubins import DubinsPlanner
+from pipeline.planning.dubins import DubinsPlanner, dubins_lengths
 from pipeline.planning.reference import hann, timeline, to_reference
 from pipeline.planning.sensor import Sensor, to_world
 from pipeline.planning.world import Raster, World, coverage_curve, covered, problems
@@ -196,6 +196,26 @@ def test_dubins_lengths_samples_and_rrt_detour(free_world):
     with DubinsPlanner(0.4, free, seed=3, resolution=0.02, iterations=200) as dub:
         again = dub.detour(a, b, 0.05)[0]
     np.testing.assert_array_equal(poses, again)  # one seed, one path
+
+
+def test_closed_form_dubins_lengths_equal_ompls(free_world):
+    # random pairs, plus the tolerance cases: coincident points, equal headings, headings
+    # a full turn apart, and points a hair apart
+    rng = np.random.default_rng(5)
+    n = 3000
+    starts = np.c_[rng.uniform(-3, 3, (n, 2)), rng.uniform(-7, 7, n)]
+    ends = np.c_[rng.uniform(-3, 3, (n, 2)), rng.uniform(-7, 7, n)]
+    starts[:300, :2] = ends[:300, :2] + rng.normal(0, 1e-4, (300, 2))
+    starts[300:400] = ends[300:400]
+    starts[400:500, 2] = ends[400:500, 2] + 2 * np.pi
+    starts[500:600, 2] = ends[500:600, 2]
+    with DubinsPlanner(0.47, free_world[1], seed=1, resolution=0.02, iterations=10) as dub:
+        a, b = dub.space.allocState(), dub.space.allocState()
+        ompl = np.array([dub.space.distance(dub._set(a, p), dub._set(b, q)) for p, q in zip(starts, ends)])
+        np.testing.assert_allclose(dub.lengths(starts, ends), ompl, rtol=0, atol=1e-12)
+        i, j = rng.integers(0, n, 50), rng.integers(0, n, 50)
+        np.testing.assert_array_equal(dub.pair_lengths(starts, ends, i, j), dub.lengths(starts[i], ends[j]))
+    np.testing.assert_allclose(dubins_lengths(starts, ends, 0.47), ompl, rtol=0, atol=1e-12)
 
 
 def test_ompl_objects_are_released_before_exit():
