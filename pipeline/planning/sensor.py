@@ -14,6 +14,7 @@ Frames: *body* coordinates have x along the heading and y to its left; a pose is
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -129,8 +130,10 @@ class Sensor:
         y = self.vertices(BOUND_POINTS)[:, 1]
         return float(y.max() - y.min())
 
+    @functools.cached_property
     def probe(self) -> tuple[np.ndarray, float]:
-        """A body-frame circle (centre, radius) that encloses the footprint (neighbour queries)."""
+        """A body-frame circle (centre, radius) that encloses the footprint (neighbour queries;
+        computed once per sensor: every coverage query asks for it)."""
         v = self.vertices(BOUND_POINTS, outer=True)
         centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
         return centre, float(np.linalg.norm(v - centre, axis=1).max())
@@ -139,7 +142,7 @@ class Sensor:
     def seen(self, tree, cells: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Cells (indices into ``cells``, a KD-tree ``tree`` over them) inside the footprint of
         each pose, as flat (cell, pose) index arrays."""
-        centre, r = self.probe()
+        centre, r = self.probe
         hits = tree.query_ball_point(to_world(poses, centre[None])[:, 0], r, return_sorted=False)
         owner = np.repeat(np.arange(len(poses)), [len(h) for h in hits])
         idx = np.concatenate([np.asarray(h, dtype=int) for h in hits]) if len(hits) else np.zeros(0, int)
