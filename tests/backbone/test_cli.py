@@ -151,10 +151,8 @@ def test_a_parameter_change_recomputes_its_cone_and_publishes_beside_the_report(
     # a stage is also consumed where another stage's config interpolates it (planner.loop: ${nonholonomic})
     conf = {n: " ".join(p.read_text() for p in (ROOT / "conf" / n).glob("*.yaml")) for n in stages}
     consumers |= {n for n in stages if any(f"${{{n}" in text for other, text in conf.items() if other != n)}
-    leaves = {n for n, s in stages.items() if n not in consumers and not s.consumes_reports
-              and "seed" in s.schema.__dataclass_fields__}
-    # relay_explorer where it is a leaf: the cheapest to recompute (the planner takes minutes)
-    leaf = min(leaves, key=lambda n: (n != "relay_explorer", n))
+    leaf = sorted(n for n, s in stages.items() if n not in consumers and not s.consumes_reports
+                  and "seed" in s.schema.__dataclass_fields__)[0]
     plain = (tmp / "outputs" / "reports" / "smoke" / "report.md").read_bytes()
     changed = cli(tmp, "experiment=smoke", f"{leaf}.seed=7")
     assert changed.returncode == 0, changed.stderr[-3000:]
