@@ -50,34 +50,33 @@ def dubins_lengths(starts: np.ndarray, ends: np.ndarray, rho: float) -> np.ndarr
     ca, sa, cb, sb = np.cos(al), np.sin(al), np.cos(be), np.sin(be)
     c_ab = ca * cb + sa * sb
     inf = np.inf
-    with np.errstate(invalid="ignore"):
-        out = []
-        tmp = 2.0 + d * d - 2.0 * (c_ab - d * (sa - sb))            # LSL
-        th_ = np.arctan2(cb - ca, d + sa - sb)
-        p = np.sqrt(np.maximum(tmp, 0))
-        out.append(np.where(tmp >= ZERO, mod2pi(-al + th_) + p + mod2pi(be - th_), inf))
-        tmp = 2.0 + d * d - 2.0 * (c_ab - d * (sb - sa))            # RSR
-        th_ = np.arctan2(ca - cb, d - sa + sb)
-        p = np.sqrt(np.maximum(tmp, 0))
-        out.append(np.where(tmp >= ZERO, mod2pi(al - th_) + p + mod2pi(-be + th_), inf))
-        tmp = d * d - 2.0 + 2.0 * (c_ab - d * (sa + sb))            # RSL
-        p = np.sqrt(np.maximum(tmp, 0))
-        th_ = np.arctan2(ca + cb, d - sa - sb) - np.arctan2(2.0, p)
-        out.append(np.where(tmp >= ZERO, mod2pi(al - th_) + p + mod2pi(be - th_), inf))
-        tmp = -2.0 + d * d + 2.0 * (c_ab + d * (sa + sb))           # LSR
-        p = np.sqrt(np.maximum(tmp, 0))
-        th_ = np.arctan2(-ca - cb, d + sa + sb) - np.arctan2(-2.0, p)
-        out.append(np.where(tmp >= ZERO, mod2pi(-al + th_) + p + mod2pi(-be + th_), inf))
-        tmp = 0.125 * (6.0 - d * d + 2.0 * (c_ab + d * (sa - sb)))  # RLR
-        p = TWO_PI - np.arccos(np.clip(tmp, -1, 1))
-        th_ = np.arctan2(ca - cb, d - sa + sb)
-        t = mod2pi(al - th_ + 0.5 * p)
-        out.append(np.where(np.abs(tmp) < 1.0, t + p + mod2pi(al - be - t + p), inf))
-        tmp = 0.125 * (6.0 - d * d + 2.0 * (c_ab - d * (sa - sb)))  # LRL
-        p = TWO_PI - np.arccos(np.clip(tmp, -1, 1))
-        th_ = np.arctan2(-ca + cb, d + sa - sb)
-        t = mod2pi(-al + th_ + 0.5 * p)
-        out.append(np.where(np.abs(tmp) < 1.0, t + p + mod2pi(be - al - t + p), inf))
+    out = []
+    tmp = 2.0 + d * d - 2.0 * (c_ab - d * (sa - sb))            # LSL
+    th_ = np.arctan2(cb - ca, d + sa - sb)
+    p = np.sqrt(np.maximum(tmp, 0))
+    out.append(np.where(tmp >= ZERO, mod2pi(-al + th_) + p + mod2pi(be - th_), inf))
+    tmp = 2.0 + d * d - 2.0 * (c_ab - d * (sb - sa))            # RSR
+    th_ = np.arctan2(ca - cb, d - sa + sb)
+    p = np.sqrt(np.maximum(tmp, 0))
+    out.append(np.where(tmp >= ZERO, mod2pi(al - th_) + p + mod2pi(-be + th_), inf))
+    tmp = d * d - 2.0 + 2.0 * (c_ab - d * (sa + sb))            # RSL
+    p = np.sqrt(np.maximum(tmp, 0))
+    th_ = np.arctan2(ca + cb, d - sa - sb) - np.arctan2(2.0, p)
+    out.append(np.where(tmp >= ZERO, mod2pi(al - th_) + p + mod2pi(be - th_), inf))
+    tmp = -2.0 + d * d + 2.0 * (c_ab + d * (sa + sb))           # LSR
+    p = np.sqrt(np.maximum(tmp, 0))
+    th_ = np.arctan2(-ca - cb, d + sa + sb) - np.arctan2(-2.0, p)
+    out.append(np.where(tmp >= ZERO, mod2pi(-al + th_) + p + mod2pi(-be + th_), inf))
+    tmp = 0.125 * (6.0 - d * d + 2.0 * (c_ab + d * (sa - sb)))  # RLR
+    p = TWO_PI - np.arccos(np.clip(tmp, -1, 1))
+    th_ = np.arctan2(ca - cb, d - sa + sb)
+    t = mod2pi(al - th_ + 0.5 * p)
+    out.append(np.where(np.abs(tmp) < 1.0, t + p + mod2pi(al - be - t + p), inf))
+    tmp = 0.125 * (6.0 - d * d + 2.0 * (c_ab - d * (sa - sb)))  # LRL
+    p = TWO_PI - np.arccos(np.clip(tmp, -1, 1))
+    th_ = np.arctan2(-ca + cb, d + sa - sb)
+    t = mod2pi(-al + th_ + 0.5 * p)
+    out.append(np.where(np.abs(tmp) < 1.0, t + p + mod2pi(be - al - t + p), inf))
     length = np.min(out, axis=0)
     same = (d < EPS) & (np.abs(al - be) < EPS)
     return rho * np.where(same, d, length)
