@@ -1,16 +1,20 @@
 """Localizer inference for the closed loop: the same poses as
-:func:`models.localizer.predict_with_confidence`, bit for bit, at half its cost per call.
+:func:`models.localizer.predict_with_confidence`, bit for bit, at under half its cost per call.
 
 The loop calls the network once per measurement instant, on one frame in a single-draw
-run: there the cost is per-operation Python (module calls, hooks, mode switches), not
-arithmetic. A :func:`torch.jit.trace` of :meth:`Localizer.codes` records the same aten
-operations once and replays them without that overhead (no fusion, no folding: the
-kernels and their order are unchanged, so the codes are identical); decoding stays in
-eager mode.
+run: there the cost is per-operation Python (module calls, hooks, mode switches) and
+memory layout, not arithmetic. A :func:`torch.jit.trace` of :meth:`Localizer.codes`
+records the same aten operations once and replays them without that overhead (no fusion,
+no folding); decoding stays in eager mode (the direct head's confidence has the batch's
+size, which a trace would fix). The frames arrive height-width-channel, so the network's
+input is channels-last already; the traced copy of the network holds its weights
+channels-last too, which spares the convolutions a layout copy of their inputs (the codes
+are identical: checked against the eager pass on the stage's checkpoints and in the tests).
 """
 
 from __future__ import annotations
 
+import copy
 import warnings
 
 import numpy as np
@@ -33,21 +37,28 @@ class TracedLocalizer:
     """``predict(images) -> (poses (N, 3), confidences (N,))`` of an eval-mode CPU localizer
     for uint8 frames (N, height, width, 3), one forward pass per call. The trace holds for
     frames of the size it was made with (the encoder's shape tests are fixed by it): the
-    camera's, the only size the loop renders; any N."""
+    camera's, the only size the loop renders; any N. ``model``'s weights keep their layout."""
 
     def __init__(self, model: Localizer, height: int, width: int) -> None:
         self.model, self.size = model.eval(), (height, width)
-        example = to_input(torch.zeros((1, height, width, 3), dtype=torch.uint8))
+        net = copy.deepcopy(self.model).to(memory_format=torch.channels_last)
+        example = self._input(np.zeros((1, height, width, 3), np.uint8))
         with torch.inference_mode(), warnings.catch_warnings():
             warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape tests: fixed, as said above
-            self.codes = torch.jit.trace(_Codes(self.model), example, check_trace=False)
+            self.codes = torch.jit.trace(_Codes(net), example, check_trace=False)
             for _ in range(2):  # the profiling executor optimises the graph on its first calls
                 self.codes(example)
+
+    @staticmethod
+    def _input(images: np.ndarray) -> torch.Tensor:
+        """The network's input of uint8 frames, channels-last (as the frames' own layout gives it)."""
+        x = to_input(torch.from_numpy(np.ascontiguousarray(images)))
+        return x.contiguous(memory_format=torch.channels_last)
 
     def __call__(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if images.shape[1:3] != self.size:
             raise ValueError(f"frames of {images.shape[1:3]} px, but the network was traced for {self.size}")
         with torch.inference_mode():
-            code = self.codes(to_input(torch.from_numpy(np.ascontiguousarray(images))))
+            code = self.codes(self._input(images))
             return (self.model.decode(code).numpy().astype(np.float64),
                     self.model.confidence(code).numpy().astype(np.float64))

@@ -68,6 +68,7 @@ def pose_error(y: np.ndarray, q: np.ndarray) -> np.ndarray:
 # a pillar's corners counter-clockwise (units of its half width); face k joins corners k and k + 1
 _CORNERS = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
 _NORMALS = np.array([[0.0, -1.0], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+_NEXT = np.array([1, 2, 3, 0])
 
 
 def landmark_fraction(q: np.ndarray, centres: np.ndarray, half_width: float, height: float, mount: lw.Mount,
@@ -83,10 +84,11 @@ def landmark_fraction(q: np.ndarray, centres: np.ndarray, half_width: float, hei
     """
     eye, yaw = lw.camera_pose(q, mount)
     xy = centres[:, None] + _CORNERS[None] * half_width  # (n, 4, 2)
-    pts = np.concatenate([np.repeat(xy, 2, axis=1), np.tile([[0.0], [height]], (len(q), 4, 1))], axis=2)
-    px = r.project(pts, eye[:, None], yaw[:, None], cam).reshape(len(q), 4, 2, 3)  # corner, bottom/top
-    a, b = px, np.roll(px, -1, axis=1)  # the two vertical edges of each face
-    mid = centres[:, None] + 0.5 * (xy + np.roll(xy, -1, axis=1) - 2 * centres[:, None])
+    pts = np.empty((len(q), 4, 2, 3))  # corner, bottom/top, (x, y, z)
+    pts[..., :2], pts[..., 2] = xy[:, :, None], (0.0, height)
+    px = r.project(pts, eye[:, None, None], yaw[:, None, None], cam)
+    a, b = px, px[:, _NEXT]  # the two vertical edges of each face
+    mid = centres[:, None] + 0.5 * (xy + xy[:, _NEXT] - 2 * centres[:, None])
     faces = np.einsum("fk,nfk->nf", _NORMALS, eye[:, None, :2] - mid) > 0
     faces &= (a[:, :, 0, 2] > cam.near) & (b[:, :, 0, 2] > cam.near)
     ua, ub = a[:, :, 0, 0, None], b[:, :, 0, 0, None]
@@ -122,7 +124,7 @@ class CameraFeedback:
         self.every, self.elapsed, self.instants = every, every * dt, instants
         self.world, self.render, self.predict = world, render, predict
         self.min_confidence = min_confidence
-        self.appearance, self.noise, self.fp = appearance, noise, filter_params
+        self.appearance, self.noise = appearance, noise
         self.keep_rows, self.progress = keep_rows, progress
         variant = np.repeat([c.variant for c in combos], draws)
         self.draw = np.tile(np.arange(draws), len(combos))
@@ -130,6 +132,8 @@ class CameraFeedback:
         self.camera = np.isin(variant, CAMERA_VARIANTS)
         self.noisy = variant == "noisy_truth"
         self.filtered = np.repeat([c.estimator == "filtered" for c in combos], draws)
+        self.filtered_rows = np.flatnonzero(self.filtered)
+        self.filter_params = dataclasses.replace(filter_params, r=filter_params.r[:, self.filtered_rows])
         self.var = filter_params.r.copy()  # the first measurement starts the filter
         self.centres = np.asarray(world.spec.landmarks, float)
         self.log = MeasurementLog()
@@ -172,15 +176,16 @@ class CameraFeedback:
         seen = inside.copy()
         if inside.any():
             seen[inside] = self.in_view(q[:, inside], region[inside])
-        y, confident = self.measure(m, q, seen, region)
+        # without a landmark in view there is nothing to render or reset (the filtered rows'
+        # spread still grows)
+        y, confident = self.measure(m, q, seen, region) if seen.any() else (q, seen)
         usable = seen & confident
-        out = nh.reset_map(q_hat, y, usable & ~self.filtered)
         used = usable & ~self.filtered
-        f = np.flatnonzero(self.filtered)
+        out = nh.reset_map(q_hat, y, used) if used.any() else q_hat.copy()
+        f = self.filtered_rows
         if f.size:
-            fp = dataclasses.replace(self.fp, r=self.fp.r[:, f])
             out[:, f], self.var[:, f], used[f] = nh.filter_update(q_hat[:, f], self.var[:, f], y[:, f],
-                                                                  usable[f], self.elapsed, fp)
+                                                                  usable[f], self.elapsed, self.filter_params)
         rows = np.flatnonzero(seen)
         if rows.size:
             d = y[:, rows] - q[:, rows]
