@@ -136,7 +136,9 @@ class ProjectionBox:
         if isinstance(q_hat, np.ndarray):
             shape = (3,) + (1,) * (q_hat.ndim - 1)
             return bool(((self.lo.reshape(shape) <= q_hat) & (q_hat <= self.hi.reshape(shape))).all())
-        return all(lo <= c <= hi for c, lo, hi in zip(q_hat, *self._bounds))
+        (lo0, lo1, lo2), (hi0, hi1, hi2) = self._bounds
+        a, b, c = q_hat
+        return lo0 <= a <= hi0 and lo1 <= b <= hi1 and lo2 <= c <= hi2
 
     @functools.cached_property
     def _bounds(self) -> tuple[list[float], list[float]]:
@@ -328,6 +330,12 @@ def filter_update(q_hat: Arr, var: Arr, y: Arr, avail: Arr, elapsed: float, fp: 
     return q_hat + gain * nu, (1 - gain) * grown, used
 
 
+def _within(x: Arr, walls: Arr) -> bool:
+    """Whether every draw's state ``x`` (8, N) is finite, its position inside ``walls``
+    ((2, 2, 1): lower, upper): the common case, tested before the per-draw one."""
+    return bool(((walls[0] <= x[:2]) & (x[:2] <= walls[1])).all() and np.isfinite(x).all())
+
+
 def _euler(x: Arr | list[float], h: float, rate: Arr | list[float]) -> Arr | list[float]:
     """``x + h rate``, on arrays or component by component on a single draw's Python numbers."""
     return x + h * rate if isinstance(x, np.ndarray) else [a + h * b for a, b in zip(x, rate)]
@@ -428,6 +436,7 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
     qd, vd = ref.q_d.T.copy(), ref.v_d.T.copy()
     qd_rows, vd_rows, dc_rows = ref.q_d.tolist(), ref.v_d.tolist(), []  # a single draw's, as Python numbers
     fb, lost = np.zeros(N, dtype=bool), np.zeros(N, dtype=bool)  # lost: held where it left the walls
+    lost_any, walls = False, None if plant.arena is None else plant.arena[:, :, None]
     unswitched = np.zeros(N, dtype=bool)
     mode = Mode.of(fb, cp, feedback.continuous)
     mode_1 = mode.first()
@@ -527,12 +536,12 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
             k3 = rhs(_euler(xs, dt / 2, k2[0]), i0 + 1, ts + dt / 2)
             k4 = rhs(_euler(xs, dt, k3[0]), i0 + 2, ts + dt)
             x_new = np.reshape(_euler(xs, dt / 6, _weighted(k1[0], k2[0], k3[0], k4[0])), (8, N))
-            if plant.arena is not None:
+            if walls is not None and (lost_any or not _within(x_new, walls)):
                 gone = ~np.isfinite(x_new).all(axis=0) | np.any((x_new[:2].T < plant.arena[0]) |
                                                                 (x_new[:2].T > plant.arena[1]), axis=1)
-                if gone.any() or lost.any():
+                if gone.any() or lost_any:
                     stats["lost_step"] = np.where(gone & ~lost, k + 1, stats["lost_step"])
-                    lost = stats["lost_step"] >= 0
+                    lost, lost_any = stats["lost_step"] >= 0, True
                     x_new[:, lost] = x[:, lost]
             x = x_new
             np.maximum(stats["proj_max"], np.maximum(np.maximum(k1[3], k2[3]), np.maximum(k3[3], k4[3])),
