@@ -4,12 +4,13 @@
 The loop calls the network once per measurement instant, on one frame in a single-draw
 run: there the cost is per-operation Python (module calls, hooks, mode switches) and
 memory layout, not arithmetic. A :func:`torch.jit.trace` of :meth:`Localizer.codes`
-records the same aten operations once and replays them without that overhead (no fusion,
-no folding); decoding stays in eager mode (the direct head's confidence has the batch's
-size, which a trace would fix). The frames arrive height-width-channel, so the network's
-input is channels-last already; the traced copy of the network holds its weights
-channels-last too, which spares the convolutions a layout copy of their inputs (the codes
-are identical: checked against the eager pass on the stage's checkpoints and in the tests).
+and :meth:`Localizer.decode` records the same aten operations once and replays them
+without that overhead (no fusion, no folding); the confidence stays in eager mode (the
+direct head's has the batch's size, which a trace would fix). The frames arrive
+height-width-channel, so the network's input is channels-last already; the traced copy of
+the network holds its weights channels-last too, which spares the convolutions a layout
+copy of their inputs (the poses are identical: checked against the eager pass on the
+stage's checkpoints and in the tests).
 """
 
 from __future__ import annotations
@@ -24,13 +25,14 @@ from torch import nn
 from models.localizer import Localizer, to_input
 
 
-class _Codes(nn.Module):
+class _CodesAndPoses(nn.Module):
     def __init__(self, model: Localizer) -> None:
         super().__init__()
         self.model = model
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.model.codes(x)
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        code = self.model.codes(x)
+        return code, self.model.decode(code)
 
 
 class TracedLocalizer:
@@ -45,9 +47,9 @@ class TracedLocalizer:
         example = self._input(np.zeros((1, height, width, 3), np.uint8))
         with torch.inference_mode(), warnings.catch_warnings():
             warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape tests: fixed, as said above
-            self.codes = torch.jit.trace(_Codes(net), example, check_trace=False)
+            self.run = torch.jit.trace(_CodesAndPoses(net), example, check_trace=False)
             for _ in range(2):  # the profiling executor optimises the graph on its first calls
-                self.codes(example)
+                self.run(example)
 
     @staticmethod
     def _input(images: np.ndarray) -> torch.Tensor:
@@ -59,6 +61,5 @@ class TracedLocalizer:
         if images.shape[1:3] != self.size:
             raise ValueError(f"frames of {images.shape[1:3]} px, but the network was traced for {self.size}")
         with torch.inference_mode():
-            code = self.codes(self._input(images))
-            return (self.model.decode(code).numpy().astype(np.float64),
-                    self.model.confidence(code).numpy().astype(np.float64))
+            code, poses = self.run(self._input(images))
+            return poses.numpy().astype(np.float64), self.model.confidence(code).numpy().astype(np.float64)
