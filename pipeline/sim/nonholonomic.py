@@ -535,7 +535,7 @@ def simulate(ref: Reference, q0: Arr, cp: ControllerParams, bp: bnd.BoundParams,
             k2 = rhs(_euler(xs, dt / 2, k1[0]), i0 + 1, ts + dt / 2)
             k3 = rhs(_euler(xs, dt / 2, k2[0]), i0 + 1, ts + dt / 2)
             k4 = rhs(_euler(xs, dt, k3[0]), i0 + 2, ts + dt)
-            x_new = np.reshape(_euler(xs, dt / 6, _weighted(k1[0], k2[0], k3[0], k4[0])), (8, N))
+            x_new = np.asarray(_euler(xs, dt / 6, _weighted(k1[0], k2[0], k3[0], k4[0]))).reshape(8, N)
             if walls is not None and (lost_any or not _within(x_new, walls)):
                 gone = ~np.isfinite(x_new).all(axis=0) | np.any((x_new[:2].T < plant.arena[0]) |
                                                                 (x_new[:2].T > plant.arena[1]), axis=1)
