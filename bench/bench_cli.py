@@ -1,6 +1,10 @@
 """Start-up cost of the CLI: a fully cached run, a config error and ``--cfg job``, each
 beside a bare ``python -c "import hydra"`` measured in the same run (issue 13 goals:
 cached <= 1.0 s, config error and --cfg job <= 0.6 s median wall on the 2-core machine).
+"config error" repeats one command line (served from its own kept composition, as
+``pipeline.fastrun`` keeps it); "new config error" gives the cached run's command line a
+value no run has seen, every time (planned from the cached run's composition with the
+value set: ``pipeline.overrides``).
 
     .venv/bin/python bench/bench_cli.py                       # smoke preset, temporary store
     .venv/bin/python bench/bench_cli.py --experiment paper --store data --outputs outputs
@@ -24,6 +28,7 @@ code, so the two checkouts' entries live side by side.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import resource
@@ -35,7 +40,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-GOALS = {"cached run": 1.0, "config error": 0.6, "--cfg job": 0.6}
+GOALS = {"cached run": 1.0, "config error": 0.6, "new config error": 0.6, "--cfg job": 0.6}
+FRESH = itertools.count(time.time_ns() % 10**12)  # "{fresh}": a value no run has seen
 
 
 def _cpu() -> float:
@@ -96,6 +102,7 @@ def _commands(checkout: Path, py: str, experiment: str, data: Path, outputs: Pat
         'python -c "import hydra"': ([py, "-c", "import hydra"], 0, checkout),
         "cached run": (run, 0, checkout),
         "config error": ([*run, "relay_explorer.dt=-1"], 2, checkout),
+        "new config error": ([*run, "relay_explorer.dt=-{fresh}"], 2, checkout),
         "--cfg job": ([*run, "--cfg", "job"], 0, checkout),
     }
 
@@ -124,7 +131,7 @@ def main() -> None:
     cpus: dict[str, list[float]] = {name: [] for name in commands}
     for _ in range(args.rounds):
         for name, (cmd, expect, cwd) in commands.items():
-            wall, cpu = _wall(cmd, expect, cwd)
+            wall, cpu = _wall([a.replace("{fresh}", str(next(FRESH))) for a in cmd], expect, cwd)
             walls[name].append(wall)
             cpus[name].append(cpu)
     load = " ".join(f"{x:.1f}" for x in os.getloadavg())

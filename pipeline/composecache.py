@@ -135,6 +135,25 @@ def save(entry: Path, cfg: Any) -> None:
         pass
 
 
+def save_plain(entry: Path, cfg: Any, plain: dict[str, Any]) -> None:
+    """Keep beside ``entry`` a plain copy (unresolved containers) of what was composed
+    into ``cfg``, read back by :func:`load_plain` without importing OmegaConf."""
+    try:
+        _write(entry.with_suffix(".plain"), (_env(cfg), plain))
+    except OSError:
+        pass
+
+
+def load_plain(entry: Path) -> dict[str, Any] | None:
+    """The plain copy kept beside ``entry`` if the environment variables its composition
+    copied are unchanged."""
+    try:
+        env, plain = pickle.loads(entry.with_suffix(".plain").read_bytes())
+    except Exception:  # noqa: BLE001 - absent, partly written or from an older format
+        return None
+    return plain if {k: os.environ.get(k) for k in env} == env else None
+
+
 def load_mode(entry: Path) -> Any | None:
     """A stand-in for the config kept at ``entry`` that holds its ``hydra.mode`` alone
     (all ``Hydra.get_mode`` reads), if it was kept; the entry itself counts as used."""

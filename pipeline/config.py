@@ -30,24 +30,44 @@ import json
 import math
 import os
 import re
+import sys
 import types
 import typing
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
-
-from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import OmegaConfBaseException
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from pipeline.codehash import code_hash, module_file
 from pipeline.errors import ConfigError
 from pipeline.store import VERIFY_LEVELS, canonical_json
 from pipeline.suggest import did_you_mean, unknown_key_hint
 
+if TYPE_CHECKING:
+    from omegaconf import DictConfig
+
 T = TypeVar("T")
 SEED_MAX = 2**32 - 1  # numpy's legacy seeding and most libraries accept [0, 2**32)
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
+
+
+def is_config(node: Any) -> bool:
+    """Whether ``node`` is an OmegaConf container; OmegaConf is not imported for it (before
+    it is, nothing can be one: a served config error never loads it)."""
+    module = sys.modules.get("omegaconf")
+    return module is not None and module.OmegaConf.is_config(node)
+
+
+def _omegaconf() -> Any:
+    """OmegaConf, imported where a node needs it (a plain config never does)."""
+    from omegaconf import OmegaConf
+
+    return OmegaConf
+
+
+def _omegaconf_error(err: Exception) -> bool:
+    errors = sys.modules.get("omegaconf.errors")
+    return errors is not None and isinstance(err, errors.OmegaConfBaseException)
 
 
 def param(default: Any = dataclasses.MISSING, *, gt: float | None = None, ge: float | None = None,
@@ -285,13 +305,14 @@ def _dataclass(schema: type, values: Mapping[str, Any], objects: bool) -> Any:
 @functools.cache
 def _template(schema: type) -> DictConfig:
     """The structured config of ``schema`` (``OmegaConf.merge`` copies it, never changes it)."""
-    return OmegaConf.structured(schema)
+    return _omegaconf().structured(schema)
 
 
 def _structured(schema: type[T], plain: Any) -> T:
     """``plain`` (a resolved container) through OmegaConf's structured merge: its type
     checks and conversions, its errors."""
-    return OmegaConf.to_object(OmegaConf.merge(_template(schema), _coerce(schema, plain)))  # type: ignore[return-value]
+    oc = _omegaconf()
+    return oc.to_object(oc.merge(_template(schema), _coerce(schema, plain)))  # type: ignore[return-value]
 
 
 class _Held:
@@ -343,9 +364,11 @@ class _Held:
 _HELD = _Held()
 
 
-def validate(schema: type[T], node: DictConfig | Mapping[str, Any] | None, key: str, memo: bool = False) -> T:
+def validate(schema: type[T], node: DictConfig | Mapping[str, Any] | None, key: str, memo: bool = False,
+             raw: Any = None) -> T:
     """Check ``node`` (the config at dotted ``key``; '' for the root) against ``schema``;
-    return the schema object.
+    return the schema object. ``raw``: the unresolved tree of a plain, resolved ``node``,
+    for messages naming an interpolated value's source key (an OmegaConf node has its own).
 
     A plain node is converted directly (:func:`_convert`: what OmegaConf's structured
     merge would give, at a fraction of its cost); one it cannot vouch for, and every
@@ -358,21 +381,27 @@ def validate(schema: type[T], node: DictConfig | Mapping[str, Any] | None, key: 
     if node is None:
         raise ConfigError(f"{key}: missing config node (is conf/{key}/ present for this experiment?)")
 
-    def raw() -> Any:  # the unresolved tree, for messages naming an interpolation's source
-        return OmegaConf.to_container(node, resolve=False) if OmegaConf.is_config(node) else node
+    def unresolved() -> Any:  # the unresolved tree, for messages naming an interpolation's source
+        if is_config(node):
+            return _omegaconf().to_container(node, resolve=False)
+        return node if raw is None else raw
 
     try:
         # resolve against the full tree before detaching
-        plain = OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else node
+        plain = node
+        if is_config(node):
+            plain = _omegaconf().to_container(node, resolve=True)
         try:
             obj = _convert(schema, plain, objects=True)
         except _Unsure:
             obj = _structured(schema, plain)
-    except OmegaConfBaseException as err:
+    except Exception as err:
+        if not _omegaconf_error(err):
+            raise
         sub = str(getattr(err, "full_key", None) or "")
         msg = str(getattr(err, "msg", None) or err).strip().splitlines()[0]
         where = _join(key, sub) if sub else key
-        source = _source(raw(), sub.split("[")[0])
+        source = _source(unresolved(), sub.split("[")[0])
         raise ConfigError(f"{where}{source}: {msg}{unknown_key_hint(err)}") from None
     digest = _HELD.digest(schema, obj) if memo and module_file(schema.__module__) else None
     held = digest is not None and digest in _HELD
@@ -383,7 +412,7 @@ def validate(schema: type[T], node: DictConfig | Mapping[str, Any] | None, key: 
     if found is not None:
         full, rule = found
         rel = full[len(key) + 1:] if key else full
-        raise ConfigError(f"{full}{_source(raw(), rel)}: {rule}")
+        raise ConfigError(f"{full}{_source(unresolved(), rel)}: {rule}")
     return obj
 
 
@@ -393,9 +422,9 @@ def to_plain(node: Any) -> Any:
         try:
             return _convert(type(node), node, objects=False)
         except _Unsure:
-            node = OmegaConf.structured(node)
-    if isinstance(node, DictConfig) or OmegaConf.is_config(node):
-        return OmegaConf.to_container(node, resolve=True, enum_to_str=True)
+            node = _omegaconf().structured(node)
+    if is_config(node):
+        return _omegaconf().to_container(node, resolve=True, enum_to_str=True)
     return node
 
 
@@ -469,16 +498,22 @@ OTHER_TOP_LEVEL = {
 }
 
 
-def validate_run(cfg: DictConfig, stages: Iterable[str], ignore: Iterable[str] = ()) -> RunConfig:
+def validate_run(cfg: DictConfig | Mapping[str, Any], stages: Iterable[str], ignore: Iterable[str] = (),
+                 raw: Mapping[str, Any] | None = None) -> RunConfig:
     """Check the top-level keys of ``cfg`` (all but the ``stages`` nodes and ``ignore``)
-    against :class:`RunConfig`; unknown keys are rejected with the closest known one."""
+    against :class:`RunConfig`; unknown keys are rejected with the closest known one.
+    ``raw``: the unresolved tree of a plain, resolved ``cfg`` (:func:`validate`)."""
     own = [f.name for f in dataclasses.fields(RunConfig)]
     known = sorted({*own, *OTHER_TOP_LEVEL, *stages})
     for key in cfg:
         if key not in known and key not in ignore:
             hint = did_you_mean(key, known) or f" (known: {', '.join(known)})"
             raise ConfigError(f"{key}: unknown top-level key{hint}")
-    return validate(RunConfig, OmegaConf.masked_copy(cfg, [k for k in cfg if k in own]), "")
+    keys = [k for k in cfg if k in own]
+    if is_config(cfg):
+        return validate(RunConfig, _omegaconf().masked_copy(cfg, keys), "")
+    own_raw = None if raw is None else {k: raw[k] for k in keys}
+    return validate(RunConfig, {k: cfg[k] for k in keys}, "", raw=own_raw)
 
 
 @dataclass

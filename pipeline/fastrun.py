@@ -10,14 +10,20 @@ what Hydra does with that composition in a single run:
 
 - the run-start callbacks (``RunCheck``: plan and validate the whole run, a config error
   is one line and exit 2 before anything is created; ``RunDirGuard``: the directories
-  that existed);
+  that existed). The plan is made from a plain copy of the composition kept beside it,
+  resolved by :func:`pipeline.references.resolved_tree`: a config error exits before
+  OmegaConf is imported (OmegaConf plans it where that copy needs its grammar);
 - ``run_job``: the run dir from ``hydra.run.dir`` (``${now:...}`` resolved when it is made,
   as Hydra's resolver does), logging from ``hydra.job_logging``, ``.hydra/config.yaml``,
   ``hydra.yaml`` and ``overrides.yaml``, then the job on the config without Hydra's node;
 - ``--cfg job``: the YAML of that config.
 
 The composition is Hydra's, not rebuilt: no override is interpreted here, so what is served
-is what Hydra composed for the same arguments. The key covers every input of that
+is what Hydra composed for the same arguments. One exception, for config errors only: a
+command line not run before that is one run before plus ``key=value`` overrides of
+existing leaves (:mod:`pipeline.overrides`, the part of Hydra's grammar read exactly as
+Hydra reads it) is planned from the earlier composition with those values set; a config
+error exits there, anything else goes to Hydra. The key covers every input of that
 composition: the arguments, the working directory, the program (``sys.argv[0]``), Python,
 the installed distributions and their versions (Hydra, OmegaConf, the Hydra plugins), the
 content of every file under ``conf/`` and of ``pipeline/__main__.py`` (``hydra.main``'s
@@ -26,8 +32,8 @@ environment variables Hydra copies (``hydra.job.env_copy``) are compared on ever
 
 Everything else is Hydra's: any flag other than ``--cfg job`` (``-m``, ``--help``,
 ``--cfg hydra``, ``--resolve``, ``--info``, ``-cp``/``-cn``...), an override of Hydra's own
-node (``hydra.*``, ``hydra/...``), a command line not run before or whose composition
-failed, and a composition using what :func:`serve` does not replay (``hydra.job.chdir``,
+node (``hydra.*``, ``hydra/...``), a command line not run before (but for the config error
+above) or whose composition failed, and a composition using what :func:`serve` does not replay (``hydra.job.chdir``,
 ``hydra.job.env_set``, ``hydra.verbose``, a callback other than the project's, a sweep).
 """
 
@@ -44,7 +50,7 @@ from pipeline import composecache
 from pipeline.codehash import ROOT
 
 ENTRIES = ROOT / "pipeline" / "__pycache__" / "dwell-fastrun"
-FORMAT = "2"
+FORMAT = "3"  # 3: a plain copy beside each entry
 # the callbacks of conf/config.yaml's hydra.callbacks that serve() replays: the run-start
 # ones; the others act on a sweep only
 REPLAYED = frozenset({"pipeline.callbacks.RunCheck", "pipeline.callbacks.RunDirGuard",
@@ -110,14 +116,17 @@ def keep(config: Any) -> None:
     if not replayable(config):
         return
     full = job_config(config)
+    job_yaml = OmegaConf.to_yaml(full)  # what --cfg job prints
+    plain = OmegaConf.to_container(full, resolve=False)
     with read_write(full), open_dict(full):
         full.hydra = OmegaConf.to_container(config.hydra, resolve=False, enum_to_str=True)
     OmegaConf.clear_cache(full)
     composecache.save(entry, full)
-    text = entry.with_suffix(".yaml")  # what --cfg job prints, read without OmegaConf
+    composecache.save_plain(entry, full, plain)
+    text = entry.with_suffix(".yaml")  # read without OmegaConf
     tmp = text.with_name(f"{text.name}.{os.getpid()}.tmp")
     try:
-        tmp.write_text(OmegaConf.to_yaml(job_config(config)), encoding="utf-8")
+        tmp.write_text(job_yaml, encoding="utf-8")
         os.replace(tmp, text)  # a reader never sees half of it
     except OSError:
         pass
@@ -163,23 +172,57 @@ def serve(args: Sequence[str], job: Callable[..., None]) -> bool:
     try:
         job_yaml = entry.with_suffix(".yaml").read_text(encoding="utf-8")
     except OSError:
+        if not show:
+            _check_new(overrides)
         return False
     if show:
         sys.stdout.write(job_yaml)
         return True
+    planned = _plan_plain(composecache.load_plain(entry))
     full = composecache.load(entry)
     if full is None:
         return False
     from pipeline import hydrafast
 
     hydrafast.install()
-    _run(full, job_yaml, job)
+    _run(full, job_yaml, job, planned)
     return True
 
 
-def _run(full: Any, job_yaml: str, job: Callable[..., None]) -> None:
-    """Hydra's ``Hydra.run`` of a kept composition: the run-start callbacks, then
-    ``run_job`` (see the module's docstring)."""
+def _check_new(overrides: Sequence[str]) -> None:
+    """A command line not run before that is one run before plus value overrides of
+    existing leaves (:mod:`pipeline.overrides`): planned from the earlier composition's
+    plain copy with them set, so that a config error exits here without Hydra; anything
+    else (a plan that passes: the run) is Hydra's."""
+    from pipeline import overrides as leaf_overrides
+
+    for base, leaves in leaf_overrides.split(overrides, ROOT / "conf"):
+        plain = composecache.load_plain(ENTRIES / f"{key(base)}.pkl")
+        if plain is not None:
+            _plan_plain(leaf_overrides.apply(plain, leaves))
+            return
+
+
+def _plan_plain(plain: dict[str, Any] | None) -> Any | None:
+    """RunCheck's plan of a composition kept as a plain copy, made without OmegaConf (a
+    config error exits here, before OmegaConf is imported); None where it needs
+    OmegaConf (:class:`pipeline.references.NeedsGrammar`) or there is no plain copy."""
+    if plain is None:
+        return None
+    from pipeline import references, runner
+    from pipeline.stage import registry
+
+    try:
+        resolved = references.resolved_tree(plain)
+    except references.NeedsGrammar:
+        return None
+    with runner.exit_on_config_error():
+        return runner.plan(resolved, registry(), raw=plain)
+
+
+def _run(full: Any, job_yaml: str, job: Callable[..., None], planned: Any | None) -> None:
+    """Hydra's ``Hydra.run`` of a kept composition: the run-start callbacks (with the
+    plan made already, if ``planned``), then ``run_job`` (see the module's docstring)."""
     import logging.config
 
     from omegaconf import OmegaConf, open_dict, read_write
@@ -192,7 +235,7 @@ def _run(full: Any, job_yaml: str, job: Callable[..., None]) -> None:
     output_dir = str(OmegaConf.select(full, "hydra.run.dir"))
     run_dir = os.path.abspath(output_dir)
     with runner.exit_on_config_error():  # RunCheck
-        runner.PLANNED[run_dir] = runner.plan(full, registry())
+        runner.PLANNED[run_dir] = planned or runner.plan(full, registry())
     existed = runner.existing_dirs(Path(run_dir))  # RunDirGuard
     task = job_config(full)
     hc = full.hydra

@@ -20,19 +20,20 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
-
-from omegaconf import DictConfig, ListConfig, OmegaConf
+from typing import TYPE_CHECKING, Any
 
 from pipeline import console, provenance, references
 from pipeline import runtime as rt
 from pipeline.codehash import PACKAGES, RACY_NS, ROOT, module_file
-from pipeline.config import RunConfig, to_plain, validate, validate_run
+from pipeline.config import RunConfig, is_config, to_plain, validate, validate_run
 from pipeline.errors import ConfigError
 from pipeline.provenance import Invocation
 from pipeline.stage import NoTracking, Stage, StageContext, registry, resolve
 from pipeline.store import Result, Store, stage_key
 from pipeline.tracking import Tracker, TrackingConfig
+
+if TYPE_CHECKING:
+    from omegaconf import DictConfig
 
 log = logging.getLogger("dwell")
 
@@ -147,17 +148,20 @@ def stage_inputs(stage: Stage, cfg: Any) -> tuple[str, ...]:
 
 
 def _as_list(value: Any) -> list[str]:
-    if isinstance(value, (list, tuple, ListConfig)):
+    if isinstance(value, Sequence) and not isinstance(value, str):  # a ListConfig too
         return [str(v) for v in value]
     return [str(value)]
 
 
-def _validate_stage(schema: type, node: Any, key: str, tree: references.Unresolved) -> Any:
+def _validate_stage(schema: type, node: Any, key: str, tree: references.Unresolved | None, raw: Any) -> Any:
     """``validate(..., memo=True)`` of a stage config, on the node resolved without
     OmegaConf's grammar where it is all references (:mod:`pipeline.references`, looked up
     in ``tree``). A rejected value is validated again on the node itself, whose message
-    names the source key of an interpolated value."""
-    plain = references.resolved(node, tree) if OmegaConf.is_config(node) else None
+    names the source key of an interpolated value. A plain, resolved node (no ``tree``)
+    has its unresolved tree in ``raw``."""
+    if tree is None:
+        return validate(schema, node, key, memo=True, raw=raw)
+    plain = references.resolved(node, tree) if is_config(node) else None
     if plain is None:
         return validate(schema, node, key, memo=True)
     try:
@@ -166,15 +170,19 @@ def _validate_stage(schema: type, node: Any, key: str, tree: references.Unresolv
         return validate(schema, node, key, memo=True)
 
 
-def plan(cfg: DictConfig, stages: Mapping[str, Stage]) -> Plan:
+def plan(cfg: DictConfig | Mapping[str, Any], stages: Mapping[str, Stage],
+         raw: Mapping[str, Any] | None = None) -> Plan:
     """Validate ``target``, every needed stage config, ``force``, ``runtime`` and
-    ``tracking``; no side effects. ``cfg`` may hold Hydra's node (a run's start)."""
-    top = validate_run(cfg, stages, ignore=("hydra",))
+    ``tracking``; no side effects. ``cfg`` may hold Hydra's node (a run's start). With
+    ``raw`` (the unresolved tree, as plain containers), ``cfg`` is its resolved copy
+    (:func:`references.resolved_tree`): nothing imports OmegaConf."""
+    top = validate_run(cfg, stages, ignore=("hydra",), raw=raw)
     order: list[str] = []
     configs: dict[str, Any] = {}
     inputs: dict[str, tuple[str, ...]] = {}
     visiting: set[str] = set()
-    tree = references.Unresolved(cfg)
+    tree = references.Unresolved(cfg) if raw is None else None
+    unresolved = raw or {}
 
     def visit(name: str, via: str) -> None:
         if name in order:
@@ -184,7 +192,7 @@ def plan(cfg: DictConfig, stages: Mapping[str, Stage]) -> Plan:
         if name in visiting:
             raise ConfigError(f"{via}: stage graph has a cycle through {name!r}")
         visiting.add(name)
-        configs[name] = _validate_stage(stages[name].schema, cfg.get(name), name, tree)
+        configs[name] = _validate_stage(stages[name].schema, cfg.get(name), name, tree, unresolved.get(name))
         inputs[name] = stage_inputs(stages[name], configs[name])
         for dep in inputs[name]:
             visit(dep, f"{name}.inputs")
@@ -201,8 +209,9 @@ def plan(cfg: DictConfig, stages: Mapping[str, Stage]) -> Plan:
             if name not in stages:
                 raise ConfigError(f"force: unknown stage {name!r} (known: {', '.join(sorted(stages))})")
         forced = frozenset(_as_list(force))
-    runtime = rt.resolve(validate(rt.RuntimeConfig, cfg.get("runtime", {}), "runtime"))
-    tracking = validate(TrackingConfig, cfg.get("tracking", {}), "tracking")
+    runtime = validate(rt.RuntimeConfig, cfg.get("runtime", {}), "runtime", raw=unresolved.get("runtime"))
+    runtime = rt.resolve(runtime)
+    tracking = validate(TrackingConfig, cfg.get("tracking", {}), "tracking", raw=unresolved.get("tracking"))
     return Plan(top, order, configs, inputs, runtime, tracking, forced)
 
 

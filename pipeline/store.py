@@ -36,8 +36,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from filelock import FileLock, Timeout
-
 from pipeline.errors import DataError
 
 MANIFEST = "manifest.json"
@@ -219,6 +217,8 @@ class Store:
 
     @contextmanager
     def _lock(self, stage: str, key: str) -> Iterator[None]:
+        from filelock import FileLock  # not needed to plan a run (a config error)
+
         (self.root / stage).mkdir(parents=True, exist_ok=True)
         with FileLock(str(self.root / stage / f".{key}.lock")):
             yield
@@ -227,6 +227,8 @@ class Store:
         """Delete what a killed run left under ``stage``: ``.tmp-<key>-*`` directories whose
         key's lock is free (a live run holds the lock of what it writes) and
         ``.<name>.<pid>.tmp`` files whose process is gone."""
+        from filelock import FileLock, Timeout
+
         where = self.root / stage
         if str(where) in _SWEPT:
             return

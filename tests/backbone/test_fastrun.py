@@ -111,7 +111,8 @@ def test_a_composition_using_what_is_not_replayed_is_not_kept(change):
 def test_a_rerun_is_served_without_hydra_as_hydra_runs_it(tmp_path):
     """Run 1 (Hydra) computes and keeps its composition; run 2 is served without Hydra;
     run 3 is run 2's command line through Hydra: the same console output and run dir files.
-    A config error and --cfg job: the same output and exit status with and without Hydra."""
+    A config error and --cfg job: the same output and exit status with and without Hydra,
+    also for a config error on a new command line made of one run before and more values."""
     first = cli(tmp_path)
     assert first.returncode == 0, first.stderr[-3000:]
     assert "hydra" in loaded(first)
@@ -128,14 +129,33 @@ def test_a_rerun_is_served_without_hydra_as_hydra_runs_it(tmp_path):
     assert written(dirs[1]) == written(dirs[2]) == written(dirs[0])
     assert {p.name for p in dirs[1].iterdir()} == {p.name for p in dirs[2].iterdir()}  # log, record
 
-    assert cli(tmp_path, "drift_data.sample_dt=-1").returncode == 2  # keeps its composition too
-    for args, code in ((["drift_data.sample_dt=-1"], 2), (["--cfg", "job"], 0)):  # --cfg job: run 1's
+    # config errors: a rule (planned from the plain copy: no OmegaConf), a type (OmegaConf's
+    # merge decides), the runtime node, a path; --cfg job: run 1's
+    (tmp_path / "file").write_text("")
+    errors = [["drift_data.sample_dt=-1"], ["drift_data.sample_dt=abc"], ["runtime.workers=-1"],
+              [f"paths.outputs={tmp_path / 'file' / 'out'}"]]
+    for args in errors:
+        assert cli(tmp_path, *args).returncode == 2  # keeps its composition too
+    for args, code in [*((a, 2) for a in errors), (["--cfg", "job"], 0)]:
         fast, hydra = cli(tmp_path, *args), cli(tmp_path, *args, fast=False)
         assert (fast.returncode, hydra.returncode) == (code, code), fast.stderr[-3000:]
         assert "hydra" not in loaded(fast) and "hydra" in loaded(hydra)
         assert (output(fast), fast.stderr) == (output(hydra), hydra.stderr)
         assert fast.stderr.strip()  # the error line, or the hint after --cfg
+        assert "omegaconf" not in loaded(fast) or args == ["drift_data.sample_dt=abc"]
     assert len(run_dirs(tmp_path)) == 3  # no run dir for a rejected run
+
+    # new command lines: one run before plus value overrides. A config error is planned
+    # from the earlier composition without Hydra or OmegaConf; a valid one runs through Hydra
+    for args in (["drift_data.sample_dt=-5"], ["drift_data.sample_dt=-1", "seed=-2"],
+                 ["runtime.workers=-1", "drift_data.sample_dt=0.5", "seed=-2"]):
+        fast, hydra = cli(tmp_path, *args), cli(tmp_path, *args, fast=False)
+        assert (fast.returncode, hydra.returncode) == (2, 2), fast.stderr[-3000:]
+        assert loaded(fast) == [] and "hydra" in loaded(hydra)
+        assert (output(fast), fast.stderr) == (output(hydra), hydra.stderr)
+    valid = cli(tmp_path, "verbose=false")
+    assert valid.returncode == 0 and "hydra" in loaded(valid) and "cached" in output(valid)
+    assert len(run_dirs(tmp_path)) == 4
 
 
 def test_a_changed_environment_copy_falls_back_to_hydra(tmp_path, monkeypatch):

@@ -31,8 +31,46 @@ def test_every_stage_config_resolves_as_omegaconf_resolves_it_without_its_gramma
 def test_relative_and_chained_references_resolve_and_anything_else_is_left_to_omegaconf():
     cfg = OmegaConf.create({"a": {"x": 1, "up": "${..b}", "rel": "${.x}", "via": "${a.rel}"},
                             "b": [1, "${a.x}"], "env": {"e": "${oc.env:DWELL_TEST_UNSET,7}"},
-                            "text": {"t": "n=${a.x}"}, "gone": {"g": "${nope.x}"}, "miss": {"m": "${c}"},
-                            "c": "???"})
+                            "text": {"t": "n=${a.x}, ${a.rel}"}, "gone": {"g": "${nope.x}"},
+                            "miss": {"m": "${c}"}, "c": "???"})
     assert references.resolved(cfg.a) == {"x": 1, "up": [1, 1], "rel": 1, "via": 1}
     assert references.resolved(cfg.a) == OmegaConf.to_container(cfg.a, resolve=True)
-    assert [references.resolved(cfg[k]) for k in ("env", "text", "gone", "miss")] == [None] * 4
+    assert references.resolved(cfg.text) == OmegaConf.to_container(cfg.text, resolve=True) == {"t": "n=1, 1"}
+    assert [references.resolved(cfg[k]) for k in ("env", "gone", "miss")] == [None] * 3
+
+
+# values the plain resolver takes (each checked against OmegaConf), and values it leaves
+RESOLVED = ["${oc.env:DWELL_TEST_SET}", "${oc.env:DWELL_TEST_SET,null}", "${oc.env:DWELL_TEST_UNSET,null}",
+            "${oc.env:DWELL_TEST_UNSET,.}", "${oc.env:DWELL_TEST_UNSET,a/b-c.d}",
+            "${oc.env:DWELL_TEST_UNSET,.}/data", "x${a.n}y${a.f}${a.none}", "${a.s}/${a.n}", "plain",
+            "${.n}-${..a.s}"]
+LEFT = ["${oc.env:DWELL_TEST_UNSET}", "${oc.env:DWELL_TEST_UNSET,7}", "${oc.env:DWELL_TEST_UNSET,true}",
+        "${oc.env:DWELL_TEST_UNSET,NaN}", "${oc.env:DWELL_TEST_UNSET, x}", "${oc.env:DWELL_TEST_UNSET,'x'}",
+        "${now:%Y}", "\\${a.n}", "${a.l}/x", "${a.${a.s}}", "a${a.n", "${oc.decode:${a.s}}"]
+
+
+@pytest.mark.parametrize("value", RESOLVED + LEFT)
+def test_the_plain_tree_resolves_env_and_text_as_omegaconf_or_leaves_them(value, monkeypatch):
+    monkeypatch.setenv("DWELL_TEST_SET", "from-env")
+    monkeypatch.delenv("DWELL_TEST_UNSET", raising=False)
+    plain = {"a": {"n": 3, "f": 0.5, "none": None, "s": "n", "l": [1]}, "b": {"v": value, "n": 4}}
+    if value in LEFT:
+        with pytest.raises(references.NeedsGrammar):
+            references.resolved_tree(plain)
+        return
+    expected = OmegaConf.to_container(OmegaConf.create(plain), resolve=True)
+    assert references.resolved_tree(plain) == expected
+    assert references.resolved_tree(plain, skip=("a",)) == {"b": expected["b"]}
+
+
+@pytest.mark.parametrize("experiment", PRESETS)
+@pytest.mark.parametrize("env", [{}, {"DWELL_ROOT": "/somewhere", "MLFLOW_TRACKING_URI": "http://host:5000"}])
+def test_a_composed_job_config_resolves_as_omegaconf_does_without_omegaconf(experiment, env, monkeypatch):
+    for name in ("DWELL_ROOT", "MLFLOW_TRACKING_URI"):
+        monkeypatch.delenv(name, raising=False)
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    with initialize_config_dir(str(PROJECT_ROOT / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=[f"experiment={experiment}"])
+    plain = OmegaConf.to_container(cfg, resolve=False)
+    assert references.resolved_tree(plain) == OmegaConf.to_container(cfg, resolve=True)
