@@ -74,3 +74,16 @@ def test_a_composed_job_config_resolves_as_omegaconf_does_without_omegaconf(expe
         cfg = compose("config", overrides=[f"experiment={experiment}"])
     plain = OmegaConf.to_container(cfg, resolve=False)
     assert references.resolved_tree(plain) == OmegaConf.to_container(cfg, resolve=True)
+
+
+@pytest.mark.parametrize("experiment", PRESETS)
+def test_a_plan_from_the_plain_copy_is_the_plan_from_the_composed_config(experiment, tmp_path):
+    """What pipeline.fastrun plans without OmegaConf is what RunCheck plans with it."""
+    from pipeline import runner
+
+    overrides = [f"experiment={experiment}", "target=report", f"paths.data={tmp_path / 'd'}",
+                 f"paths.outputs={tmp_path / 'o'}"]
+    with initialize_config_dir(str(PROJECT_ROOT / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=overrides)
+    plain = OmegaConf.to_container(cfg, resolve=False)
+    assert runner.plan(references.resolved_tree(plain), registry(), raw=plain) == runner.plan(cfg, registry())
