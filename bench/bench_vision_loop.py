@@ -89,12 +89,13 @@ def main() -> None:
     print(f"machine: {available_cpus()} CPUs, load average {load:.1f} at start, {end:.1f} at end; "
           f"{args.workers} workers")
     for s in singles:
-        h = s["horizon_s"]
+        h, n = s["horizon_s"], max(s["frames_rendered"], 1)
         print(f"one draw, atloc/reset: horizon {h:.1f} s simulated in {s['loop_s']:.2f} s wall, "
               f"{s['loop_cpu_s']:.2f} s CPU (loop incl. {s['frames_rendered']:.0f} frames rendered + "
               f"inferred) -> real-time factor {h / s['loop_s']:.1f}x wall, {h / s['loop_cpu_s']:.1f}x CPU "
-              f"(goal >= 20x); stage {s['stage_s']:.1f} s with loading (of it, building the renderers "
-              f"{s['renderers_s']:.2f} s)")
+              f"(goal >= 20x); per frame {1e3 * s['render_cpu_s'] / n:.1f} ms rendering, "
+              f"{1e3 * s['inference_cpu_s'] / n:.1f} ms inference (CPU); stage {s['stage_s']:.1f} s with "
+              f"loading (of it, building the renderers {s['renderers_s']:.2f} s)")
     combos = len(batch.variants) * len(batch.estimators)
     if many is None:
         return

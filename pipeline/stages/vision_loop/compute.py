@@ -14,8 +14,9 @@ Artifacts: ``trace.npz`` (draw 0 of every combination), ``events.parquet``,
 ``budget.parquet`` (the two result tables), ``metrics.json``; ``timing.json`` (wall
 times, kept out of the tables: ``loop_s`` the closed loop with its rendering and
 inference, ``loop_cpu_s`` the CPU time this process spent in it (all of it with one render
-worker: a measure that the machine's other load barely changes), ``renderers_s`` building
-the renderers before it, ``stage_s`` all).
+worker: a measure that the machine's other load barely changes), of it ``render_cpu_s``
+and ``inference_cpu_s`` (this process's: all of the rendering only with one worker),
+``renderers_s`` building the renderers before it, ``stage_s`` all).
 """
 
 from __future__ import annotations
@@ -201,8 +202,8 @@ def run(cfg: VisionLoopConfig, ctx: StageContext) -> dict[str, float]:
                           record=recorded, feedback=fb)
     bar.close()
     wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
-    timing = {"loop_s": wall, "loop_cpu_s": cpu, "renderers_s": setup,
-              "stage_s": time.perf_counter() - t_start}
+    timing = {"loop_s": wall, "loop_cpu_s": cpu, **{f"{k}_cpu_s": v for k, v in fb.cpu_s.items()},
+              "renderers_s": setup, "stage_s": time.perf_counter() - t_start}
     return write(cfg, ctx.out, combos, ref, res, fb, timing)
 
 

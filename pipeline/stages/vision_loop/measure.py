@@ -12,6 +12,7 @@ all of its frames, and corrects the estimates (reset map psi or the gated filter
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -138,6 +139,7 @@ class CameraFeedback:
         self.centres = np.asarray(world.spec.landmarks, float)
         self.log = MeasurementLog()
         self.rendered = self.mask_agrees = 0  # frames rendered; of them, seen in view by the mask too
+        self.cpu_s = {"render": 0.0, "inference": 0.0}  # this process's CPU time in each (timing only)
 
     def in_view(self, q: np.ndarray, region: np.ndarray) -> np.ndarray:
         """Whether the region's landmark covers at least ``world.in_view_fraction`` of each frame."""
@@ -157,7 +159,9 @@ class CameraFeedback:
         cam = np.flatnonzero(seen & self.camera)
         if cam.size:
             poses = np.stack([q[0, cam], q[1, cam], wrap_angle(q[2, cam])], axis=1)
+            t0 = time.process_time()
             images, mask = self.render(poses, self.appearance.take(self.draw[cam] * self.instants + m))
+            t1 = time.process_time()
             self.rendered += len(cam)
             self.mask_agrees += int(mask.sum())
             for ckpt in np.unique(self.checkpoint[cam]):
@@ -165,6 +169,8 @@ class CameraFeedback:
                 poses, conf = self.predict(ckpt, images[sel])
                 y[:, cam[sel]] = poses.T
                 confident[cam[sel]] = conf >= self.min_confidence[ckpt]
+            self.cpu_s["render"] += t1 - t0
+            self.cpu_s["inference"] += time.process_time() - t1
             for i, n in enumerate(cam):
                 key = (int(n), int(region[n]))
                 if key[0] in self.keep_rows and key not in self.log.frames:
