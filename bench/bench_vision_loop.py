@@ -4,7 +4,9 @@
    inference, as a real-time factor (goal >= 20x on the 2-core machine), ``--repeat``
    times: by wall time, and by the CPU time the loop's process spent (with one draw it
    renders in-process, so that is all of the loop's work: the factor an idle machine would
-   give, much less sensitive to the other load than the wall time).
+   give, much less sensitive to the other load than the wall time), with the CPU milliseconds
+   per frame spent rendering and inferring. Set-up (loading, tracing the checkpoints, building
+   the renderers) is timed apart, outside the loop.
 2. The paper preset's Monte Carlo: ``--draws`` draws x the four variants (x the estimators
    given), one batch (goal: 100 draws x 4 variants <= 5 min).
 
