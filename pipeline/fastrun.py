@@ -33,8 +33,9 @@ environment variables Hydra copies (``hydra.job.env_copy``) are compared on ever
 Everything else is Hydra's: any flag other than ``--cfg job`` (``-m``, ``--help``,
 ``--cfg hydra``, ``--resolve``, ``--info``, ``-cp``/``-cn``...), an override of Hydra's own
 node (``hydra.*``, ``hydra/...``), a command line not run before (but for the config error
-above) or whose composition failed, and a composition using what :func:`serve` does not replay (``hydra.job.chdir``,
-``hydra.job.env_set``, ``hydra.verbose``, a callback other than the project's, a sweep).
+above) or whose composition failed, and a composition using what :func:`serve` does not
+replay (``hydra.job.chdir``, ``hydra.job.env_set``, ``hydra.verbose``, a callback other
+than the project's, a sweep).
 """
 
 from __future__ import annotations
