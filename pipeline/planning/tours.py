@@ -178,6 +178,8 @@ class Stations:
         self.nx = self.exits.shape[1]
         # s, a lower bound on any excursion: exit -> viewpoint -> entry of the nearest kind
         self.shortest_excursion = float((self.d_out.min(axis=0) + self.in_min.min(axis=1)).min()) / spec.speed
+        self.sight = Sight(world, spec.sensor, spec.ds, self.viewpoints)
+        self.segments: dict[tuple, tuple[np.ndarray, float] | None] = {}  # Engine.segment's cache
 
     def _via_poses(self, center: np.ndarray) -> np.ndarray:
         """Interior poses of a pass-through visit (entry -> pose -> exit): the centre and a ring
@@ -219,32 +221,51 @@ class Stations:
         return flat // self.entries.shape[1]
 
 
+class Sight:
+    """The denied region's coverage raster (cells of side ``ds``) and what the sensor sees of
+    it: from every viewpoint, and along path pieces. A piece's cells are cached by its poses,
+    so the plans made on one set of stations share them (the cells seen along several pieces
+    are the union of each one's: the footprint is taken pose by pose)."""
+
+    def __init__(self, world: World, sensor: Sensor, ds: float, viewpoints: np.ndarray):
+        from scipy.spatial import cKDTree  # only when planning (config validation imports this module)
+
+        self.sensor = sensor
+        self.cells = Raster.of(world.denied, world.area.bounds, ds).centres()
+        self.tree = cKDTree(self.cells)
+        # the cells each viewpoint pose sees, flattened: near_cells[near_owner == v]
+        self.near_cells, self.near_owner = sensor.seen(self.tree, self.cells, viewpoints)
+        self._pieces: dict[bytes, np.ndarray] = {}
+
+    def footprint(self, parts: list[tuple[np.ndarray, float]]) -> np.ndarray:
+        """Sorted indices of the cells seen from the poses of the parts (poses (n, 3), length)."""
+        out = []
+        for poses, _ in parts:
+            key = np.ascontiguousarray(poses, dtype=float).tobytes()
+            if key not in self._pieces:
+                self._pieces[key] = np.unique(self.sensor.seen(self.tree, self.cells, poses)[0])
+            out.append(self._pieces[key])
+        return np.unique(np.concatenate(out))
+
+
 class _Engine:
     """Greedy construction of a dwell-aware tour (shared by both policies)."""
 
     def __init__(self, st: Stations, model: dw.SwitchModel, policy: str):
-        from scipy.spatial import cKDTree  # only when planning (config validation imports this module)
-
         self.st, self.model, self.policy = st, model, policy
-        s, w = st.spec, st.world
-        cells = Raster.of(w.denied, w.area.bounds, s.ds).centres()
-        self.cells, self.tree = cells, cKDTree(cells)
-        self.uncovered = np.ones(len(cells), dtype=bool)
-        # the cells each viewpoint pose sees, flattened: near_cells[near_owner == v]
-        self.near_cells, self.near_owner = s.sensor.seen(self.tree, cells, st.viewpoints)
-        self._cache: dict[tuple, tuple[np.ndarray, float] | None] = {}
+        self.sight = st.sight
+        self.uncovered = np.ones(len(self.sight.cells), dtype=bool)
 
     # ------------------------------------------------------------------ geometry
-    def footprint(self, poses: np.ndarray) -> np.ndarray:
-        return np.unique(self.st.spec.sensor.seen(self.tree, self.cells, poses)[0])
-
     def segment(self, a: np.ndarray, b: np.ndarray, dub: DubinsPlanner) -> tuple[np.ndarray, float] | None:
-        """The shortest Dubins path a -> b (poses, length) of ``dub`` if it is in the free space."""
+        """The shortest Dubins path a -> b (poses, length) of ``dub`` if it is in the free space
+        (cached on the stations: every plan on them shares it)."""
         key = (id(dub), tuple(np.round(a, 9)), tuple(np.round(b, 9)))
-        if key not in self._cache:
+        cache = self.st.segments
+        if key not in cache:
             seg = dub.sample(a, b, self.st.spec.ds)
-            self._cache[key] = seg if dub.valid(seg[0]) else None
-        return self._cache[key]
+            cache[key] = seg if dub.valid(seg[0]) else None
+        return cache[key]
 
     def _dist(self, poses: np.ndarray) -> np.ndarray:
         return np.linalg.norm(poses[:, None, :2] - self.st.world.centers[None], axis=-1)
@@ -391,15 +412,16 @@ class _Engine:
     def _rank(self, cand, time: np.ndarray, here: np.ndarray) -> np.ndarray:
         """Candidates in the order the policy tries them (``time``: what each one costs)."""
         position, n = cand[1], len(self.st.viewpoints)
-        fresh = self.uncovered[self.near_cells]
+        sight = self.sight
+        fresh = self.uncovered[sight.near_cells]
         if self.policy == "coverage":  # uncovered cells the viewpoint sees, per second
-            seen = np.bincount(self.near_owner, weights=fresh, minlength=n)
+            seen = np.bincount(sight.near_owner, weights=fresh, minlength=n)
             return np.argsort(-(seen[position] / time), kind="stable")
         # frontier: viewpoints by the distance from the current region to the nearest uncovered
         # cell they see (the nearest frontier first), then the quickest excursion
         front = np.full(n, np.inf)
-        dist = np.linalg.norm(self.cells[self.near_cells[fresh]] - here, axis=1)
-        np.minimum.at(front, self.near_owner[fresh], dist)
+        dist = np.linalg.norm(sight.cells[sight.near_cells[fresh]] - here, axis=1)
+        np.minimum.at(front, sight.near_owner[fresh], dist)
         return np.lexsort((time, front[position]))
 
     def _evaluate(self, pose, k, x, v, e, choice, L_in, L_out, rest):
@@ -422,7 +444,7 @@ class _Engine:
             return None  # leave heading room for the loiter the tour may end on
         if self._linger(st.entries.reshape(-1, 3)[e], m, 0.0, float(end)) is None:
             return None  # the tour must be able to end in the region it arrives at
-        cells = self.footprint(np.concatenate([p for p, _ in parts]))
+        cells = self.sight.footprint(parts)
         gain = int(self.uncovered[cells].sum())
         ending = None
         if rest is not None:
@@ -506,7 +528,7 @@ class _Engine:
         (default: the engine's)."""
         if parts is None:
             return 0
-        cells = np.setdiff1d(self.footprint(np.concatenate([p for p, _ in parts])), claimed)
+        cells = np.setdiff1d(self.sight.footprint(parts), claimed)
         return int((self.uncovered if uncovered is None else uncovered)[cells].sum())
 
     def _linger(
