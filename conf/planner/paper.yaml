@@ -36,6 +36,11 @@ search:
   viewpoint_spacing_m: 0.3
   headings: 8
   shortlist: 48
+  # the coverage planner plans at every level d-bar = (s, s, s) of an absolute ladder from the
+  # first that bounds the loop's d-bar, and keeps the best that passes the loop's (3-72)/(3-78):
+  # coverage then cannot rise with d-bar (docs/deviations/ch3_planner.md, "Monotone in d-bar")
+  ladder_floor: 0.0025          # levels s = ladder_floor 2^(k / ladder_per_doubling), k = 0, 1, ...
+  ladder_per_doubling: 8        # (0.01 is a level: the loop's default d-bar)
 ompl:
   rrt_iterations: 200           # RRT* iterations per obstacle detour (an iteration budget: deterministic)
   resolution_m: 0.02

@@ -2,6 +2,7 @@
 defaults: [paper, _self_]
 search:
   shortlist: 12
+  ladder_per_doubling: 1         # levels 0.0025, 0.005, 0.01, 0.02, ...: two plans at the loop's d-bar
 ompl:
   rrt_iterations: 100
 draws: 20

@@ -83,6 +83,9 @@ class Plan:
     poses: np.ndarray
     s: np.ndarray
     steps: list[dict] = field(default_factory=list)
+    # the tour never leaves its first region and no candidate of its first step was feasible:
+    # a tighter (3-72) budget only removes candidates there, so it gives this tour too
+    confined: bool = False
 
     def duration(self, speed: float, h: float) -> float:
         """The plan's duration at ``speed``, down to a whole number of steps ``h``."""
@@ -255,6 +258,7 @@ class _Engine:
         self.st, self.model, self.policy = st, model, policy
         self.sight = st.sight
         self.uncovered = np.ones(len(self.sight.cells), dtype=bool)
+        self.exhausted = False  # the last step found no feasible candidate among all it had
 
     # ------------------------------------------------------------------ geometry
     def segment(self, a: np.ndarray, b: np.ndarray, dub: DubinsPlanner) -> tuple[np.ndarray, float] | None:
@@ -374,6 +378,7 @@ class _Engine:
         views = np.flatnonzero(np.isfinite(d_out).any(axis=0))
         total = d_out[:, views, None] + st.in_min[views][None]  # (X, V', N)
         xi, vi, mi = np.nonzero(total <= L_max[:, None, None])
+        self.exhausted = True
         if not len(xi):
             return None
         cand = (xi, views[vi], st.in_arg[views[vi], mi], total[xi, vi, mi])
@@ -390,6 +395,7 @@ class _Engine:
         # (in proxy order); the frontier policy takes the first feasible one
         wanted = 1 if self.policy == "frontier" else s.shortlist
         best, best_rate, found = None, -1.0, 0
+        self.exhausted = len(xi) <= EVALUATIONS_PER_PICK * wanted
         for c in self._rank(cand, time, st.world.centers[k])[: EVALUATIONS_PER_PICK * wanted]:
             x, v, e, length = int(cand[0][c]), int(cand[1][c]), int(cand[2][c]), float(cand[3][c])
             res = self._evaluate(pose, k, x, v, e, choice[x], float(L_in[x]), length,
@@ -486,7 +492,9 @@ class _Engine:
                 self._advance(before, res)
         if ending is None:  # only the start region can get here (every step checks its ending)
             raise PlanningError(f"no path keeps the vehicle inside region {state[1] + 1} to end the tour")
-        return self._plan([r for _, r in taken], ending, start, rho2)
+        plan = self._plan([r for _, r in taken], ending, start, rho2)
+        plan.confined = not taken and self.exhausted
+        return plan
 
     def _advance(self, state: tuple, res: dict) -> tuple:
         """Take step ``res`` from ``state``: mark what it sees, turn the heading; the next state."""

@@ -3,10 +3,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import subprocess
 import sys
+from itertools import islice
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +20,7 @@ from omegaconf import OmegaConf
 from pipeline.artifacts import load_npz
 from pipeline.config import validate
 from pipeline.errors import ConfigError
+from pipeline.planning import dwell as dw
 from pipeline.planning.world import covered
 from pipeline.sim.tour import region_membership
 from pipeline.stage import AUDIT_COLUMNS, StageContext
@@ -138,6 +141,62 @@ def test_calibration_scales_the_predictions_down_from_tuning_draws():
     model = compute.calibrate(cfg, compute.hand_built_tour(cfg.loop), base)
     assert 0 < model.scale_departure < 1 and 0 < model.scale_arrival < 1
     assert compute.calibrate(smoke_config()[0], compute.hand_built_tour(cfg.loop), base) == base  # 0 draws
+
+
+def with_dbar(cfg: PlannerConfig, d: tuple[float, float, float]) -> PlannerConfig:
+    """``cfg`` with the loop's disturbance bound d-bar = ``d`` (d-bar_4 stays above d_1 + d_2)."""
+    loop = cfg.loop
+    return dataclasses.replace(
+        cfg, loop=dataclasses.replace(loop, disturbance=dataclasses.replace(loop.disturbance, dbar=list(d)))
+    )
+
+
+def test_planned_coverage_never_rises_with_the_disturbance_bound():
+    # one greedy plan per d-bar (main before the ladder) covered 23.9 % at 0.008 and 24.1 % at
+    # 0.010 on this world, then 22.2 % at 0.012: the ladder makes it non-increasing by construction
+    base, _ = smoke_config()
+    denied, sensor, tour = build.world(base).denied, build.sensor(base), compute.hand_built_tour(base.loop)
+    coverage = []
+    for d in (0.008, 0.010, 0.012):
+        _, refs, _, _ = compute.plan_all(with_dbar(base, (d, d, d)), tour, names=("planned",))
+        coverage.append(covered(refs["planned"].q_d, sensor, denied).area / denied.area)
+    assert coverage[0] >= coverage[1] >= coverage[2], coverage
+    assert coverage[1] > coverage[2]  # the sweep does fall, not only stay flat
+
+
+def test_dwell_predictions_loosen_as_dbar_falls_and_a_dominating_level_is_tighter():
+    # what the ladder's monotonicity rests on: for the same interval durations, a componentwise
+    # smaller d-bar predicts no larger errors, no longer (3-78) minima and no shorter (3-72)
+    # maxima; and the level (s, s, s) of build.dominating_level predicts at least as tightly
+    base, _ = smoke_config()
+    vectors = [(0.004, 0.004, 0.004), (0.006, 0.004, 0.009), (0.01, 0.01, 0.01), (0.012, 0.01, 0.011)]
+    models = [build.switch_model(with_dbar(base, d)) for d in vectors]
+    levels = [build.level_model(models[0], build.dominating_level(list(d))) for d in vectors]
+    for durations in np.random.default_rng(0).uniform(0.3, 4.0, size=(30, 9)):
+        for tight, loose in [*zip(models[1:], models[:-1]), *zip(levels, models)]:
+            a, b = dw.predict(durations, 0.02, tight), dw.predict(durations, 0.02, loose)
+            fb = a.feedback
+            assert (a.rho_sq >= b.rho_sq - 1e-15).all()
+            assert (a.bound[fb] >= b.bound[fb] - 1e-12).all() and (a.bound[~fb] <= b.bound[~fb] + 1e-12).all()
+    # the level of a diagonal d-bar is that loop's own prediction
+    assert build.dominating_level([0.01, 0.01, 0.01]) == pytest.approx(0.01)
+    assert (levels[2].bp.dbar, levels[2].dbar_xy, levels[2].dbar_th) == pytest.approx(
+        (models[2].bp.dbar, models[2].dbar_xy, models[2].dbar_th)
+    )
+
+
+def test_ladder_levels_are_absolute_and_a_smaller_dbar_starts_no_later():
+    base, _ = smoke_config()
+    base = dataclasses.replace(base, search=dataclasses.replace(base.search, ladder_per_doubling=4))
+
+    def levels(d, n):
+        return list(islice(build.ladder(with_dbar(base, d)), n))
+
+    low, high = levels((0.004, 0.004, 0.004), 12), levels((0.009, 0.003, 0.006), 4)
+    start = low.index(high[0])  # the same floats, whatever the loop's d-bar
+    assert low[start : start + 4] == high and start > 0
+    assert high[0] >= build.dominating_level([0.009, 0.003, 0.006]) > low[start - 1]
+    assert levels((1e-4, 1e-4, 1e-4), 1) == [0.0025]  # below the floor: from the floor
 
 
 def test_plans_are_identical_for_one_seed(tmp_path):

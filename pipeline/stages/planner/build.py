@@ -3,6 +3,7 @@ must pass before anything runs (config validation calls :func:`problems`)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterator
 
@@ -31,6 +32,41 @@ def switch_model(cfg: PlannerConfig) -> dw.SwitchModel:
         dbar_xy=float(np.hypot(d[0], d[1])),
         dbar_th=float(d[2]),
     )
+
+
+def level_model(model: dw.SwitchModel, level: float) -> dw.SwitchModel:
+    """``model`` for the disturbance bound d-bar = (level, level, level) (Assumption 3.1): the
+    prediction of a loop whose d-bar is that, with the same gains, bounds and calibration."""
+    return dataclasses.replace(
+        model,
+        bp=dataclasses.replace(model.bp, dbar=math.sqrt(3) * level),
+        dbar_xy=math.sqrt(2) * level,
+        dbar_th=level,
+    )
+
+
+def dominating_level(dbar: list[float]) -> float:
+    """The least level whose d-bar (level, level, level) bounds every quantity the prediction
+    takes from ``dbar``: ||d-bar|| (the epsilon of (3-72)), ||(d-bar_1, d-bar_2)|| and d-bar_3
+    (the drift of :func:`~pipeline.planning.dwell.drift_bound`)."""
+    d = np.asarray(dbar, dtype=float)
+    return float(max(np.linalg.norm(d) / math.sqrt(3), math.hypot(d[0], d[1]) / math.sqrt(2), d[2]))
+
+
+def ladder(cfg: PlannerConfig) -> Iterator[float]:
+    """The levels of the disturbance ladder the coverage planner plans at, ascending: the absolute
+    levels ``ladder_floor 2^(k / ladder_per_doubling)``, k = 0, 1, ..., from the first that
+    dominates the loop's d-bar (:func:`dominating_level`) on. The levels do not depend on the
+    loop's d-bar, only where they start does, and a smaller d-bar starts no later: the candidates
+    of a larger d-bar are among those of a smaller one (docs/deviations/ch3_planner.md)."""
+    s = cfg.search
+    need = dominating_level(cfg.loop.disturbance.dbar) * (1 - 1e-12)
+    k = max(math.floor(s.ladder_per_doubling * math.log2(need / s.ladder_floor)), 0)
+    while s.ladder_floor * 2 ** (k / s.ladder_per_doubling) < need:
+        k += 1
+    while True:
+        yield s.ladder_floor * 2 ** (k / s.ladder_per_doubling)
+        k += 1
 
 
 def world(cfg: PlannerConfig) -> World:

@@ -95,11 +95,16 @@ def plan_all(
                     plans[name].poses, plans[name].s, sp.speed, h, horizon, cfg.limits.smoothing_s
                 )
             else:
-                if stations is None:  # shared by the dwell-aware planners, and charged to each
-                    stations = tours.Stations(w, sp, inside, outside, model)
+                if stations is None:  # shared by the dwell-aware planners, and charged to each;
+                    # their reach is the ladder floor's, whatever the loop's d-bar (see plan_ladder)
+                    reach = build.level_model(model, cfg.search.ladder_floor)
+                    stations = tours.Stations(w, sp, inside, outside, reach)
                     shared_s += time.perf_counter() - t0
                     t0 = time.perf_counter()
-                plans[name], refs[name] = plan_smoothed(cfg, stations, model, POLICY[name], h)
+                if name == "planned":
+                    plans[name], refs[name] = plan_ladder(cfg, stations, model, h)
+                else:
+                    plans[name], refs[name] = plan_smoothed(cfg, stations, model, POLICY[name], h)
             wall[name] = time.perf_counter() - t0 + (shared_s if name in POLICY else 0.0)
     return plans, refs, wall, model
 
@@ -121,15 +126,72 @@ def plan_smoothed(
             break  # a larger margin left no feasible tour: keep the best so far
         horizon = min(sp.horizon, plan.duration(sp.speed, h))  # a tour may end early (see tours._linger)
         ref = to_reference(plan.poses, plan.s, sp.speed, h, horizon, cfg.limits.smoothing_s)
-        pred = predicted_intervals(ref, cfg, model)
-        slack = float(pred.loc[pred["closed"], "slack_s"].min())
-        plan.steps.append({"kind": "margin", "margin_s": sp.margin_s, "least_slack_s": slack})
+        slack = least_slack(ref, cfg, model)
+        plan.steps.append({"kind": "margin", "margin_s": sp.margin_s, "least_slack_s": finite(slack)})
         if best is None or slack > best[2]:
             best = (plan, ref, slack)
         if slack >= 0:
             break
         sp = dataclasses.replace(sp, margin_s=sp.margin_s - slack + MARGIN_STEP_S)
     return best[0], best[1]
+
+
+def plan_ladder(
+    cfg: PlannerConfig, stations: tours.Stations, model: dw.SwitchModel, h: float
+) -> tuple[tours.Plan, Reference]:
+    """The coverage planner's tour: a greedy plan (:func:`plan_smoothed`) at every level of the
+    disturbance ladder from the first that dominates the loop's d-bar (:func:`build.ladder`),
+    each checked against the loop's own predictions; the one that covers most among those with
+    no negative predicted slack (the one with the most slack if there is none). A plan at a
+    level above dominates the loop's d-bar, so its own check implies this one.
+
+    Why: the greedy's first choices flip with the dwell budget, so one greedy plan per d-bar is
+    not monotone in it. The levels are absolute and a smaller d-bar starts no later on them, and
+    (3-72), (3-78) and the predicted errors only loosen as d-bar falls, so every candidate that
+    passes at a larger d-bar is a candidate that passes at a smaller one: the coverage is
+    non-increasing in d-bar by construction. The ladder stops at the first level whose tour is
+    confined to its first region with every candidate of its first step infeasible (a higher
+    level only removes candidates there: the (3-72) length is the one thing a level changes in
+    that step), or, at the latest, where (3-72) at no departure error, less the time margin, is
+    shorter than any excursion: every level above gives the same tour."""
+    sensor, denied = build.sensor(cfg), stations.world.denied
+    rows, best, error = [], None, None
+    for level in build.ladder(cfg):
+        at = build.level_model(model, level)
+        try:
+            plan, ref = plan_smoothed(cfg, stations, at, "coverage", h)
+        except tours.PlanningError as e:
+            error = e
+        else:
+            slack = least_slack(ref, cfg, model)
+            coverage = covered(ref.q_d, sensor, denied).area / denied.area
+            rows.append({"dbar_level": level, "coverage": coverage, "least_slack_s": finite(slack),
+                         "excursions": sum(step["kind"] == "excursion" for step in plan.steps)})
+            rank = (slack >= 0, coverage if slack >= 0 else slack)
+            if best is None or rank > best[0]:
+                best = (rank, plan, ref, level)
+            if plan.confined:
+                break
+        if float(dw.max_dwell(0.0, at)) - cfg.margins.time_s < stations.shortest_excursion:
+            break
+    if best is None:
+        raise error
+    _, plan, ref, level = best
+    plan.steps.append({"kind": "ladder", "dbar_level": level, "levels": rows})
+    return plan, ref
+
+
+def least_slack(ref: Reference, cfg: PlannerConfig, model: dw.SwitchModel) -> float:
+    """The least predicted slack of the reference's closed dwell intervals (inf if it has none:
+    a tour that never leaves its first region)."""
+    pred = predicted_intervals(ref, cfg, model)
+    closed = pred.loc[pred["closed"], "slack_s"]
+    return float(closed.min()) if len(closed) else float("inf")
+
+
+def finite(value: float) -> float | None:
+    """``value`` for JSON: None where it is not finite."""
+    return value if np.isfinite(value) else None
 
 
 def hand_built_tour(loop: NonholonomicConfig) -> Reference:

@@ -85,6 +85,12 @@ class SearchConfig:
     viewpoint_spacing_m: float = param(0.3, gt=0.05, doc="m, grid of excursion viewpoints")
     headings: int = param(8, ge=1, le=36, doc="viewpoint headings")
     shortlist: int = param(48, ge=1, le=2000, doc="feasible excursions compared exactly per step")
+    ladder_floor: float = param(
+        0.0025, gt=0, le=1, doc="d-bar per component of the lowest level of the disturbance ladder"
+    )
+    ladder_per_doubling: int = param(
+        8, ge=1, le=16, doc="ladder levels per doubling of d-bar: floor 2^(k / this), k = 0, 1, ..."
+    )
 
 
 @dataclass
