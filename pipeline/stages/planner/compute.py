@@ -358,15 +358,18 @@ def run(cfg: PlannerConfig, ctx: StageContext) -> dict[str, float]:
     by = table.set_index("planner")
     area, sensor, budget = world.denied.area, build.sensor(cfg), dw.longest_excursion(model)
     lim = cfg.limits
+    ladder = next(step for step in plans["planned"].steps if step["kind"] == "ladder")
     metrics = {
-        "coverage_planned": float(by.loc["planned", "coverage_fraction"]),
-        "coverage_tour": float(by.loc["tour", "coverage_fraction"]),
+        **{f"coverage_{n}": float(by.loc[n, "coverage_fraction"]) for n in PLANNERS},
         "coverage_ratio_planned_tour": float(
             by.loc["planned", "coverage_fraction"] / by.loc["tour", "coverage_fraction"]
         ),
         **{f"violations_{n}": float(by.loc[n, "dwell_violations"]) for n in PLANNERS},
         "planning_wall_s": float(by.loc["planned", "planning_wall_s"]),
         "predicted_min_slack_s": float(pred.loc[pred["closed"], "slack_s"].min()),
+        # the disturbance-ladder level whose plan was kept, and how many levels were planned
+        "ladder_level_planned": float(ladder["dbar_level"]),
+        "ladder_levels": float(len(ladder["levels"])),
         # (3-72) at the least predicted departure error: the dwell budget of any excursion
         "max_dwell_budget_s": budget,
         "scale_departure": model.scale_departure,
