@@ -11,7 +11,8 @@ excursion (U) interval of the reference as seconds:newly covered percent of the 
 
 Planning includes the calibration draws when ``planner.calibration.draws > 0`` (0 in both
 presets), and each dwell-aware planner is charged the station/viewpoint Dubins tables they
-share. Timings are best-of-``repeat`` wall seconds on this machine (say its load); the CPU
+share; the planned tour's time is that of every level of its disturbance ladder (printed).
+Timings are best-of-``repeat`` wall seconds on this machine (say its load); the CPU
 seconds of the three plans are printed beside them.
 """
 
@@ -82,7 +83,7 @@ def main() -> None:
         cpu = float("inf")
         for _ in range(args.repeat):
             c0 = time.process_time()
-            _, refs, wall, _ = compute.plan_all(cfg, tour)
+            plans, refs, wall, _ = compute.plan_all(cfg, tour)
             cpu = min(cpu, time.process_time() - c0)
             best = {n: min(wall[n], best.get(n, float("inf"))) for n in wall}
         refs = {"tour": tour, **refs}
@@ -100,6 +101,9 @@ def main() -> None:
                   f"{plan_s / mc:8.2f} {cov[name]:9.3f} {cov[name] / cov['tour']:8.2f}")
         print(f"{experiment:7} CPU seconds of the three plans together (load-independent): {cpu:.2f}")
         print(f"{experiment:7} planned tour: {violations} dwell violations in {args.draws} draws")
+        ladder = next(step for step in plans["planned"].steps if step["kind"] == "ladder")
+        levels = " ".join(f"{r['dbar_level']:.4g}:{100 * r['coverage']:.1f}" for r in ladder["levels"])
+        print(f"{experiment:7} ladder (level:coverage %), kept {ladder['dbar_level']:.4g}: {levels}")
         if args.intervals:
             for name in ("tour", "planned"):
                 print(f"{experiment:7} {name:10} {intervals(cfg, refs[name])}")
