@@ -392,6 +392,30 @@ def test_dwell_aware_tours_keep_their_predicted_bounds(free_world, policy, senso
     assert free(plan.poses[:, 0], plan.poses[:, 1]).all()
 
 
+def test_a_tour_confined_to_its_start_region_stays_so_at_every_tighter_budget(free_world):
+    # the disturbance ladder (stages/planner/compute.plan_ladder) stops at the first level whose
+    # tour is confined: a tighter (3-72) budget only removes first-step candidates, so every
+    # level above must plan that same tour
+    w, free = free_world
+    spec = small_spec(16.0)
+
+    def at(level: float) -> dw.SwitchModel:
+        bp = dataclasses.replace(BP, dbar=float(np.sqrt(3)) * level)
+        return dataclasses.replace(MODEL, bp=bp, dbar_xy=float(np.sqrt(2)) * level, dbar_th=level)
+
+    with (
+        DubinsPlanner(spec.rho, free, seed=0, resolution=0.02, iterations=50) as inside,
+        DubinsPlanner(spec.rho_u, free, seed=None, resolution=0.02, iterations=50) as outside,
+    ):
+        stations = tours.Stations(w, spec, inside, outside, MODEL)
+        plans = [tours.plan_dwell_aware(stations, at(level), "coverage") for level in (0.01, 0.2, 0.4, 0.8)]
+    assert not plans[0].confined and any(s["kind"] == "excursion" for s in plans[0].steps)
+    first = next(i for i, p in enumerate(plans) if p.confined)
+    for p in plans[first:]:
+        assert p.confined and np.array_equal(p.poses, plans[first].poses)
+        assert not any(s["kind"] == "excursion" for s in p.steps)
+
+
 def test_lawnmower_ignores_the_regions(free_world):
     w, free = free_world
     spec = small_spec(20.0)
