@@ -378,8 +378,8 @@ class _Engine:
         views = np.flatnonzero(np.isfinite(d_out).any(axis=0))
         total = d_out[:, views, None] + st.in_min[views][None]  # (X, V', N)
         xi, vi, mi = np.nonzero(total <= L_max[:, None, None])
-        self.exhausted = True
         if not len(xi):
+            self.exhausted = True  # nothing fits the (3-72) length: every candidate (none) was tried
             return None
         cand = (xi, views[vi], st.in_arg[views[vi], mi], total[xi, vi, mi])
         # the next visit costs at least its (3-78) minimum: charge it to the excursion, up to the
@@ -395,7 +395,7 @@ class _Engine:
         # (in proxy order); the frontier policy takes the first feasible one
         wanted = 1 if self.policy == "frontier" else s.shortlist
         best, best_rate, found = None, -1.0, 0
-        self.exhausted = len(xi) <= EVALUATIONS_PER_PICK * wanted
+        self.exhausted = len(xi) <= EVALUATIONS_PER_PICK * wanted  # every candidate is tried
         for c in self._rank(cand, time, st.world.centers[k])[: EVALUATIONS_PER_PICK * wanted]:
             x, v, e, length = int(cand[0][c]), int(cand[1][c]), int(cand[2][c]), float(cand[3][c])
             res = self._evaluate(pose, k, x, v, e, choice[x], float(L_in[x]), length,

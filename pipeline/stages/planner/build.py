@@ -60,7 +60,7 @@ def ladder(cfg: PlannerConfig) -> Iterator[float]:
     loop's d-bar, only where they start does, and a smaller d-bar starts no later: the candidates
     of a larger d-bar are among those of a smaller one (docs/deviations/ch3_planner.md)."""
     s = cfg.search
-    need = dominating_level(cfg.loop.disturbance.dbar) * (1 - 1e-12)
+    need = dominating_level(cfg.loop.disturbance.dbar) * (1 - 1e-12)  # a level equal to it up to rounding
     k = max(math.floor(s.ladder_per_doubling * math.log2(need / s.ladder_floor)), 0)
     while s.ladder_floor * 2 ** (k / s.ladder_per_doubling) < need:
         k += 1

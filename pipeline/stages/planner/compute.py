@@ -97,8 +97,8 @@ def plan_all(
             else:
                 if stations is None:  # shared by the dwell-aware planners, and charged to each;
                     # their reach is the ladder floor's, whatever the loop's d-bar (see plan_ladder)
-                    reach = build.level_model(model, cfg.search.ladder_floor)
-                    stations = tours.Stations(w, sp, inside, outside, reach)
+                    floor = build.level_model(model, cfg.search.ladder_floor)
+                    stations = tours.Stations(w, sp, inside, outside, floor)
                     shared_s += time.perf_counter() - t0
                     t0 = time.perf_counter()
                 if name == "planned":
