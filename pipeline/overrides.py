@@ -80,7 +80,7 @@ def split(overrides: Sequence[str], conf: Path) -> Iterator[tuple[tuple[str, ...
     while tail and parsed[tail - 1] is not None:
         tail -= 1
     for i in range(len(parsed) - 1, tail - 1, -1):
-        yield tuple(overrides[:i]), [p for p in parsed[i:] if p is not None]
+        yield tuple(overrides[:i]), parsed[i:]  # type: ignore[misc]  # none is None past the tail
     if not any(parsed[:tail]):
         return
     base = tuple(o for o, p in zip(overrides, parsed, strict=True) if p is None)
