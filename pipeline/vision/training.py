@@ -28,7 +28,6 @@ import lightning as L
 import numpy as np
 import pandas as pd
 import torch
-import torch.nn.functional as F
 from lightning.pytorch.callbacks import Callback, EarlyStopping, LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from torch.utils.data import BatchSampler, DataLoader, RandomSampler, SequentialSampler, TensorDataset
@@ -68,11 +67,13 @@ def augment_batch(images: torch.Tensor, poses: torch.Tensor, aug: Augmentation, 
     (:func:`models.localizer.to_input`) and poses (B, 3) with the heading turned by the
     horizontal shifts.
 
-    Written for CPU cost (it runs on every training batch): the shift is one replicate pad
-    and a slice per image, the three photometric gains are one fused multiply-add, and the
-    sensor noise is one grey field per image added to all three channels."""
-    x = to_input(images)
-    b, dev = len(x), x.device
+    Written for CPU cost (it runs on every training batch; ``bench/bench_localizer.py``
+    times it): the shift is one gather of uint8 pixels (clamped indices: the edges repeat),
+    the frames become contiguous (B, 3, H, W) floats in one conversion, and the photometric
+    gains (with the 1/255 scale folded in) and the sensor noise are in-place passes whose
+    broadcasts run along contiguous rows."""
+    b, h, w, _ = images.shape
+    dev = images.device
 
     def u(*shape: int) -> torch.Tensor:
         return torch.rand(*shape, generator=gen, device=dev) * 2 - 1
@@ -80,25 +81,28 @@ def augment_batch(images: torch.Tensor, poses: torch.Tensor, aug: Augmentation, 
     if aug.shift_px > 0:
         s = aug.shift_px
         du, dv = torch.randint(-s, s + 1, (2, b), generator=gen, device=dev)
-        h, w = x.shape[2:]
         # output pixel j shows input pixel j - shift (edges repeat); content moving right by
         # du is the camera turning left (counter-clockwise) by atan(du / f)
-        padded = F.pad(x, (s, s, s, s), mode="replicate")
-        x = torch.stack([padded[i, :, s - r:s - r + h, s - c:s - c + w]
-                         for i, (r, c) in enumerate(zip(dv.tolist(), du.tolist()))])
+        rows = (torch.arange(h, device=dev) - dv[:, None]).clamp_(0, h - 1)
+        cols = (torch.arange(w, device=dev) - du[:, None]).clamp_(0, w - 1)
+        pixel = (torch.arange(b, device=dev)[:, None, None] * h + rows[:, :, None]) * w + cols[:, None, :]
+        images = images.reshape(b * h * w, 3).index_select(0, pixel.reshape(-1)).view(b, h, w, 3)
         turn = torch.atan(du.to(poses.dtype) / focal_px)
         poses = torch.cat([poses[:, :2], torch.atan2(torch.sin(poses[:, 2:] + turn[:, None]),
                                                      torch.cos(poses[:, 2:] + turn[:, None]))], dim=1)
+    x = images.permute(0, 3, 1, 2).contiguous().float()     # grey levels 0..255
     if aug.contrast > 0 or aug.brightness > 0 or aug.colour > 0:
         # ((x - m) c + m) g = x (c g) + m (1 - c) g: contrast c about the image mean m, then
         # the brightness and per-channel gains g, in one pass over the pixels
         c = torch.exp(aug.contrast * u(b, 1, 1, 1))
         g = torch.exp(aug.brightness * u(b, 1, 1, 1) + aug.colour * u(b, 3, 1, 1))
-        mean = x.mean(dim=(1, 2, 3), keepdim=True)
-        x = torch.addcmul(mean * (1 - c) * g, x, c * g)
+        mean = x.mean(dim=(1, 2, 3), keepdim=True) / 255.0
+        x.mul_(c * g / 255.0).add_(mean * (1 - c) * g)
+    else:
+        x.div_(255.0)
     if aug.noise_std > 0:
         std = aug.noise_std / 255.0 * (u(b, 1, 1, 1) + 1) / 2
-        x = x + std * torch.randn((b, 1, *x.shape[2:]), generator=gen, device=dev)
+        x.addcmul_(torch.randn((b, 1, h, w), generator=gen, device=dev), std)
     return x.clamp_(0.0, 1.0), poses
 
 
