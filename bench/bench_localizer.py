@@ -1,40 +1,28 @@
 """Localizer throughput on CPU: inference frames/s and training images/s, both variants.
 
-The paper preset's model (conf/localizer/paper.yaml) at the paper camera's resolution
-(conf/landmarks/paper.yaml, 96 x 96), measured side by side in one run, with the stage's
-own scoring batch; also the stem the defaults replaced (``pool``) for comparison.
+The paper preset's model (conf/localizer/paper.yaml: widths, stem, grid, anchored head,
+input normalisation) at the paper camera's resolution (conf/landmarks/paper.yaml, 96 x 96),
+with the stage's own scoring batch. A training step is what the stage's loop runs per batch:
+the in-loop augmentation (``augment_batch``, the preset's strengths), forward, the Sec. 3.4
+loss, backward and the fused Adam step, at the preset's batch size (``--batch`` to try
+another). ``--against DIR`` times another checkout's code in the same rounds (each
+checkout in its own process, rounds interleaved), so before/after ratios are side by side.
 Goal (issue 10): inference >= 1000 frames/s on CPU at the default resolution.
 
-    .venv/bin/python bench/bench_localizer.py [--threads 2] [--repeats 10]
+    .venv/bin/python bench/bench_localizer.py [--threads 1] [--rounds 3] [--against DIR]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
+import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
-import torch
-from omegaconf import OmegaConf
-
-from models.localizer import Localizer, LocalizerSpec, predict_poses, to_input
-from models.pose_loss import LearnedWeightPoseLoss
-from pipeline.stages.localizer.compute import EVAL_BATCH
-
-CONF = Path(__file__).resolve().parents[1] / "conf"
-
-
-def paper_spec() -> tuple[LocalizerSpec, int, int]:
-    """The paper preset's model, training batch and image side."""
-    loc = OmegaConf.load(CONF / "localizer" / "paper.yaml")
-    side = int(OmegaConf.load(CONF / "landmarks" / "paper.yaml").camera.width)
-    m = loc.model
-    spec = LocalizerSpec(widths=tuple(m.widths), blocks=int(m.blocks), feat_dim=int(m.feat_dim),
-                         pool_grid=int(m.pool_grid), dropout=float(m.dropout), stem=str(m.stem))
-    return spec, int(loc.batch_size), side
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def best_rate(fn, items: int, repeats: int) -> float:
@@ -48,39 +36,94 @@ def best_rate(fn, items: int, repeats: int) -> float:
     return items / min(times)
 
 
+def measure(threads: int, repeats: int, batch: int | None) -> dict:
+    """Rows of the code importable here (this checkout or ``--against``'s)."""
+    import numpy as np
+    import torch
+    from omegaconf import OmegaConf
+
+    from models.localizer import Localizer, LocalizerSpec, predict_poses
+    from models.pose_loss import LearnedWeightPoseLoss
+    from pipeline.vision.training import Augmentation, augment_batch
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    loc = OmegaConf.load(ROOT / "conf" / "localizer" / "paper.yaml")
+    lm = OmegaConf.load(ROOT / "conf" / "landmarks" / "paper.yaml")
+    side, m, a = int(lm.camera.width), loc.model, loc.augment
+    anchors = ((0.0, 0.0), (3.0, 0.0), (6.0, 0.0), (4.5, 2.6), (1.5, 2.6)) if m.anchors else ()
+    batch = batch or int(loc.batch_size)
+    aug = Augmentation(float(a.brightness), float(a.contrast), float(a.colour), int(a.shift_px),
+                       float(a.noise_std))
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, size=(1024, side, side, 3), dtype=np.uint8)
+    images, poses = torch.from_numpy(frames[:batch]), torch.from_numpy(rng.uniform(0, 3, (batch, 3))).float()
+    rows = {}
+    for attention in (True, False):
+        spec = LocalizerSpec(attention=attention, widths=tuple(m.widths), blocks=int(m.blocks),
+                             feat_dim=int(m.feat_dim), pool_grid=int(m.pool_grid), dropout=float(m.dropout),
+                             stem=str(m.stem), anchors=anchors, input_norm=str(m.input_norm))
+        model, loss_fn = Localizer(spec), LearnedWeightPoseLoss()
+        opt = torch.optim.Adam([*model.parameters(), *loss_fn.parameters()], lr=1e-3, fused=True)
+        gen = torch.Generator().manual_seed(0)
+
+        def augment(gen=gen):
+            return augment_batch(images, poses, aug, 83.1, gen)
+
+        def step(model=model, loss_fn=loss_fn, opt=opt, augment=augment) -> None:
+            x, p = augment()
+            opt.zero_grad()
+            loss_fn(model(x), p).backward()
+            opt.step()
+
+        model.train()
+        rows["atloc" if attention else "posenet"] = {
+            "params": sum(p.numel() for p in model.parameters()),
+            "infer": best_rate(lambda model=model: predict_poses(model, frames, 256), len(frames),
+                               max(repeats // 3, 2)),
+            "augment_ms": 1e3 * batch / best_rate(augment, batch, repeats),
+            "train": best_rate(step, batch, repeats)}
+    return {"batch": batch, "side": side, "rows": rows}
+
+
+def run_in(checkout: Path, args) -> dict:
+    """``measure`` in a fresh process that imports ``checkout``'s code."""
+    cmd = [sys.executable, __file__, "--json", "--threads", str(args.threads), "--repeats", str(args.repeats)]
+    if args.batch:
+        cmd += ["--batch", str(args.batch)]
+    env = {**os.environ, "PYTHONPATH": str(checkout)}
+    return json.loads(subprocess.run(cmd, env=env, cwd=checkout, check=True, capture_output=True,
+                                     text=True).stdout)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (the stage: 1 a process)")
     ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--batch", type=int, default=None, help="training batch (default: the preset's)")
+    ap.add_argument("--against", type=Path, default=None, help="another checkout, timed in the same rounds")
+    ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
-    spec, batch, side = paper_spec()
-    frames = np.random.default_rng(0).integers(0, 256, size=(4 * EVAL_BATCH, side, side, 3), dtype=np.uint8)
-    print(f"threads={args.threads} frames={side}x{side} inference batch={EVAL_BATCH} training batch={batch} "
-          f"load={os.getloadavg()[0]:.2f}")
-    print(f"{'model':22s} {'params':>9s} {'infer frames/s':>15s} {'train images/s':>15s}")
-    for stem in (spec.stem, "pool" if spec.stem != "pool" else "stride4"):
-        for attention in (True, False):
-            s = replace(spec, attention=attention, stem=stem)
-            model = Localizer(s)
-            loss_fn = LearnedWeightPoseLoss()
-            opt = torch.optim.Adam([*model.parameters(), *loss_fn.parameters()], lr=1e-3)
-            x = to_input(torch.from_numpy(frames[:batch]))
-            poses = torch.zeros(batch, 3)
-
-            def step(model=model, loss_fn=loss_fn, opt=opt, x=x, poses=poses) -> None:
-                opt.zero_grad()
-                loss_fn(model(x), poses).backward()
-                opt.step()
-
-            model.train()
-            train = best_rate(step, batch, args.repeats)
-            infer = best_rate(lambda model=model: predict_poses(model, frames, EVAL_BATCH), len(frames),
-                              max(args.repeats // 3, 2))
-            name = f"{'atloc' if attention else 'posenet'} ({stem}{', default' if stem == spec.stem else ''})"
-            params = sum(p.numel() for p in model.parameters())
-            print(f"{name:22s} {params:9d} {infer:15.0f} {train:15.0f}")
+    if args.json:
+        print(json.dumps(measure(args.threads, args.repeats, args.batch)))
+        return
+    checkouts = {"this": ROOT, **({"against": args.against.resolve()} if args.against else {})}
+    results: dict[str, list[dict]] = {k: [] for k in checkouts}
+    for _ in range(args.rounds):
+        for name, path in checkouts.items():
+            results[name].append(run_in(path, args))
+    first = results["this"][0]
+    print(f"threads={args.threads} frames={first['side']}x{first['side']} training batch={first['batch']} "
+          f"rounds={args.rounds} (best of each round, median over rounds) load={os.getloadavg()[0]:.2f}")
+    print(f"{'checkout':8s} {'model':8s} {'params':>8s} {'infer frames/s':>15s} {'augment ms':>11s} "
+          f"{'train images/s':>15s}")
+    for name, runs in results.items():
+        for model in first["rows"]:
+            col = {k: sorted(r["rows"][model][k] for r in runs)[len(runs) // 2]
+                   for k in ("infer", "augment_ms", "train")}
+            print(f"{name:8s} {model:8s} {runs[0]['rows'][model]['params']:8d} {col['infer']:15.0f} "
+                  f"{col['augment_ms']:11.2f} {col['train']:15.0f}")
     print("goal: inference >= 1000 frames/s (default model and resolution)")
 
 

@@ -93,8 +93,8 @@ def normalise_input(x: Tensor, mode: str) -> Tensor:
     the same input in both modes."""
     if mode == "none":
         return x - 0.5
-    if mode == "gain":
-        return x / (2.0 * x.mean(dim=(2, 3), keepdim=True) + 1e-3) - 0.5
+    if mode == "gain":  # x / (2 m + 1e-3) - 0.5, as one multiply and one in-place shift
+        return (x * (0.5 / (x.mean(dim=(2, 3), keepdim=True) + 5e-4))).sub_(0.5)
     raise ValueError(f"unknown input_norm {mode!r} (known: {', '.join(INPUT_NORMS)})")
 
 

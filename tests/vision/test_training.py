@@ -67,3 +67,32 @@ def test_a_diverging_loss_is_one_error_naming_the_learning_rate(tmp_path):
     with pytest.raises(TrainingDiverged, match=r"localizer\.learning_rate"):
         settings = TrainSettings(learning_rate=1e12, batch_size=8, max_epochs=3)
         fit_localizer(spec, data, settings, tmp_path, "m", accelerator="cpu", progress_bar=False)
+
+
+def test_augmentation_is_the_documented_formula_on_every_pixel():
+    """Replays the generator's draws (in augment_batch's order) and builds the documented
+    augmentation in float64 with a replicate-padded shift: the CPU-tuned batch must equal it."""
+    rng = np.random.default_rng(5)
+    images = torch.from_numpy(rng.integers(0, 256, (6, 20, 24, 3), dtype=np.uint8))
+    poses = torch.rand(6, 3, dtype=torch.float64)
+    aug = Augmentation(brightness=0.2, contrast=0.3, colour=0.1, shift_px=3, noise_std=8.0)
+    x, p = augment_batch(images, poses, aug, CAM.focal, torch.Generator().manual_seed(11))
+
+    gen = torch.Generator().manual_seed(11)
+    b, s = len(images), aug.shift_px
+    du, dv = torch.randint(-s, s + 1, (2, b), generator=gen)
+    c = torch.exp(aug.contrast * (torch.rand(b, 1, 1, 1, generator=gen) * 2 - 1))
+    gain = torch.exp(aug.brightness * (torch.rand(b, 1, 1, 1, generator=gen) * 2 - 1)
+                     + aug.colour * (torch.rand(b, 3, 1, 1, generator=gen) * 2 - 1))
+    std = aug.noise_std / 255.0 * torch.rand(b, 1, 1, 1, generator=gen)
+    noise = torch.randn((b, 1, 20, 24), generator=gen)
+    frames = images.permute(0, 3, 1, 2).double() / 255
+    padded = torch.nn.functional.pad(frames, (s, s, s, s), mode="replicate")
+    ref = torch.stack([padded[i, :, s - int(dv[i]):s - int(dv[i]) + 20, s - int(du[i]):s - int(du[i]) + 24]
+                       for i in range(b)])
+    mean = ref.mean(dim=(1, 2, 3), keepdim=True)
+    ref = (((ref - mean) * c.double() + mean) * gain.double() + std.double() * noise.double()).clamp(0, 1)
+    torch.testing.assert_close(x.double(), ref, atol=2e-6, rtol=0)
+    assert x.is_contiguous() and x.dtype == torch.float32
+    torch.testing.assert_close(p[:, 2], torch.atan2(torch.sin(poses[:, 2] + torch.atan(du / CAM.focal)),
+                                                    torch.cos(poses[:, 2] + torch.atan(du / CAM.focal))))
