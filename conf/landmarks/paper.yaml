@@ -43,7 +43,8 @@ appearance:               # per-frame draws, uniform in [low, high] (pipeline/vi
     blur_px: [2, 4]             # horizontal motion blur (px)
     occluder_prob: 0.15
     occluder_size: [0.05, 0.15]
-    decor_seeds: [0, 1, 2]      # wall/floor/clutter textures (the landmarks never change)
+    decor_seeds: [0, 1, 2, 3, 4, 6, 8, 9, 10, 11]  # wall/floor/clutter textures (landmarks never change):
+                                # ten, chosen on val (was 0-2); 5 and 7 are the unseen looks below
   shifted:                # validation only: outside the training ranges, between them and `held_out`
     light_jitter: 0.7     # where ranges meet (ends shared), and its own unseen decor (docs/deviations)
     ambient: [0.35, 0.4]

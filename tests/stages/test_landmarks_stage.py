@@ -130,6 +130,9 @@ def test_report_section(smoke):
     ("landmarks.appearance.train.ambient=[0.8,0.2]", "landmarks.appearance.train.ambient"),
     ("landmarks.circle.dt=0.03", "landmarks.circle.dt"),
     ("landmarks.tour.order=[0,9]", "landmarks.tour.order"),
+    ("landmarks.appearance.train.decor_seeds=[0,7]", "landmarks.appearance.held_out.decor_seeds"),
+    ("landmarks.appearance.shifted.decor_seeds=[1]", "landmarks.appearance.shifted.decor_seeds"),
+    ("landmarks.appearance.shifted.decor_seeds=[7]", "landmarks.appearance.held_out.decor_seeds"),
 ])
 def test_bad_config_names_the_key(override, key):
     with pytest.raises(ConfigError, match=rf"^{key.replace('.', r'[.]')}\b"):

@@ -213,6 +213,24 @@ class LandmarksConfig:
             if s.max_distance() >= clear:
                 yield f"sets.{name}.{key}", (f"{s.max_distance():g} m reaches another landmark's side, its "
                                              f"feedback region or a wall: must be < {clear:.3g} m")
+        yield from self._decor_problems(looks)
+
+    def _decor_problems(self, looks: dict[str, str]) -> Iterator[tuple[str, str]]:
+        """A shifted or held-out look must be unseen: its decors (wall, floor, clutter
+        textures) in no training frame, and the held-out test decors in no other condition
+        (validation included, or tuning on val would see them)."""
+        decors = {c: set(self.appearance[a].decor_seeds) for c, a in looks.items() if a in self.appearance}
+        for cond, others in (("shifted_appearance", ("train",)),
+                             ("held_out_appearance", tuple(c for c in decors if c != "held_out_appearance"))):
+            if cond not in decors:
+                continue
+            for other in others:
+                shared = decors[cond] & decors.get(other, set())
+                if shared:
+                    yield f"appearance.{looks[cond]}.decor_seeds", (
+                        f"decor seed(s) {sorted(shared)} of condition {cond!r} also appear in {other!r} "
+                        f"(appearance {looks[other]!r}): a held-out look needs decors of its own")
+                    break
 
     def _region_clearance(self) -> float:
         """How far frames may stray from their landmark: nearer to it than to any other,
