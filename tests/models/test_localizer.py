@@ -74,7 +74,17 @@ def test_dropout_is_active_in_train_and_off_in_eval(frames: np.ndarray) -> None:
         assert not torch.allclose(model(x), model(x))
 
 
-def test_checkpoint_round_trip_gives_identical_predictions(tmp_path, frames: np.ndarray) -> None:
+@pytest.fixture
+def one_thread():
+    """torch on one thread: what the stage scores with, where the batch size cannot change a
+    result's bits (several threads split a convolution differently for different batches)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_checkpoint_round_trip_gives_identical_predictions(tmp_path, frames: np.ndarray, one_thread) -> None:
     torch.manual_seed(1)
     model = Localizer(LocalizerSpec(**SMALL))
     model.train()
@@ -112,7 +122,8 @@ def test_both_stems_downsample_by_four_and_the_schema_knows_the_smallest_frame(s
         assert before_last_stage(side // 2) == (1, 1)   # smaller: the last stage sees one padded cell
 
 
-def test_the_anchored_head_mixes_landmark_centres_plus_offsets(tmp_path, frames: np.ndarray) -> None:
+def test_the_anchored_head_mixes_landmark_centres_plus_offsets(tmp_path, frames: np.ndarray,
+                                                               one_thread) -> None:
     anchors = ((0.0, 0.0), (3.0, 0.0), (1.5, 2.6))
     model = Localizer(LocalizerSpec(widths=(8, 16), feat_dim=16, anchors=anchors, offset_scale=0.5)).eval()
     code = torch.tensor([[20.0, 0.0, 0.0, 1.0, -1.0, 0, 0, 0, 0],     # landmark 0, offset (0.5, -0.5)
