@@ -25,15 +25,18 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def best_rate(fn, items: int, repeats: int) -> float:
-    """Items per second of the fastest of ``repeats`` calls (after one warm-up)."""
+def best_rate(fn, items: int, repeats: int, blocks: int = 3) -> float:
+    """Items per second over ``repeats`` consecutive calls, the fastest of ``blocks`` such
+    blocks (after one warm-up): a steady-state rate, with the memory churn between calls
+    in it (a single call timed alone hides it)."""
     fn()
     times = []
-    for _ in range(repeats):
+    for _ in range(blocks):
         t0 = time.perf_counter()
-        fn()
+        for _ in range(repeats):
+            fn()
         times.append(time.perf_counter() - t0)
-    return items / min(times)
+    return items * repeats / min(times)
 
 
 def measure(threads: int, repeats: int, batch: int | None) -> dict:
@@ -67,22 +70,24 @@ def measure(threads: int, repeats: int, batch: int | None) -> dict:
         opt = torch.optim.Adam([*model.parameters(), *loss_fn.parameters()], lr=1e-3, fused=True)
         gen = torch.Generator().manual_seed(0)
 
-        def augment(gen=gen):
-            return augment_batch(images, poses, aug, 83.1, gen)
+        spent = [0.0, 0]   # seconds in augment_batch, steps: as the loop runs it, after a backward
 
-        def step(model=model, loss_fn=loss_fn, opt=opt, augment=augment) -> None:
-            x, p = augment()
+        def step(model=model, loss_fn=loss_fn, opt=opt, gen=gen, spent=spent) -> None:
+            t0 = time.perf_counter()
+            x, p = augment_batch(images, poses, aug, 83.1, gen)
+            spent[0] += time.perf_counter() - t0
+            spent[1] += 1
             opt.zero_grad()
             loss_fn(model(x), p).backward()
             opt.step()
 
         model.train()
+        train = best_rate(step, batch, repeats)
         rows["atloc" if attention else "posenet"] = {
             "params": sum(p.numel() for p in model.parameters()),
             "infer": best_rate(lambda model=model: predict_poses(model, frames, 256), len(frames),
                                max(repeats // 3, 2)),
-            "augment_ms": 1e3 * batch / best_rate(augment, batch, repeats),
-            "train": best_rate(step, batch, repeats)}
+            "augment_ms": 1e3 * spent[0] / spent[1], "train": train}
     return {"batch": batch, "side": side, "rows": rows}
 
 
@@ -99,7 +104,7 @@ def run_in(checkout: Path, args) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=1, help="torch threads (the stage: 1 a process)")
-    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--repeats", type=int, default=20, help="calls per timed block")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--batch", type=int, default=None, help="training batch (default: the preset's)")
     ap.add_argument("--against", type=Path, default=None, help="another checkout, timed in the same rounds")
