@@ -93,7 +93,7 @@ def augment_batch(images: torch.Tensor, poses: torch.Tensor, aug: Augmentation, 
     x = images.permute(0, 3, 1, 2).contiguous().float()     # grey levels 0..255
     if aug.contrast > 0 or aug.brightness > 0 or aug.colour > 0:
         # ((x - m) c + m) g = x (c g) + m (1 - c) g: contrast c about the image mean m, then
-        # the brightness and per-channel gains g, in one pass over the pixels
+        # the brightness and per-channel gains g, in two in-place passes over the pixels
         c = torch.exp(aug.contrast * u(b, 1, 1, 1))
         g = torch.exp(aug.brightness * u(b, 1, 1, 1) + aug.colour * u(b, 3, 1, 1))
         mean = x.mean(dim=(1, 2, 3), keepdim=True) / 255.0
