@@ -133,6 +133,8 @@ def test_report_section(smoke):
     ("landmarks.appearance.train.decor_seeds=[0,7]", "landmarks.appearance.held_out.decor_seeds"),
     ("landmarks.appearance.shifted.decor_seeds=[1]", "landmarks.appearance.shifted.decor_seeds"),
     ("landmarks.appearance.shifted.decor_seeds=[7]", "landmarks.appearance.held_out.decor_seeds"),
+    ("landmarks.appearance.train.decor_seeds=[99999999999999999999]",
+     "landmarks.appearance.train.decor_seeds"),
 ])
 def test_bad_config_names_the_key(override, key):
     with pytest.raises(ConfigError, match=rf"^{key.replace('.', r'[.]')}\b"):

@@ -95,7 +95,8 @@ class AppearanceConfig:
     blur_px: list[float] = param([1.0, 1.0], ge=1, le=16, doc="horizontal motion blur length")
     occluder_prob: float = param(0.0, ge=0, le=1)
     occluder_size: list[float] = param([0.1, 0.2], gt=0, le=0.5, doc="fractions of the image side")
-    decor_seeds: list[int] = param([0], ge=0, doc="wall/floor/clutter textures (landmarks stay fixed)")
+    decor_seeds: list[int] = param([0], ge=0, le=2**31 - 1,
+                                   doc="wall/floor/clutter textures (landmarks stay fixed)")
 
     def problems(self):
         yield from _band_problems(self, ("ambient", "diffuse", "colour_shift", "exposure", "noise_std",
