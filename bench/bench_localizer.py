@@ -54,7 +54,8 @@ def measure(threads: int, repeats: int, batch: int | None) -> dict:
     loc = OmegaConf.load(ROOT / "conf" / "localizer" / "paper.yaml")
     lm = OmegaConf.load(ROOT / "conf" / "landmarks" / "paper.yaml")
     side, m, a = int(lm.camera.width), loc.model, loc.augment
-    anchors = ((0.0, 0.0), (3.0, 0.0), (6.0, 0.0), (4.5, 2.6), (1.5, 2.6)) if m.anchors else ()
+    world = OmegaConf.load(ROOT / "conf" / "world" / "default.yaml")
+    anchors = tuple(tuple(map(float, p)) for p in world.landmarks) if m.anchors else ()
     batch = batch or int(loc.batch_size)
     aug = Augmentation(float(a.brightness), float(a.contrast), float(a.colour), int(a.shift_px),
                        float(a.noise_std))
