@@ -152,3 +152,30 @@ def test_footprint_counts_every_frame():
     total = sum(b for _, b in cfg.footprint())
     frames = sum(5 * s.sequences * s.frames for s in cfg.sets.values())
     assert frames * 96 * 96 * 3 <= total <= 2 * frames * 96 * 96 * 3
+
+
+def test_a_frame_is_the_same_whatever_its_client_rendered_before():
+    """Frame 26616 of the paper preset (a held-out-trajectory pass in decor 9) is one of the
+    rare frames whose TinyRenderer pixels flip with the parity of the client's call count (a
+    grey level at one pixel): two cold renders of session 8 and 9 differed there. Rendered
+    first, after one other frame, and twice in a row, it must give the same bytes."""
+    from pipeline.stages.landmarks.compute import frame_appearance
+    from pipeline.vision.world import Renderer
+
+    cfg = preset_config(preset="paper")
+    world, frames = plan.world(cfg), plan.plan_frames(cfg)
+    draws = frame_appearance(cfg, world, frames)
+    f, before = 26616, 26068
+    landmark, _ = world.nearest_landmark(frames.q)
+    assert int(draws.decor[f]) == int(draws.decor[before]) == 9
+    renderer = Renderer(world.spec, world.camera, world.mount, 9)
+    try:
+        def frame(i: int) -> np.ndarray:
+            return renderer.frame(frames.q[i], draws, i, int(landmark[i]))[0]
+        first = frame(f)
+        frame(before)
+        after_one, again = frame(f), frame(f)
+    finally:
+        renderer.close()
+    np.testing.assert_array_equal(after_one, first)
+    np.testing.assert_array_equal(again, first)
