@@ -95,7 +95,7 @@ def test_checkpoint_round_trip_gives_identical_predictions(tmp_path, frames: np.
     save_localizer(model, tmp_path / "m")
     loaded = load_localizer(tmp_path / "m")
     assert loaded.spec == model.spec and not loaded.training
-    np.testing.assert_array_equal(predict_poses(loaded, frames, batch_size=3), before)
+    np.testing.assert_array_equal(predict_poses(loaded, frames, batch_size=2), before)
     assert before.shape == (5, 3) and before.dtype == np.float64
 
 
@@ -133,8 +133,10 @@ def test_the_anchored_head_mixes_landmark_centres_plus_offsets(tmp_path, frames:
     torch.testing.assert_close(xy[1], torch.tensor([1.5, 2.6 / 3]), atol=1e-6, rtol=0)
     assert model.codes(to_input(torch.from_numpy(frames))).shape == (5, 3 * 3 + 2)
     torch.testing.assert_close(model.confidence(code), torch.tensor([1.0, 1.0 / 3]), atol=1e-6, rtol=0)
-    poses, confidence = predict_with_confidence(model, frames, batch_size=2)
-    np.testing.assert_array_equal(poses, predict_poses(model, frames))
+    poses, confidence = predict_with_confidence(model, frames)
+    np.testing.assert_array_equal(poses, predict_poses(model, frames))   # the same batches: the same bytes
+    # other batch shapes round differently on some CPUs (oneDNN's AVX2 kernels): close, not equal
+    np.testing.assert_allclose(predict_with_confidence(model, frames, batch_size=2)[0], poses, atol=1e-4)
     assert confidence.shape == (5,) and np.all((confidence >= 1 / 3) & (confidence <= 1))
     direct = Localizer(LocalizerSpec(widths=(8, 16), feat_dim=16)).eval()
     np.testing.assert_array_equal(predict_with_confidence(direct, frames)[1], np.ones(5))
@@ -142,6 +144,18 @@ def test_the_anchored_head_mixes_landmark_centres_plus_offsets(tmp_path, frames:
     loaded = load_localizer(tmp_path / "m")
     assert loaded.spec == model.spec
     np.testing.assert_array_equal(predict_poses(loaded, frames), predict_poses(model, frames))
+
+
+def test_the_landmark_term_is_the_cross_entropy_of_the_nearest_landmark() -> None:
+    anchors = ((0.0, 0.0), (3.0, 0.0), (1.5, 2.6))
+    model = Localizer(LocalizerSpec(widths=(8, 16), feat_dim=16, anchors=anchors))
+    code = torch.tensor([[2.0, 0.0, -1.0, 0, 0, 0, 0, 0, 0, 1, 0]] * 3)
+    xy = torch.tensor([[0.2, -0.1], [2.4, 0.3], [1.0, 2.0]])       # nearest: landmarks 0, 1, 2
+    log_p = torch.log_softmax(code[0, :3], dim=0)
+    torch.testing.assert_close(model.landmark_nll(code, xy), -log_p.mean())
+    assert float(model.landmark_nll(code[:1], xy[:1])) < float(model.landmark_nll(code[:1], xy[2:]))
+    with pytest.raises(ValueError, match="anchors"):
+        Localizer(LocalizerSpec(widths=(8, 16), feat_dim=16)).landmark_nll(code, xy)
 
 
 def test_gain_input_norm_cancels_exposure_and_white_balance(frames: np.ndarray) -> None:
