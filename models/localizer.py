@@ -189,6 +189,15 @@ class Localizer(nn.Module):
         offsets = self.spec.offset_scale * code[:, n:].reshape(-1, n, 2)
         return (weights * (self.anchor_xy + offsets)).sum(dim=1)
 
+    def landmark_nll(self, code: Tensor, xy: Tensor) -> Tensor:
+        """Mean cross-entropy of the anchored head's mixture weights (codes (B, P + 2))
+        against the landmark nearest each true position ``xy`` (B, 2): the auxiliary
+        landmark term (``landmark_weight``; not in Sec. 3.4's loss)."""
+        n = len(self.anchor_xy)
+        if not n:
+            raise ValueError("landmark_nll needs the anchored position head (spec.anchors)")
+        return F.cross_entropy(code[:, :n], torch.cdist(xy, self.anchor_xy).argmin(dim=1))
+
     def confidence(self, code: Tensor) -> Tensor:
         """Landmark confidence (B,) from the codes (B, P + 2): the largest mixture weight
         ``max_j p_j`` of the anchored head (1 for the direct head: it weighs no landmarks)."""

@@ -25,6 +25,7 @@ weight_decay: 0.0              # AtLoc uses 5e-4; off here (deviations)
 batch_size: 32
 max_epochs: 20                 # 15 before: 20 won on val (tuning seed 100; deviations, Tuning)
 patience: 5                    # early stopping on the validation error
+landmark_weight: 0.0            # cross-entropy on the mixture's landmark logits; 0: Sec. 3.4's loss alone
 heading_length_m: ${paper.ch3.circle.r}     # 1 rad of heading error counts as 0.8 m (circle radius)
 augment:                       # in the training loop, per batch (pipeline/vision/training.py)
   brightness: 0.2

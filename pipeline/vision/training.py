@@ -118,6 +118,7 @@ class TrainSettings:
     max_epochs: int = 30
     patience: int = 6
     heading_length_m: float = 0.8   # metres per radian of heading error in the validation error
+    landmark_weight: float = 0.0    # weight of the landmark cross-entropy added to the Sec. 3.4 loss
     augmentation: Augmentation = Augmentation()
     focal_px: float = 83.1          # the camera's focal length (pixels): shifts -> heading
     seed: int = 0
@@ -178,7 +179,10 @@ class LocalizerModule(L.LightningModule):
     def training_step(self, batch, batch_idx):
         images, poses = batch
         x, poses = augment_batch(images, poses, self.settings.augmentation, self.settings.focal_px, self._gen)
-        loss = self.loss(self.model(x), poses)
+        codes = self.model.codes(x)
+        loss = self.loss(self.model.decode(codes), poses)
+        if self.settings.landmark_weight > 0:
+            loss = loss + self.settings.landmark_weight * self.model.landmark_nll(codes, poses[:, :2])
         if not torch.isfinite(loss):
             raise TrainingDiverged(
                 f"localizer: training diverged ({self.name}, epoch {self.current_epoch + 1}, step "

@@ -208,6 +208,9 @@ def test_spawned_workers_give_identical_bytes_and_log_into_the_stages_mlflow_run
     assert client.get_run(run_id).info.status == "RUNNING"   # the stage's tracker ends its own run
 
 
+NO_ANCHORS = {"widths": [8, 16], "anchors": False}
+
+
 @pytest.mark.parametrize("over, key", [({"variants": ["atloc", "vit"]}, "localizer.variants"),
                                        ({"variants": []}, "localizer.variants"),
                                        ({"seeds": [0, 100]}, "localizer.seeds"),
@@ -218,7 +221,11 @@ def test_spawned_workers_give_identical_bytes_and_log_into_the_stages_mlflow_run
                                        ({"batch_size": 200}, "localizer.batch_size"),
                                        ({"learning_rate": 1e10}, "localizer.learning_rate"),
                                        ({"max_epochs": 10**6}, "localizer.max_epochs"),
-                                       ({"model": {"dropout": 1.0}}, "localizer.model.dropout")])
+                                       ({"model": {"dropout": 1.0}}, "localizer.model.dropout"),
+                                       ({"landmark_weight": -1.0}, "localizer.landmark_weight"),
+                                       ({"landmark_weight": float("nan")}, "localizer.landmark_weight"),
+                                       ({"landmark_weight": 1.0, "model": NO_ANCHORS},
+                                        "localizer.landmark_weight")])
 def test_bad_config_names_the_key(over, key) -> None:
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         config(**over)

@@ -10,6 +10,7 @@ from models.localizer import LocalizerSpec, to_input
 from pipeline.vision import render as r
 from pipeline.vision.training import (
     Augmentation,
+    LocalizerModule,
     PoseDataModule,
     TrainingDiverged,
     TrainSettings,
@@ -56,6 +57,24 @@ def test_photometric_augmentation_is_seeded_and_bounded():
     grey = 128 / 255
     assert float(means.min()) > grey * np.exp(-0.3) - 0.02 and float(means.max()) < grey * np.exp(0.3) + 0.02
     assert float(means.std()) > 0.01 and float(a.min()) >= 0.0 and float(a.max()) <= 1.0
+
+
+@pytest.mark.filterwarnings("ignore:You are trying to `self.log\\(\\)`")
+def test_the_training_loss_adds_the_weighted_landmark_term_to_the_paper_loss():
+    rng = np.random.default_rng(0)
+    images = torch.from_numpy(rng.integers(0, 256, (6, 32, 32, 3), dtype=np.uint8))
+    poses = torch.from_numpy(rng.uniform(-1, 4, (6, 3)).astype(np.float32))
+    spec = LocalizerSpec(widths=(8, 16), feat_dim=16, stem="stride4", dropout=0.0,
+                         anchors=((0.0, 0.0), (3.0, 0.0), (1.5, 2.6)))
+    losses = []
+    for weight in (0.0, 2.5):
+        torch.manual_seed(0)
+        module = LocalizerModule(spec, TrainSettings(landmark_weight=weight), "m")
+        module.on_fit_start()
+        losses.append(module.training_step((images, poses), 0))
+    codes = module.model.codes(to_input(images))
+    torch.testing.assert_close(losses[0], module.loss(module.model.decode(codes), poses))
+    torch.testing.assert_close(losses[1] - losses[0], 2.5 * module.model.landmark_nll(codes, poses[:, :2]))
 
 
 def test_a_diverging_loss_is_one_error_naming_the_learning_rate(tmp_path):

@@ -120,7 +120,7 @@ def train_job(job: Job, tick=None) -> dict[str, Any]:
             loss_init=(cfg.loss_init.alpha, cfg.loss_init.beta, cfg.loss_init.gamma),
             learning_rate=cfg.learning_rate, lr_schedule=cfg.lr_schedule, weight_decay=cfg.weight_decay,
             batch_size=cfg.batch_size, max_epochs=cfg.max_epochs, patience=cfg.patience,
-            heading_length_m=cfg.heading_length_m,
+            heading_length_m=cfg.heading_length_m, landmark_weight=cfg.landmark_weight,
             augmentation=Augmentation(a.brightness, a.contrast, a.colour, a.shift_px, a.noise_std),
             focal_px=float(ds.intrinsics["fx"]), seed=job.seed)
         m = cfg.model

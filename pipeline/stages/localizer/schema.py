@@ -88,6 +88,8 @@ class LocalizerConfig:
     max_epochs: int = param(30, ge=1, le=1000)
     patience: int = param(6, ge=1, le=1000, doc="early stopping on the validation error")
     heading_length_m: float = param(0.8, gt=0.0, le=100, doc="m per rad of heading in the validation error")
+    landmark_weight: float = param(0.0, ge=0.0, le=100.0, doc="weight of the landmark cross-entropy "
+                                   "added to the Sec. 3.4 loss (0: the paper's loss; needs model.anchors)")
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     knn: int = param(3, ge=1, le=64, doc="pixel-kNN baseline: neighbours")
     knn_size: int = param(24, ge=2, le=128, doc="pixel-kNN baseline: frames downsampled to this side")
@@ -112,6 +114,8 @@ class LocalizerConfig:
             yield "seeds", f"must be disjoint from tuning_seeds {self.tuning_seeds} (report held-out seeds)"
         if self.lr_schedule not in SCHEDULES:
             yield "lr_schedule", f"must be one of {', '.join(SCHEDULES)} (got {self.lr_schedule!r})"
+        if self.landmark_weight > 0 and not self.model.anchors:
+            yield "landmark_weight", "needs model.anchors: true (the term trains the mixture's logits)"
         side = min_input_size(self.model.widths)
         if min(self.data.width, self.data.height) < side:
             yield "model.widths", (f"{len(self.model.widths)} stages need frames of at least {side} px; "
