@@ -55,6 +55,7 @@ def main() -> None:
     ds = LandmarkDataset.open(args.data, verify=False)
     rows = in_view_rows(ds, "val")
     val, conditions = rows[POSE].to_numpy(), rows["condition"].to_numpy()
+    landmark = rows["landmark"].to_numpy()
     jobs, names = [], []
     for spec in args.candidate:
         name, _, over = spec.partition("=")
@@ -74,15 +75,16 @@ def main() -> None:
     print(f"{len(jobs)} trainings in {time.perf_counter() - t0:.0f} s (load {os.getloadavg()[0]:.1f}); "
           f"val frames {len(val)}, training stride {args.stride}")
     print(f"{'candidate':14s} {'variant':8s} {'seed':>4s} {'epochs':>6s} {'val condition':18s} "
-          f"{'frames':>6s} {'med m':>7s} {'p90 m':>7s} {'med deg':>7s} {'img/s':>6s}")
+          f"{'frames':>6s} {'med m':>7s} {'p90 m':>7s} {'med deg':>7s} {'wrong %':>7s} {'img/s':>6s}")
     for name, job, res in zip(names, jobs, results):
         pos, rot = ev.pose_errors(res["poses"]["val"], val)
+        wrong = ev.wrong_landmark(res["poses"]["val"], landmark, ds.landmarks)
         t = res["timing"]
         for cond in sorted(set(conditions)):  # val, and the validation conditions (shifted_appearance)
             on = conditions == cond
             print(f"{name:14s} {job.variant:8s} {job.seed:4d} {t['epochs']:6d} {cond:18s} {on.sum():6d} "
                   f"{np.median(pos[on]):7.4f} {np.quantile(pos[on], 0.9):7.4f} {np.median(rot[on]):7.3f} "
-                  f"{t['train_images_per_s']:6.0f}")
+                  f"{100 * wrong[on].mean():7.2f} {t['train_images_per_s']:6.0f}")
 
 
 if __name__ == "__main__":
