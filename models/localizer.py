@@ -172,12 +172,16 @@ class Localizer(nn.Module):
         self.register_buffer("xy_mean", torch.tensor(spec.xy_mean, dtype=torch.float32))
         self.register_buffer("xy_scale", torch.tensor(spec.xy_scale, dtype=torch.float32))
         self.register_buffer("anchor_xy", torch.tensor(spec.anchors, dtype=torch.float32).reshape(n, 2))
+        # channels-last weights and inputs: oneDNN's CPU convolutions run 10-20 % faster a
+        # training step in that layout (bench/bench_localizer.py); loading keeps the layout
+        self.to(memory_format=torch.channels_last)
 
     def codes(self, x: Tensor) -> Tensor:
         """Raw head outputs (B, P + 2): the position code (direct: standardised x, y;
         anchored: one logit per landmark, then its x, y offsets), then the (cos, sin)
         heading code."""
-        f = self.dropout(self.attention(self.encoder(normalise_input(x, self.spec.input_norm))))
+        x = normalise_input(x.contiguous(memory_format=torch.channels_last), self.spec.input_norm)
+        f = self.dropout(self.attention(self.encoder(x)))
         return torch.cat([self.head_xy(f), self.head_heading(f)], dim=1)
 
     def position(self, code: Tensor) -> Tensor:
@@ -213,7 +217,8 @@ class Localizer(nn.Module):
 
 
 def to_input(images: Tensor) -> Tensor:
-    """uint8 frames (B, H, W, 3) -> float (B, 3, H, W) in [0, 1]."""
+    """uint8 frames (B, H, W, 3) -> float (B, 3, H, W) in [0, 1], channels-last (the frames'
+    own layout: no transposing copy)."""
     return images.permute(0, 3, 1, 2).float().div_(255.0)
 
 

@@ -97,6 +97,9 @@ def test_checkpoint_round_trip_gives_identical_predictions(tmp_path, frames: np.
     assert loaded.spec == model.spec and not loaded.training
     np.testing.assert_array_equal(predict_poses(loaded, frames, batch_size=2), before)
     assert before.shape == (5, 3) and before.dtype == np.float64
+    for m in (model, loaded):   # the convolutions' layout, from construction and through loading
+        convs = [p for p in m.parameters() if p.dim() == 4]
+        assert convs and all(p.is_contiguous(memory_format=torch.channels_last) for p in convs)
 
 
 def test_saliency_shape(frames: np.ndarray) -> None:

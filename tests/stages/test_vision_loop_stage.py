@@ -282,7 +282,6 @@ def test_the_traced_localizer_gives_the_eager_poses_bit_for_bit(anchors, pool_gr
                 m.running_mean.uniform_(-0.1, 0.1)
                 m.running_var.uniform_(0.5, 2.0)
     traced = TracedLocalizer(model, 32, 32)
-    assert model.encoder.stem[0].weight.is_contiguous()  # the trace runs a channels-last copy
     images = np.random.default_rng(0).integers(0, 256, (9, 32, 32, 3), dtype=np.uint8)
     for batch in (images[:1], images[1:2], images[2:9]):
         for ours, eager in zip(traced(batch), predict_with_confidence(model, batch, len(batch))):

@@ -7,15 +7,13 @@ memory layout, not arithmetic. A :func:`torch.jit.trace` of :meth:`Localizer.cod
 and :meth:`Localizer.decode` records the same aten operations once and replays them
 without that overhead (no fusion, no folding); the confidence stays in eager mode (the
 direct head's has the batch's size, which a trace would fix). The frames arrive
-height-width-channel, so the network's input is channels-last already; the traced copy of
-the network holds its weights channels-last too, which spares the convolutions a layout
-copy of their inputs (the poses are identical: checked against the eager pass on the
-stage's checkpoints and in the tests).
+height-width-channel, so the network's input is channels-last already, the layout of its
+weights (:class:`models.localizer.Localizer`); the poses are identical to the eager pass
+(checked on the stage's checkpoints and in the tests).
 """
 
 from __future__ import annotations
 
-import copy
 import warnings
 
 import numpy as np
@@ -39,23 +37,21 @@ class TracedLocalizer:
     """``predict(images) -> (poses (N, 3), confidences (N,))`` of an eval-mode CPU localizer
     for uint8 frames (N, height, width, 3), one forward pass per call. The trace holds for
     frames of the size it was made with (the encoder's shape tests are fixed by it): the
-    camera's, the only size the loop renders; any N. ``model``'s weights keep their layout."""
+    camera's, the only size the loop renders; any N."""
 
     def __init__(self, model: Localizer, height: int, width: int) -> None:
         self.model, self.size = model.eval(), (height, width)
-        net = copy.deepcopy(self.model).to(memory_format=torch.channels_last)
         example = self._input(np.zeros((1, height, width, 3), np.uint8))
         with torch.inference_mode(), warnings.catch_warnings():
             warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape tests: fixed, as said above
-            self.run = torch.jit.trace(_CodesAndPoses(net), example, check_trace=False)
+            self.run = torch.jit.trace(_CodesAndPoses(self.model), example, check_trace=False)
             for _ in range(2):  # the profiling executor optimises the graph on its first calls
                 self.run(example)
 
     @staticmethod
     def _input(images: np.ndarray) -> torch.Tensor:
-        """The network's input of uint8 frames, channels-last (as the frames' own layout gives it)."""
-        x = to_input(torch.from_numpy(np.ascontiguousarray(images)))
-        return x.contiguous(memory_format=torch.channels_last)
+        """The network's (channels-last) input of uint8 frames."""
+        return to_input(torch.from_numpy(np.ascontiguousarray(images)))
 
     def __call__(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if images.shape[1:3] != self.size:
