@@ -82,15 +82,27 @@ def torch_device(runtime: Runtime) -> str:
     return runtime.device
 
 
+def _end_now(signum: int, frame) -> None:
+    """SIGTERM handler: die of the signal at once, as its default action does."""
+    signal.signal(signum, signal.SIG_DFL)
+    os.kill(os.getpid(), signum)
+
+
 def die_with_parent() -> None:
     """Worker-process initialiser: end this process when its parent dies.
 
     A run killed with SIGKILL cannot stop its pool, so without this its spawned or forked
     workers live on as orphans, still computing (Linux: ``PR_SET_PDEATHSIG``; elsewhere a
     no-op). If the parent died before the call, exit at once.
+
+    The death signal is SIGTERM, and its handler here ends the process outright. Without
+    one, a worker inside a Lightning ``fit`` lives on: Lightning's own SIGTERM handler only
+    flags the signal, the fit ends in a ``SystemExit``, and the pool's worker loop catches
+    that and takes the next queued job. Lightning runs an existing handler after its own.
     """
     if not sys.platform.startswith("linux"):
         return
+    signal.signal(signal.SIGTERM, _end_now)
     pr_set_pdeathsig = 1
     ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
     if os.getppid() == 1:

@@ -62,6 +62,63 @@ def test_a_worker_ends_when_its_run_is_killed(tmp_path):
     assert not _alive(worker)
 
 
+FITTING_PARENT = """
+import sys, time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pipeline.runtime import die_with_parent
+
+def fit(_):
+    import os
+    import lightning as L
+    import torch
+
+    class Slow(L.LightningModule):
+        def __init__(self):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.zeros(1))
+
+        def training_step(self, batch, batch_idx):
+            if batch_idx == 0 and self.current_epoch == 0:
+                print(os.getpid(), flush=True)
+            time.sleep(0.05)
+            return (self.w - batch[0]).pow(2).sum()
+
+        def configure_optimizers(self):
+            return torch.optim.SGD(self.parameters(), lr=0.1)
+
+    data = torch.utils.data.DataLoader(torch.utils.data.TensorDataset(torch.ones(64, 1)))
+    L.Trainer(max_epochs=1000, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+              enable_model_summary=False, accelerator="cpu").fit(Slow(), data)
+
+if __name__ == "__main__":
+    with ProcessPoolExecutor(1, mp_context=get_context("spawn"), initializer=die_with_parent) as pool:
+        for i in range(2):   # the second is queued behind the first
+            pool.submit(fit, i)
+        time.sleep(120)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_a_worker_inside_a_lightning_fit_ends_when_its_run_is_killed(tmp_path):
+    """Lightning's fit catches SIGTERM and ends with a SystemExit, which a pool's worker
+    would report and then take the next queued job: the worker must end instead."""
+    script = tmp_path / "parent.py"
+    script.write_text(FITTING_PARENT)
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
+                              cwd=Path(__file__).resolve().parents[2])
+    worker = int(parent.stdout.readline())   # printed from inside the first fit
+    os.kill(parent.pid, signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and _alive(worker):
+        time.sleep(0.1)
+    alive = _alive(worker)
+    if alive:
+        os.kill(worker, signal.SIGKILL)
+    assert not alive
+
+
 def _alive(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
