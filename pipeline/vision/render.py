@@ -248,11 +248,20 @@ def project(points: np.ndarray, eye: np.ndarray, yaw: np.ndarray, cam: Camera) -
     return np.stack([u, v, depth], axis=-1)
 
 
+_RESET_CAMERA = Camera(2, 2)   # the cheapest call that flips TinyRenderer's state (render)
+
+
 def render(cid: int, cam: Camera, eye: Vec3, target: Vec3, up: Vec3 = (0, 0, 1),
            light_direction: Vec3 | None = None, light_color: Vec3 = (1, 1, 1),
            ambient: float = 0.6, diffuse: float = 0.35, specular: float = 0.05,
            shadow: bool = False, segmentation: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
-    """Render with TinyRenderer: uint8 (H, W, 3) RGB, plus the (H, W) body-id mask on request."""
+    """Render with TinyRenderer: uint8 (H, W, 3) RGB, plus the (H, W) body-id mask on request.
+
+    TinyRenderer keeps a state across calls that flips with each one (pybullet 3.2.7): about
+    one frame in 30,000 differs by a grey level between an even and an odd call count. Each
+    call here ends with a 2 x 2 render that flips it back, so an image's bytes never depend
+    on what its client rendered before (chunking, worker count; docs/deviations).
+    """
     view = pb.computeViewMatrix(list(eye), list(target), list(up))
     kw = {"lightColor": list(light_color), "lightAmbientCoeff": ambient, "lightDiffuseCoeff": diffuse,
           "lightSpecularCoeff": specular, "shadow": int(shadow)}
@@ -265,5 +274,7 @@ def render(cid: int, cam: Camera, eye: Vec3, target: Vec3, up: Vec3 = (0, 0, 1),
     rgb = np.asarray(rgba, dtype=np.uint8).reshape(cam.height, cam.width, 4)[..., :3].copy()
     if segmentation:
         seg = np.asarray(seg).reshape(cam.height, cam.width)
-        return rgb, np.where(seg < 0, -1, seg & ((1 << 24) - 1))
-    return rgb
+        seg = np.where(seg < 0, -1, seg & ((1 << 24) - 1))
+    pb.getCameraImage(2, 2, view, _RESET_CAMERA.projection_matrix(), renderer=pb.ER_TINY_RENDERER,
+                      flags=pb.ER_NO_SEGMENTATION_MASK, physicsClientId=cid, **kw)
+    return (rgb, seg) if segmentation else rgb

@@ -209,9 +209,6 @@ def place_robot(cid: int, robot: int, q: Sequence[float]) -> None:
 
 
 # ----------------------------------------------------------------------------- rendering
-_RESET_CAMERA = r.Camera(2, 2)   # the cheapest call that advances TinyRenderer's state (Renderer.frame)
-
-
 class Renderer:
     """A headless client holding the world in one decor and the robot, ready to render poses."""
 
@@ -233,11 +230,6 @@ class Renderer:
         rgb, seg = r.render(self.cid, self.cam, eye, eye + (np.cos(yaw), np.sin(yaw), 0.0),
                             light_direction=draws.light_direction[i], ambient=float(draws.ambient[i]),
                             diffuse=float(draws.diffuse[i]), segmentation=True)
-        # TinyRenderer keeps a state across calls that flips with each one: about one frame in
-        # 30,000 differs by a grey level between an even and an odd call count. A 2 x 2 render
-        # after every frame restores the state of a fresh client, so a frame's bytes do not
-        # depend on which frames its process rendered before (chunking, worker count).
-        r.render(self.cid, _RESET_CAMERA, eye, eye + (1.0, 0.0, 0.0))
         visible = float(np.mean(self._owner[np.minimum(seg, len(self._owner) - 1)] == landmark))
         return apply_appearance(rgb, draws, i), visible
 
