@@ -172,8 +172,9 @@ class Localizer(nn.Module):
         self.register_buffer("xy_mean", torch.tensor(spec.xy_mean, dtype=torch.float32))
         self.register_buffer("xy_scale", torch.tensor(spec.xy_scale, dtype=torch.float32))
         self.register_buffer("anchor_xy", torch.tensor(spec.anchors, dtype=torch.float32).reshape(n, 2))
-        # channels-last weights and inputs: oneDNN's CPU convolutions run 10-20 % faster a
-        # training step in that layout (bench/bench_localizer.py); loading keeps the layout
+        # channels-last weights and inputs: oneDNN's CPU convolutions are faster in that
+        # layout (the paper preset's trainings: 486-577 against 396-425 images/s a process,
+        # docs/deviations/ch3_localizer.md, Results); loading keeps the layout
         self.to(memory_format=torch.channels_last)
 
     def codes(self, x: Tensor) -> Tensor:
