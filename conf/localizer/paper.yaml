@@ -23,7 +23,7 @@ learning_rate: ${paper.ch3.learning_rate}   # Sec. 3.4: 0.001 (Adam, as AtLoc), 
 lr_schedule: cosine            # decays the Sec. 3.4 rate to 0 over max_epochs (deviations)
 weight_decay: 0.0              # AtLoc uses 5e-4; off here (deviations)
 batch_size: 32
-max_epochs: 25                 # 20 before (15 before that): 25 won on val (tuning seed 100; deviations, Tuning)
+max_epochs: 25                 # 20 before (15 before that): 25 won on val (tuning seeds 100, 101; deviations, Tuning)
 patience: 5                    # early stopping on the validation error
 landmark_weight: 0.0            # cross-entropy on the mixture's landmark logits; 0: Sec. 3.4's loss alone
 heading_length_m: ${paper.ch3.circle.r}     # 1 rad of heading error counts as 0.8 m (circle radius)
