@@ -46,11 +46,12 @@ if __name__ == "__main__":
 """
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
-def test_a_worker_ends_when_its_run_is_killed(tmp_path):
-    """kill -9 of a run must not leave its pool's workers computing as orphans."""
+def _worker_outlives_its_killed_parent(tmp_path: Path, source: str) -> bool:
+    """Run ``source`` (a parent whose pool worker prints its pid), kill -9 the parent once
+    the pid is printed, and say whether the worker is still alive 30 s later (if so, it is
+    killed here, so that a failing test leaves no orphan)."""
     script = tmp_path / "parent.py"
-    script.write_text(PARENT)
+    script.write_text(source)
     parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
                               cwd=Path(__file__).resolve().parents[2])
     worker = int(parent.stdout.readline())
@@ -59,7 +60,16 @@ def test_a_worker_ends_when_its_run_is_killed(tmp_path):
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline and _alive(worker):
         time.sleep(0.1)
-    assert not _alive(worker)
+    alive = _alive(worker)
+    if alive:
+        os.kill(worker, signal.SIGKILL)
+    return alive
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_a_worker_ends_when_its_run_is_killed(tmp_path):
+    """kill -9 of a run must not leave its pool's workers computing as orphans."""
+    assert not _worker_outlives_its_killed_parent(tmp_path, PARENT)
 
 
 FITTING_PARENT = """
@@ -103,20 +113,7 @@ if __name__ == "__main__":
 def test_a_worker_inside_a_lightning_fit_ends_when_its_run_is_killed(tmp_path):
     """Lightning's fit catches SIGTERM and ends with a SystemExit, which a pool's worker
     would report and then take the next queued job: the worker must end instead."""
-    script = tmp_path / "parent.py"
-    script.write_text(FITTING_PARENT)
-    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
-                              cwd=Path(__file__).resolve().parents[2])
-    worker = int(parent.stdout.readline())   # printed from inside the first fit
-    os.kill(parent.pid, signal.SIGKILL)
-    parent.wait()
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline and _alive(worker):
-        time.sleep(0.1)
-    alive = _alive(worker)
-    if alive:
-        os.kill(worker, signal.SIGKILL)
-    assert not alive
+    assert not _worker_outlives_its_killed_parent(tmp_path, FITTING_PARENT)
 
 
 def _alive(pid: int) -> bool:
