@@ -85,17 +85,32 @@ STEMS = ("pool", "stride4")
 INPUT_NORMS = ("none", "gain")
 
 
+def channel_rows(v: Tensor, w: int) -> Tensor:
+    """Per-image, per-channel values ``v`` (B, C) as rows (B, 1, W C) that broadcast along
+    the rows of channels-last frames viewed as (B, H, W C): every pass over the pixels then
+    runs along contiguous memory (a (B, C, 1, 1) broadcast over channels-last strides has
+    an inner loop of C = 3 elements, several times slower on CPU)."""
+    return v.repeat(1, w).unsqueeze(1)
+
+
 def normalise_input(x: Tensor, mode: str) -> Tensor:
     """The encoder's input from frames (B, 3, H, W) in [0, 1]. ``none``: ``x - 0.5``.
     ``gain``: each channel divided by twice its image mean, minus 0.5 (grey-world white
     balance): a per-channel gain, the appearance model's exposure and colour temperature,
     cancels exactly (up to clipping), so the encoder never sees it; a mid-grey frame gives
-    the same input in both modes."""
+    the same input in both modes. Channels-last frames (the model's layout) stay so, and
+    are normalised along their rows (:func:`channel_rows`)."""
     if mode == "none":
         return x - 0.5
-    if mode == "gain":  # x / (2 m + 1e-3) - 0.5, as one multiply and one in-place shift
+    if mode != "gain":
+        raise ValueError(f"unknown input_norm {mode!r} (known: {', '.join(INPUT_NORMS)})")
+    b, c, h, w = x.shape
+    xh = x.permute(0, 2, 3, 1)
+    if not xh.is_contiguous():  # x / (2 m + 1e-3) - 0.5, as one multiply and one in-place shift
         return (x * (0.5 / (x.mean(dim=(2, 3), keepdim=True) + 5e-4))).sub_(0.5)
-    raise ValueError(f"unknown input_norm {mode!r} (known: {', '.join(INPUT_NORMS)})")
+    rows = xh.reshape(b, h, w * c)
+    mean = rows.mean(dim=1).view(b, w, c).mean(dim=1)        # (B, C): over rows, then columns
+    return (rows * channel_rows(0.5 / (mean + 5e-4), w)).sub_(0.5).view(b, h, w, c).permute(0, 3, 1, 2)
 
 
 def min_input_size(spec: LocalizerSpec) -> int:

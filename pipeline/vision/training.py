@@ -32,7 +32,7 @@ from lightning.pytorch.callbacks import Callback, EarlyStopping, LearningRateMon
 from lightning.pytorch.loggers import CSVLogger
 from torch.utils.data import BatchSampler, DataLoader, RandomSampler, SequentialSampler, TensorDataset
 
-from models.localizer import Localizer, LocalizerSpec, to_input
+from models.localizer import Localizer, LocalizerSpec, channel_rows, to_input
 from models.pose_loss import LearnedWeightPoseLoss, orientation_error_deg, position_error
 from pipeline.errors import TrainingDiverged
 
@@ -63,16 +63,17 @@ class Augmentation:
 
 def augment_batch(images: torch.Tensor, poses: torch.Tensor, aug: Augmentation, focal_px: float,
                   gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """An augmented batch: uint8 frames (B, H, W, 3) -> float input (B, 3, H, W) in [0, 1]
-    (:func:`models.localizer.to_input`) and poses (B, 3) with the heading turned by the
-    horizontal shifts.
+    """An augmented batch: uint8 frames (B, H, W, 3) -> float input (B, 3, H, W) in [0, 1],
+    channels-last like :func:`models.localizer.to_input`, and poses (B, 3) with the heading
+    turned by the horizontal shifts.
 
     Written for CPU cost (it runs on every training batch; ``bench/bench_localizer.py``
-    times it): the shift is one gather of uint8 pixels (clamped indices: the edges repeat),
-    the frames become contiguous (B, 3, H, W) floats in one conversion, and the photometric
-    gains (with the 1/255 scale folded in) and the sensor noise are in-place passes whose
-    broadcasts run along contiguous rows."""
-    b, h, w, _ = images.shape
+    times it): the frames never change layout. The shift is one window per frame into an
+    edge-replicated border (uint8), the conversion to float is one pass, and the photometric
+    gains (with the 1/255 scale folded in) are one multiply-add along the frames' rows
+    (:func:`models.localizer.channel_rows`); the sensor noise, shared by the channels, is
+    one in-place add."""
+    b, h, w, c = images.shape
     dev = images.device
 
     def u(*shape: int) -> torch.Tensor:
@@ -81,29 +82,31 @@ def augment_batch(images: torch.Tensor, poses: torch.Tensor, aug: Augmentation, 
     if aug.shift_px > 0:
         s = aug.shift_px
         du, dv = torch.randint(-s, s + 1, (2, b), generator=gen, device=dev)
-        # output pixel j shows input pixel j - shift (edges repeat); content moving right by
-        # du is the camera turning left (counter-clockwise) by atan(du / f)
-        rows = (torch.arange(h, device=dev) - dv[:, None]).clamp_(0, h - 1)
-        cols = (torch.arange(w, device=dev) - du[:, None]).clamp_(0, w - 1)
-        pixel = (torch.arange(b, device=dev)[:, None, None] * h + rows[:, :, None]) * w + cols[:, None, :]
-        images = images.reshape(b * h * w, 3).index_select(0, pixel.reshape(-1)).view(b, h, w, 3)
+        # output pixel j shows input pixel j - shift (edges repeat): the window at s - shift
+        # of the frame with s replicated pixels on every side; content moving right by du is
+        # the camera turning left (counter-clockwise) by atan(du / f)
+        rim = torch.cat([images[:, :1].expand(b, s, w, c), images, images[:, -1:].expand(b, s, w, c)], dim=1)
+        rim = torch.cat([rim[:, :, :1].expand(b, h + 2 * s, s, c), rim,
+                         rim[:, :, -1:].expand(b, h + 2 * s, s, c)], dim=2)
+        images = torch.stack([rim[i, s - y:s - y + h, s - x:s - x + w]
+                              for i, (x, y) in enumerate(zip(du.tolist(), dv.tolist()))])
         turn = torch.atan(du.to(poses.dtype) / focal_px)
         poses = torch.cat([poses[:, :2], torch.atan2(torch.sin(poses[:, 2:] + turn[:, None]),
                                                      torch.cos(poses[:, 2:] + turn[:, None]))], dim=1)
-    x = images.permute(0, 3, 1, 2).contiguous().float()     # grey levels 0..255
+    x = images.reshape(b, h, w * c).float()     # grey levels 0..255, one row of W x C values per image row
     if aug.contrast > 0 or aug.brightness > 0 or aug.colour > 0:
-        # ((x - m) c + m) g = x (c g) + m (1 - c) g: contrast c about the image mean m, then
-        # the brightness and per-channel gains g, in two in-place passes over the pixels
-        c = torch.exp(aug.contrast * u(b, 1, 1, 1))
-        g = torch.exp(aug.brightness * u(b, 1, 1, 1) + aug.colour * u(b, 3, 1, 1))
-        mean = x.mean(dim=(1, 2, 3), keepdim=True) / 255.0
-        x.mul_(c * g / 255.0).add_(mean * (1 - c) * g)
+        # ((x - m) k + m) g = x (k g) + m (1 - k) g: contrast k about the image mean m, then
+        # the brightness and per-channel gains g, in one multiply-add
+        k = torch.exp(aug.contrast * u(b, 1))
+        g = torch.exp(aug.brightness * u(b, 1) + aug.colour * u(b, c))
+        mean = x.mean(dim=(1, 2)).unsqueeze(1) / 255.0
+        x = torch.addcmul(channel_rows(mean * (1 - k) * g, w), x, channel_rows(k * g / 255.0, w))
     else:
         x.div_(255.0)
     if aug.noise_std > 0:
-        std = aug.noise_std / 255.0 * (u(b, 1, 1, 1) + 1) / 2
-        x.addcmul_(torch.randn((b, 1, h, w), generator=gen, device=dev), std)
-    return x.clamp_(0.0, 1.0), poses
+        std = aug.noise_std / 255.0 * (u(b, 1, 1) + 1) / 2
+        x.view(b, h, w, c).add_(torch.randn((b, h, w), generator=gen, device=dev).mul_(std).unsqueeze(3))
+    return x.clamp_(0.0, 1.0).view(b, h, w, c).permute(0, 3, 1, 2), poses
 
 
 @dataclass(frozen=True)

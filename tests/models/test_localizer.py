@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from models.localizer import (
+    INPUT_NORMS,
     Localizer,
     LocalizerSpec,
     VectorSelfAttention,
@@ -159,6 +160,17 @@ def test_the_landmark_term_is_the_cross_entropy_of_the_nearest_landmark() -> Non
     assert float(model.landmark_nll(code[:1], xy[:1])) < float(model.landmark_nll(code[:1], xy[2:]))
     with pytest.raises(ValueError, match="anchors"):
         Localizer(LocalizerSpec(widths=(8, 16), feat_dim=16)).landmark_nll(code, xy)
+
+
+def test_input_norm_is_the_same_in_either_memory_layout(frames: np.ndarray) -> None:
+    """Channels-last frames are normalised along their rows, others per channel plane:
+    the values must agree, and the layout is kept."""
+    x = to_input(torch.from_numpy(frames))
+    assert x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
+    for mode in INPUT_NORMS:
+        last, planes = normalise_input(x, mode), normalise_input(x.contiguous(), mode)
+        torch.testing.assert_close(last, planes, atol=1e-6, rtol=1e-6)
+        assert last.is_contiguous(memory_format=torch.channels_last)
 
 
 def test_gain_input_norm_cancels_exposure_and_white_balance(frames: np.ndarray) -> None:

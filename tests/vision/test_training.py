@@ -112,6 +112,6 @@ def test_augmentation_is_the_documented_formula_on_every_pixel():
     mean = ref.mean(dim=(1, 2, 3), keepdim=True)
     ref = (((ref - mean) * c.double() + mean) * gain.double() + std.double() * noise.double()).clamp(0, 1)
     torch.testing.assert_close(x.double(), ref, atol=2e-6, rtol=0)
-    assert x.is_contiguous() and x.dtype == torch.float32
+    assert x.is_contiguous(memory_format=torch.channels_last) and x.dtype == torch.float32
     torch.testing.assert_close(p[:, 2], torch.atan2(torch.sin(poses[:, 2] + torch.atan(du / CAM.focal)),
                                                     torch.cos(poses[:, 2] + torch.atan(du / CAM.focal))))
