@@ -25,7 +25,8 @@ measurement_rate_hz: 10.0                   # Section 3.4's camera runs at about
 camera_rate_hz: ${landmarks.frame_rate_hz}   # a measurement needs a frame
 variants: [truth, atloc, posenet, noisy_truth]
 estimators: [reset, filtered]
-checkpoints: best            # the lowest validation error per variant (or: all seeds)
+checkpoints: all             # every seed of each camera variant, with their mean and spread (or: best,
+                             # the lowest validation error per variant)
 noise_variant: atloc         # noisy_truth: the true pose plus atloc's tour-condition errors
 appearance: tour             # frames drawn with the tour condition's appearance model
 confidence_gate: true        # no measurement when the localizer's landmark confidence is below the

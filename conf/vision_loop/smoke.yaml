@@ -5,3 +5,4 @@ loop:
     laps: 0.25
 montecarlo:
   draws: 3
+checkpoints: best     # one checkpoint per camera variant (the paper preset runs them all)

@@ -54,21 +54,22 @@ def smoke_config(*overrides: str) -> tuple[VisionLoopConfig, dict]:
 
 
 def fake_localizer(root: Path, landmarks_dir: Path) -> None:
-    """A localizer artifact (the vision contract's layout) with untrained atloc / posenet
-    checkpoints and fixed tour-condition errors (0.05 m, -0.02 m, 0.03 rad)."""
+    """A localizer artifact (the vision contract's layout) with untrained atloc (seeds 0, 1) and
+    posenet (seed 0) checkpoints and fixed tour-condition errors (0.05 m, -0.02 m, 0.03 rad)."""
     root.mkdir(parents=True)
     world = load_world(landmarks_dir)
     torch.manual_seed(0)
     true = pd.DataFrame({"condition": "tour", "landmark": [0, 1, 2, 3], "x": [0.0, 3.0, 6.0, 4.5],
                          "y": [-0.5, -0.5, -0.5, 3.0], "theta": [0.0, 0.0, 0.0, np.pi]})
     parts, entries = [], []
-    for k, v in enumerate(("atloc", "posenet")):
+    for k, (v, seed) in enumerate((("atloc", 0), ("posenet", 0), ("atloc", 1))):
         save_localizer(Localizer(LocalizerSpec(attention=v == "atloc", widths=(8, 16), feat_dim=16,
-                                               xy_mean=(3.0, 1.0))), root / f"{v}_seed0")
-        entries.append({"variant": v, "seed": 0, "file": f"{v}_seed0.npz", "val_median_position_m": 1.0 + k,
+                                               xy_mean=(3.0, 1.0))), root / f"{v}_seed{seed}")
+        entries.append({"variant": v, "seed": seed, "file": f"{v}_seed{seed}.npz",
+                        "val_median_position_m": 1.0 + k,    # atloc's best: seed 0
                         "confidence_threshold": 0.9})   # direct heads: confidence 1, always confident
-        seed = pd.array([0] * len(true), dtype="Int64")
-        parts.append(true.assign(method=v, seed=seed, pred_x=true["x"] + 0.05, pred_y=true["y"] - 0.02,
+        seeds = pd.array([seed] * len(true), dtype="Int64")
+        parts.append(true.assign(method=v, seed=seeds, pred_x=true["x"] + 0.05, pred_y=true["y"] - 0.02,
                                  pred_theta=true["theta"] + 0.03))
     pd.concat(parts, ignore_index=True).to_parquet(root / "predictions.parquet", index=False)
     book = {"landmarks_key": landmarks_dir.name, "intrinsics": world.intrinsics(),
@@ -126,6 +127,18 @@ def test_smoke_tables_figures_and_audit(smoke):
     assert "keep" in sec.markdown and "atloc" in sec.markdown
     frames = np.load(out / "frames.npz")
     assert frames["images"].shape[1:] == (32, 32, 3) and len(frames["row"]) >= 2
+
+
+def test_every_checkpoint_runs_and_reports_with_its_seed_mean(inputs, tmp_path):
+    cfg, paper = smoke_config("vision_loop.checkpoints=all", "vision_loop.variants=[truth, atloc]")
+    run_stage(cfg, inputs, tmp_path)
+    sec = present.report(cfg, tmp_path, paper)
+    table = sec.tables["ch3_vision_loop"]
+    atloc = table[table["variant"] == "atloc"]
+    assert sorted(atloc["checkpoints"]) == ["atloc/seed0"] * 2 + ["atloc/seed1"] * 2 + [tables.MEAN_ROW] * 2
+    assert (atloc.loc[atloc["checkpoints"] == tables.MEAN_ROW, "seeds"] == 2).all()
+    assert "atloc/seed0, atloc/seed1" in sec.markdown
+    assert len(sec.figures["fig_3_vision_errors"].axes) == 2 * 4     # truth and atloc/seed0, two estimators
 
 
 def test_the_gate_rejects_an_untrained_localizer(smoke):
@@ -235,6 +248,34 @@ def test_several_seeds_get_a_mean_row_with_their_spread():
     assert mean["checkpoints"] == "mean over seeds" and mean["seeds"] == 3 and mean["draws"] == 30
     assert mean["rmse_e"] == 1.0 and mean["rmse_e_sd"] == 1.0 and not mean["within_budget"]
     assert len(tables.seed_means(rows.iloc[:1])) == 1  # one seed: no extra row
+
+
+def _loop_row(variant: str, estimator: str, checkpoint: str, rmse: float, broken: int) -> dict:
+    return {"variant": variant, "estimator": estimator, "checkpoints": checkpoint, "seeds": 1, "draws": 10,
+            "rmse_e": rmse, "rmse_vs_truth": rmse, "violations_(3-72)": broken, "violations_(3-78)": 0,
+            "not_certifiable_(3-72)": 0, "lost_draws": 0, "post_reset_etilde_p90": 0.01, "eps_star": 0.02,
+            "within_budget": True, **{c: rmse for c in tables.SPREAD if c != "rmse_e"}}
+
+
+def test_the_verdict_speaks_for_every_checkpoint_not_the_luckiest():
+    """Seed 0 keeps every guarantee, seed 1 breaks (3-72) in 3 draws: over both the learned
+    feedback does not keep them; the estimator is chosen by its mean RMSE over checkpoints."""
+    rows = [_loop_row("atloc", "reset", "atloc/seed0", 1.0, 0),
+            _loop_row("atloc", "reset", "atloc/seed1", 1.1, 3),
+            _loop_row("atloc", "filtered", "atloc/seed0", 0.9, 0),
+            _loop_row("atloc", "filtered", "atloc/seed1", 1.4, 5)]
+    table = tables.seed_means(pd.DataFrame(rows))
+    text = present.verdict(table)
+    assert "(reset)" in text and "atloc/seed0, atloc/seed1" in text and "broken in 0 / 3 draws" in text
+    assert "does not keep" in text
+    assert "**The learned feedback keeps" in present.verdict(table[table["checkpoints"] != "atloc/seed1"])
+
+
+def test_per_draw_figures_show_one_checkpoint_per_variant():
+    combos = [measure.Combo("truth", "reset"), *(measure.Combo("atloc", e, f"atloc/seed{k}")
+                                                for e in ("reset", "filtered") for k in (0, 1))]
+    assert [combos[i].name for i in present.shown(combos)] == ["truth/reset", "atloc/seed0/reset",
+                                                                "atloc/seed0/filtered"]
 
 
 def test_the_landmark_fraction_is_what_the_segmentation_mask_counts():

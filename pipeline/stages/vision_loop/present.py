@@ -15,9 +15,19 @@ from pipeline.stages.nonholonomic.params import bound_params
 from pipeline.stages.nonholonomic.present import draw_regions
 from pipeline.stages.vision_loop.measure import Combo
 from pipeline.stages.vision_loop.schema import VisionLoopConfig
-from pipeline.stages.vision_loop.tables import BOUNDS, in_loop_errors, interval_ordinals, lost
+from pipeline.stages.vision_loop.tables import BOUNDS, MEAN_ROW, in_loop_errors, interval_ordinals, lost
 
 STYLE = {"truth": "tab:green", "atloc": "tab:red", "posenet": "tab:blue", "noisy_truth": "tab:purple"}
+
+
+def shown(combos: list[Combo]) -> list[int]:
+    """The combinations the per-draw figures show: with several checkpoints (seeds) of a
+    camera variant, only its first (lowest seed; not chosen by any result), so each
+    panel is one variant x estimator. The tables and the Monte Carlo figure keep them all."""
+    first: dict[str, str] = {}
+    for c in combos:
+        first.setdefault(c.variant, c.checkpoint)
+    return [i for i, c in enumerate(combos) if c.checkpoint == first[c.variant]]
 
 
 def budget_with_errors(budget: pd.DataFrame, ev: pd.DataFrame, meas: pd.DataFrame, combos: list[Combo],
@@ -53,7 +63,8 @@ def fig_traj(cfg: VisionLoopConfig, tr: dict, combos: list[Combo], meas: pd.Data
     var = list(dict.fromkeys(c.variant for c in combos))
     fig, axes = plotting.figure(len(est), len(var), size=(3.4 * len(var), 2.0 * len(est) + 0.6),
                                 squeeze=False, sharex=True, sharey=True)
-    for c, combo in enumerate(combos):
+    for c in shown(combos):
+        combo = combos[c]
         ax = axes[est.index(combo.estimator), var.index(combo.variant)]
         draw_regions(ax, cfg.loop)
         q, qh = tr["q"][:, c], tr["q_hat"][:, c]
@@ -75,14 +86,16 @@ def fig_traj(cfg: VisionLoopConfig, tr: dict, combos: list[Combo], meas: pd.Data
 
 
 def fig_errors(tr: dict, combos: list[Combo], events: pd.DataFrame, draws: int):
-    fig, axes = plotting.figure(len(combos), 2, size=(10.0, 1.7 * len(combos) + 0.8), sharex=True,
+    rows = shown(combos)
+    fig, axes = plotting.figure(len(rows), 2, size=(10.0, 1.7 * len(rows) + 0.8), sharex=True,
                                 squeeze=False)
     t = tr["t"]
-    for c, combo in enumerate(combos):
+    for i, c in enumerate(rows):
+        combo = combos[c]
         q, qh, qd = tr["q"][:, c], tr["q_hat"][:, c], tr["q_d"]
         b_a, b_h, b_t = tr["bound_e"][:, c], tr["bound_ehat"][:, c], tr["bound_etilde"][:, c]
         sw = events[(events["draw"] == c * draws) & (events["t"] > 0)]["t"].to_numpy()
-        left, right = axes[c]
+        left, right = axes[i]
         left.plot(t, np.linalg.norm(q - qd, axis=1), color=STYLE[combo.variant], lw=1.0, label="$\\|e\\|$")
         left.plot(t, b_a, "k", lw=0.8, label="(3-54), $\\phi = a$")
         left.plot(t, b_h + b_t, "0.45", lw=0.8, ls="--", label="(3-63) + (3-76), $\\phi = u$")
@@ -103,6 +116,8 @@ def fig_errors(tr: dict, combos: list[Combo], events: pd.DataFrame, draws: int):
 
 
 def fig_frames(frames: dict, combos: list[Combo], draws: int, centres: np.ndarray):
+    keep = np.isin(np.asarray(frames["row"], int) // draws, shown(combos))
+    frames = {k: np.asarray(v)[keep] for k, v in frames.items()}
     rows = sorted({int(r) for r in frames["row"]})
     regions = sorted({int(r) for r in frames["region"]})
     fig, axes = plotting.figure(max(len(rows), 1), max(len(regions), 1),
@@ -175,23 +190,32 @@ def audit_rows(cfg: VisionLoopConfig, table: pd.DataFrame, per_row: pd.DataFrame
 
 def verdict(table: pd.DataFrame) -> str:
     """The plain statement the issue asks for: does the learned (atloc) feedback keep the
-    dwell-time guarantees, with the numbers."""
-    atloc = table[table["variant"] == "atloc"]
+    dwell-time guarantees, with the numbers. With several checkpoints (seeds) the estimator
+    is the one with the lower mean RMSE over them, every number is given per checkpoint,
+    and the guarantees are kept only if every checkpoint keeps them: no lucky seed speaks
+    for the others."""
+    atloc = table[(table["variant"] == "atloc") & (table["checkpoints"] != MEAN_ROW)]
     if atloc.empty:
         return "No atloc variant was run."
-    best = atloc.sort_values("rmse_e").iloc[0]
-    counts = {k: int(best[k]) for k in ("violations_(3-72)", "violations_(3-78)", "not_certifiable_(3-72)",
-                                         "not_certifiable_(3-78)", "lost_draws")}
-    keeps = (sum(counts.values()) == 0 and best["rmse_vs_truth"] <= 1.5 and best["within_budget"])
-    return (f"With atloc feedback and its better estimator ({best['estimator']}) over {int(best['draws'])} "
-            f"draws: (3-72) broken in {counts['violations_(3-72)']} draws and not certifiable in "
-            f"{counts['not_certifiable_(3-72)']}, (3-78) broken in {counts['violations_(3-78)']}, "
-            f"{counts['lost_draws']} draws lost, tracking RMSE {best['rmse_e']:.3g} "
-            f"({best['rmse_vs_truth']:.2f}x truth), in-loop post-reset error p90 "
-            f"{best['post_reset_etilde_p90']:.3g} against the budget eps* = {best['eps_star']:.3g}. "
-            f"**The learned feedback {'keeps' if keeps else 'does not keep'} the "
-            "chapter-3 dwell-time guarantees** (goal: 0 violations, RMSE within 1.5x of truth, p90 below "
-            "eps*).")
+    est = atloc.groupby("estimator", sort=False)["rmse_e"].mean().idxmin()
+    rows = atloc[atloc["estimator"] == est]
+    counts = ("violations_(3-72)", "not_certifiable_(3-72)", "violations_(3-78)", "lost_draws")
+
+    def each(col: str, fmt: str = "{:d}") -> str:
+        return " / ".join(fmt.format(int(v) if fmt == "{:d}" else v) for v in rows[col])
+
+    keeps = all((sum(int(r[k]) for k in counts) == 0 and r["rmse_vs_truth"] <= 1.5 and r["within_budget"])
+                for r in rows.to_dict("records"))
+    over = (f"the checkpoints {', '.join(rows['checkpoints'])} (numbers in that order)" if len(rows) > 1
+            else f"{int(rows['draws'].iloc[0])} draws")
+    return (f"With atloc feedback and its better estimator ({est}) over {over}: (3-72) broken in "
+            f"{each(counts[0])} draws and not certifiable in {each(counts[1])}, (3-78) broken in "
+            f"{each(counts[2])}, {each(counts[3])} draws lost, tracking RMSE {each('rmse_e', '{:.3g}')} "
+            f"({each('rmse_vs_truth', '{:.2f}')}x truth), in-loop post-reset error p90 "
+            f"{each('post_reset_etilde_p90', '{:.3g}')} against the budget eps* = "
+            f"{float(rows['eps_star'].iloc[0]):.3g}. **The learned feedback "
+            f"{'keeps' if keeps else 'does not keep'} the chapter-3 dwell-time guarantees** (goal, for every "
+            "checkpoint: 0 violations, RMSE within 1.5x of truth, p90 below eps*).")
 
 
 def report(cfg: VisionLoopConfig, artifact_dir: Path, paper: dict) -> Section:
@@ -218,7 +242,7 @@ def report(cfg: VisionLoopConfig, artifact_dir: Path, paper: dict) -> Section:
                    "fig_3_vision_montecarlo": fig_montecarlo(ratios, combos, D)}
     sec.audit = audit_rows(cfg, table, per_row, read_json(artifact_dir / "metrics.json"))
     ch3 = paper.get("ch3", {}).get("table_3_1", {}).get("dissertation", {})
-    atloc = table[table["variant"] == "atloc"]
+    atloc = table[(table["variant"] == "atloc") & (table["checkpoints"] != MEAN_ROW)]
     if len(atloc) and ch3:
         sec.paper_vs_ours = pd.DataFrame([
             {"quantity": "localizer median position error (m): paper's test frames vs our in-loop frames",
@@ -239,12 +263,13 @@ def report(cfg: VisionLoopConfig, artifact_dir: Path, paper: dict) -> Section:
                              "still holds over its observed duration (min over the truth/reset draws); "
                              "beside it, each combination's in-loop p90 of ||e~|| left by its corrections "
                              "(feedback) or at the departure (loss).",
-        "fig_3_vision_traj": "Draw 0 of each combination: desired, actual and estimated paths; dots: used "
-                             "measurements.",
-        "fig_3_vision_errors": "Draw 0: ||e|| and ||e~|| with the chapter-3 bounds ((3-76) from the measured "
-                               "e~(t_i^u)); grey lines are switches.",
-        "fig_3_vision_frames": "Camera frames at the first view of each region (draw 0), with the true "
-                               "(green) and measured (red) pose.",
+        "fig_3_vision_traj": "Draw 0 of each combination (a camera variant's first checkpoint): desired, "
+                             "actual and estimated paths; dots: used measurements.",
+        "fig_3_vision_errors": "Draw 0 (a camera variant's first checkpoint): ||e|| and ||e~|| with the "
+                               "chapter-3 bounds ((3-76) from the measured e~(t_i^u)); grey lines are "
+                               "switches.",
+        "fig_3_vision_frames": "Camera frames at the first view of each region (draw 0, a camera variant's "
+                               "first checkpoint), with the true (green) and measured (red) pose.",
         "fig_3_vision_montecarlo": "Per-draw worst observed/bound of each bound, per combination.",
     }
     sec.markdown = (

@@ -126,6 +126,7 @@ def loop_table(combos: list[Combo], draws: int, ev: pd.DataFrame, per_row: pd.Da
     return table
 
 
+MEAN_ROW = "mean over seeds"   # the ``checkpoints`` value of a variant x estimator's mean row
 SPREAD = ("rmse_e", "max_e", "post_reset_etilde_p90", "measurement_error_p50", "worst_ratio")
 
 
@@ -138,7 +139,7 @@ def seed_means(table: pd.DataFrame) -> pd.DataFrame:
         if len(group) < 2:
             continue
         mean = group.mean(numeric_only=True)
-        row = {**group.iloc[0].to_dict(), **mean.to_dict(), "checkpoints": "mean over seeds",
+        row = {**group.iloc[0].to_dict(), **mean.to_dict(), "checkpoints": MEAN_ROW,
                "seeds": len(group), "draws": int(group["draws"].sum()),
                "within_budget": bool(group["within_budget"].all())}
         row.update({f"{c}_sd": float(group[c].std()) for c in SPREAD})
