@@ -47,9 +47,8 @@ def test_kill_9_at_random_moments_then_a_rerun_completes_with_identical_artifact
         trials = []
         for i in pending:
             dirs[i] = d = tmp_path / (f"trial{i}" if attempt == 0 else f"trial{i}-retry{attempt}")
-            m = moments[i]
-            kill = {**{k: str(d / v) for k, v in m.items() if k in ("path", "store")},
-                    **({"nth": m["nth"]} if "nth" in m else {}), "delay": m["delay"] / 2 ** attempt}
+            kill = {k: str(d / v) if k in ("path", "store") else v for k, v in moments[i].items()}
+            kill["delay"] /= 2 ** attempt
             argv = h.cli_args(d, f"target={h.TARGET}", tracking="mlflow")
             trials.append(({"id": f"kill{i}", "argv": argv, "kill": kill}, {"id": f"rerun{i}", "argv": argv}))
         steps = []
